@@ -1,0 +1,1 @@
+pub use uniworld_model as model;

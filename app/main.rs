@@ -1,0 +1,1 @@
+fn main() { use rerun as _; use candle_nn as _; use clap as _; }

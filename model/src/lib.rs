@@ -1,0 +1,6 @@
+//! uniworld-model: the Uni-World VLA model (backbone, tokenizer, depth fusion), its synthetic
+//! driving world, and the metrics used to score rollouts.
+
+pub mod parity;
+pub mod vla;
+pub mod world;

@@ -1,0 +1,178 @@
+//! Checkpoint files: released `pytorch_model.bin` (PyTorch zip pickle) and `.safetensors`,
+//! under the upstream key names (spec §10). Everything is validated before a model is built:
+//! one error lists every missing, extra, mis-shaped or wrongly typed tensor.
+
+use super::config::Config;
+use super::model::UniWorldVla;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: cannot read checkpoint: {message}")]
+    Unreadable { path: PathBuf, message: String },
+    #[error("{path}: {message}")]
+    NotACheckpoint { path: PathBuf, message: String },
+    #[error("{path}: does not match preset `{preset}`:\n{report}")]
+    Mismatch { path: PathBuf, preset: String, report: String },
+    #[error("{path}: {source}")]
+    Build { path: PathBuf, source: candle_core::Error },
+}
+
+/// Key prefixes that belong to other components and may be present in a full Showo file.
+pub const OPTIONAL_PREFIXES: [&str; 1] = ["depth_encoder."];
+
+/// Every tensor the backbone and heads need, with its shape (PyTorch order).
+pub fn expected_tensors(cfg: &Config) -> Vec<(String, Vec<usize>)> {
+    let h = cfg.phi.hidden_size;
+    let i = cfg.phi.intermediate_size;
+    let v = cfg.total_vocab();
+    let hd = cfg.phi.head_dim();
+    let mut out = vec![("showo.model.embed_tokens.weight".to_string(), vec![v, h])];
+    let mut lin = |name: String, o: usize, inp: usize| {
+        out.push((format!("{name}.weight"), vec![o, inp]));
+        out.push((format!("{name}.bias"), vec![o]));
+    };
+    for l in 0..cfg.phi.num_hidden_layers {
+        let p = format!("showo.model.layers.{l}");
+        for proj in ["q_proj", "k_proj", "v_proj", "dense"] {
+            lin(format!("{p}.self_attn.{proj}"), h, h);
+        }
+        lin(format!("{p}.mlp.fc1"), i, h);
+        lin(format!("{p}.mlp.fc2"), h, i);
+    }
+    lin("showo.lm_head".into(), v, h);
+    lin("pred_act_mlps.0".into(), h / 2, h);
+    lin("pred_act_mlps.2".into(), h / 2, h / 2);
+    lin("pred_trajectory".into(), cfg.waypoint_dim, h / 2);
+    lin("ego_mlps.0".into(), h / 2, cfg.ego_dim);
+    lin("ego_mlps.2".into(), h, h / 2);
+    let mut norm = |name: String, n: usize| {
+        out.push((format!("{name}.weight"), vec![n]));
+        out.push((format!("{name}.bias"), vec![n]));
+    };
+    for l in 0..cfg.phi.num_hidden_layers {
+        norm(format!("showo.model.layers.{l}.input_layernorm"), h);
+        if cfg.phi.qk_layernorm {
+            norm(format!("showo.model.layers.{l}.self_attn.q_layernorm"), hd);
+            norm(format!("showo.model.layers.{l}.self_attn.k_layernorm"), hd);
+        }
+    }
+    norm("showo.model.final_layernorm".into(), h);
+    out.push(("action_queries.weight".into(), vec![cfg.action_queries, h]));
+    out
+}
+
+/// Reads every tensor of a `.safetensors` or PyTorch `.bin`/`.pt` file.
+pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>, CheckpointError> {
+    let unreadable = |message: String| CheckpointError::Unreadable { path: path.to_path_buf(), message };
+    let bytes_head = {
+        use std::io::Read;
+        let mut f = std::fs::File::open(path).map_err(|e| unreadable(e.to_string()))?;
+        let mut head = [0u8; 8];
+        let n = f.read(&mut head).map_err(|e| unreadable(e.to_string()))?;
+        head[..n].to_vec()
+    };
+    let is_zip = bytes_head.starts_with(b"PK");
+    if is_zip {
+        let tensors = candle_core::pickle::read_all(path).map_err(|e| unreadable(format!("PyTorch pickle: {e}")))?;
+        if tensors.is_empty() {
+            // A state dict nested under a key reads as zero tensors: say so.
+            let keys = candle_core::pickle::read_pth_tensor_info(path, false, None).map(|v| v.len()).unwrap_or(0);
+            return Err(CheckpointError::NotACheckpoint {
+                path: path.to_path_buf(),
+                message: format!("no tensors at the top level ({keys} found nested); the state dict may be wrapped under a key such as `module` or `state_dict`"),
+            });
+        }
+        return Ok(tensors.into_iter().collect());
+    }
+    if bytes_head.len() < 8 {
+        return Err(CheckpointError::NotACheckpoint { path: path.to_path_buf(), message: "file is too short to be a checkpoint".into() });
+    }
+    let header_len = u64::from_le_bytes(bytes_head[..8].try_into().expect("8 bytes"));
+    let file_len = std::fs::metadata(path).map_err(|e| unreadable(e.to_string()))?.len();
+    if header_len == 0 || header_len > file_len.saturating_sub(8) {
+        return Err(CheckpointError::NotACheckpoint {
+            path: path.to_path_buf(),
+            message: format!("neither a safetensors file (header length {header_len} does not fit the file's {file_len} bytes) nor a PyTorch zip"),
+        });
+    }
+    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| unreadable(format!("safetensors: {e}")))
+}
+
+/// Compares tensors against a preset; returns a report of every problem, or `None` if it fits.
+pub fn check_against(tensors: &HashMap<String, Tensor>, cfg: &Config) -> Option<String> {
+    let expected = expected_tensors(cfg);
+    let mut lines = Vec::new();
+    let names: std::collections::HashSet<&str> = expected.iter().map(|(k, _)| k.as_str()).collect();
+    for (key, shape) in &expected {
+        match tensors.get(key) {
+            None => lines.push(format!("  missing  {key}: expected {shape:?}")),
+            Some(t) if t.dims() != shape.as_slice() => lines.push(format!("  shape    {key}: expected {shape:?}, found {:?}", t.dims())),
+            Some(t) if !matches!(t.dtype(), DType::F32 | DType::BF16 | DType::F16 | DType::F64) => {
+                lines.push(format!("  dtype    {key}: expected a float tensor, found {:?}", t.dtype()))
+            }
+            _ => {}
+        }
+    }
+    let mut extra: Vec<&String> = tensors.keys().filter(|k| !names.contains(k.as_str()) && !OPTIONAL_PREFIXES.iter().any(|p| k.starts_with(p))).collect();
+    extra.sort();
+    for k in extra {
+        lines.push(format!("  extra    {k}: {:?}", tensors[k].dims()));
+    }
+    (!lines.is_empty()).then(|| format!("{} problem(s):\n{}", lines.len(), lines.join("\n")))
+}
+
+/// Loads the backbone + heads from a checkpoint after validating it against `cfg`.
+pub fn load_model(path: &Path, cfg: &Config, dtype: DType, device: &Device) -> Result<UniWorldVla, CheckpointError> {
+    let tensors = read_tensors(path)?;
+    load_model_from(tensors, path, cfg, dtype, device)
+}
+
+pub fn load_model_from(tensors: HashMap<String, Tensor>, path: &Path, cfg: &Config, dtype: DType, device: &Device) -> Result<UniWorldVla, CheckpointError> {
+    if let Some(report) = check_against(&tensors, cfg) {
+        return Err(CheckpointError::Mismatch { path: path.to_path_buf(), preset: cfg.name.clone(), report });
+    }
+    let vb = VarBuilder::from_tensors(tensors, dtype, device);
+    UniWorldVla::load(cfg, vb).map_err(|source| CheckpointError::Build { path: path.to_path_buf(), source })
+}
+
+/// A human-readable listing: tensors grouped by module, element counts, and which presets fit.
+pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
+    let tensors = read_tensors(path)?;
+    let mut groups: BTreeMap<String, (usize, usize, BTreeMap<String, usize>)> = BTreeMap::new();
+    for (k, t) in &tensors {
+        let parts: Vec<&str> = k.split('.').collect();
+        let group = match parts.as_slice() {
+            ["showo", "model", "layers", ..] => "showo.model.layers.*".to_string(),
+            [a, b, ..] if *a == "showo" || *a == "depth_encoder" => format!("{a}.{b}"),
+            [a, ..] => a.to_string(),
+            [] => String::new(),
+        };
+        let e = groups.entry(group).or_default();
+        e.0 += 1;
+        e.1 += t.elem_count();
+        *e.2.entry(format!("{:?}", t.dtype())).or_default() += 1;
+    }
+    let total: usize = tensors.values().map(|t| t.elem_count()).sum();
+    let mut out = format!("{}: {} tensors, {:.3} M elements\n", path.display(), tensors.len(), total as f64 / 1e6);
+    for (g, (n, elems, dtypes)) in &groups {
+        let dt: Vec<String> = dtypes.iter().map(|(d, c)| format!("{d}x{c}")).collect();
+        out.push_str(&format!("  {g:<36} {n:>5} tensors {:>12.3} M  [{}]\n", *elems as f64 / 1e6, dt.join(", ")));
+    }
+    for name in Config::PRESETS {
+        let cfg = Config::preset(name).expect("listed preset");
+        match check_against(&tensors, &cfg) {
+            None => out.push_str(&format!("matches preset `{name}`\n")),
+            Some(r) => out.push_str(&format!("does not match `{name}` ({})\n", r.lines().next().unwrap_or(""))),
+        }
+    }
+    Ok(out)
+}
+
+/// Writes model tensors as safetensors under the same key names the loader reads.
+pub fn save_safetensors(tensors: &HashMap<String, Tensor>, path: &Path) -> candle_core::Result<()> {
+    candle_core::safetensors::save(tensors, path)
+}

@@ -1,0 +1,161 @@
+//! Model configuration: Phi backbone, unified vocabulary and sequence layout, as one plain
+//! struct with presets (upstream: Showo + microsoft/phi-1_5 config, configs/sft_navsim).
+
+use serde::{Deserialize, Serialize};
+
+/// Phi decoder hyper-parameters (HF `PhiConfig` names).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PhiConfig {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub partial_rotary_factor: f64,
+    pub rope_theta: f64,
+    pub layer_norm_eps: f64,
+    /// Per-head LayerNorm on q and k before RoPE; upstream forces it on.
+    pub qk_layernorm: bool,
+    pub max_position_embeddings: usize,
+}
+
+impl PhiConfig {
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads
+    }
+    pub fn rotary_dim(&self) -> usize {
+        (self.head_dim() as f64 * self.partial_rotary_factor) as usize
+    }
+}
+
+/// Sizes that define the unified token space (see [`crate::vla::tokens::TokenSpace`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct VocabConfig {
+    /// Stock text tokenizer length (phi-1_5: 50295), before `[PAD]` and the 9 specials.
+    pub text_vocab: u32,
+    /// `<|endoftext|>` id, used as both `<|sot|>` and `<|eot|>`.
+    pub endoftext_id: u32,
+    /// Contextual codebook size (num_vq_embeddings).
+    pub codebook_size: u32,
+    /// Dynamic codebook rows appended by `resize_dynamic_size`.
+    pub dynamic_size: u32,
+}
+
+/// Sequence layout of scheme E (`navsim_alt`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LayoutConfig {
+    pub system_prompt_len: usize,
+    pub user_prompt_len: usize,
+    pub prev_1s_dynamic_frames: usize,
+    pub prev_2s_dynamic_frames: usize,
+    pub context_tokens: usize,
+    pub dynamic_tokens: usize,
+    /// Frame-action pairs in the rollout (8 = 4 s at 2 Hz).
+    pub actions: usize,
+    /// Contextual latent grid (rows, cols) and dynamic grid after patch compression.
+    pub context_grid: (usize, usize),
+    pub dynamic_grid: (usize, usize),
+}
+
+/// The whole model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    pub name: String,
+    pub phi: PhiConfig,
+    pub vocab: VocabConfig,
+    pub layout: LayoutConfig,
+    /// Ego MLP input width: [vx, vy, ax, ay, command one-hot x4].
+    pub ego_dim: usize,
+    /// Action head output per waypoint: (x, y, heading).
+    pub waypoint_dim: usize,
+    /// Rows of `action_queries` (upstream `init_action(8, 3)`: 8 whatever the rollout length).
+    #[serde(default = "default_action_queries")]
+    pub action_queries: usize,
+}
+
+fn default_action_queries() -> usize {
+    8
+}
+
+impl Config {
+    /// The released Uni-World VLA (Phi-1.5, 1.3 B parameters, 66 690-row vocabulary).
+    pub fn uniworld_vla() -> Config {
+        Config {
+            name: "uniworld_vla".into(),
+            phi: PhiConfig {
+                hidden_size: 2048,
+                intermediate_size: 8192,
+                num_hidden_layers: 24,
+                num_attention_heads: 32,
+                partial_rotary_factor: 0.5,
+                rope_theta: 10000.0,
+                layer_norm_eps: 1e-5,
+                qk_layernorm: true,
+                max_position_embeddings: 2048,
+            },
+            vocab: VocabConfig { text_vocab: 50295, endoftext_id: 50256, codebook_size: 8192, dynamic_size: 8192 },
+            layout: LayoutConfig {
+                system_prompt_len: 28,
+                user_prompt_len: 18,
+                prev_1s_dynamic_frames: 9,
+                prev_2s_dynamic_frames: 9,
+                context_tokens: 448,
+                dynamic_tokens: 28,
+                actions: 8,
+                context_grid: (16, 28),
+                dynamic_grid: (4, 7),
+            },
+            ego_dim: 8,
+            waypoint_dim: 3,
+            action_queries: 8,
+        }
+    }
+
+    /// A small model for CPU training and the default demo: the real sequence layout and
+    /// token space shape, with a narrow backbone and small codebooks.
+    pub fn small() -> Config {
+        let mut c = Config::uniworld_vla();
+        c.name = "small".into();
+        c.phi = PhiConfig { hidden_size: 128, intermediate_size: 512, num_hidden_layers: 4, num_attention_heads: 4, ..c.phi };
+        c.vocab = VocabConfig { text_vocab: 64, endoftext_id: 63, codebook_size: 512, dynamic_size: 512 };
+        c
+    }
+
+    /// A very small model for tests.
+    pub fn tiny() -> Config {
+        let mut c = Config::small();
+        c.name = "tiny".into();
+        c.phi = PhiConfig { hidden_size: 32, intermediate_size: 64, num_hidden_layers: 2, num_attention_heads: 2, ..c.phi };
+        c.vocab = VocabConfig { text_vocab: 40, endoftext_id: 39, codebook_size: 64, dynamic_size: 64 };
+        c.layout.prev_1s_dynamic_frames = 2;
+        c.layout.prev_2s_dynamic_frames = 2;
+        c.layout.context_tokens = 16;
+        c.layout.context_grid = (4, 4);
+        c.layout.system_prompt_len = 6;
+        c.layout.user_prompt_len = 5;
+        c
+    }
+
+    pub fn preset(name: &str) -> Option<Config> {
+        match name {
+            "uniworld_vla" | "uniworld-vla" => Some(Config::uniworld_vla()),
+            "small" => Some(Config::small()),
+            "tiny" => Some(Config::tiny()),
+            _ => None,
+        }
+    }
+
+    pub const PRESETS: [&'static str; 3] = ["uniworld_vla", "small", "tiny"];
+
+    pub fn tokens(&self) -> super::tokens::TokenSpace {
+        super::tokens::TokenSpace::new(self.vocab)
+    }
+
+    /// Embedding / lm_head rows.
+    pub fn total_vocab(&self) -> usize {
+        self.tokens().total_rows() as usize
+    }
+
+    pub fn from_json(text: &str) -> Result<Config, serde_json::Error> {
+        serde_json::from_str(text)
+    }
+}

@@ -1,0 +1,143 @@
+//! The Uni-World VLA: Phi backbone, ego MLP, action queries and action head
+//! (upstream models/modeling_showo.py `Showo`: `init_ego`, `init_action`, `action_forward`).
+
+use super::config::Config;
+use super::phi::{Cache, Capture, PassOutput, PhiModel};
+use super::sequence::Sequence;
+use super::tokens::Special;
+use candle_core::{DType, Device, IndexOp, Module, Result, Tensor, D};
+use candle_nn::{linear, Linear, VarBuilder};
+
+/// `ego_mlps`: Linear(8, H/2) -> SiLU -> Linear(H/2, H).
+#[derive(Debug)]
+pub struct EgoMlp {
+    l0: Linear,
+    l2: Linear,
+}
+
+impl EgoMlp {
+    pub fn load(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let h = cfg.phi.hidden_size;
+        Ok(Self { l0: linear(cfg.ego_dim, h / 2, vb.pp("0"))?, l2: linear(h / 2, h, vb.pp("2"))? })
+    }
+    pub fn forward(&self, ego: &Tensor) -> Result<Tensor> {
+        self.l2.forward(&self.l0.forward(ego)?.silu()?)
+    }
+}
+
+/// `pred_act_mlps` + `pred_trajectory`: Linear(H, H/2) -> SiLU -> Linear(H/2, H/2) -> Linear(H/2, 3).
+#[derive(Debug)]
+pub struct ActionHead {
+    l0: Linear,
+    l2: Linear,
+    out: Linear,
+}
+
+impl ActionHead {
+    pub fn load(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let h = cfg.phi.hidden_size;
+        Ok(Self {
+            l0: linear(h, h / 2, vb.pp("pred_act_mlps").pp("0"))?,
+            l2: linear(h / 2, h / 2, vb.pp("pred_act_mlps").pp("2"))?,
+            out: linear(h / 2, cfg.waypoint_dim, vb.pp("pred_trajectory"))?,
+        })
+    }
+    /// No activation between `pred_act_mlps.2` and `pred_trajectory`, as upstream.
+    pub fn forward(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.out.forward(&self.l2.forward(&self.l0.forward(hidden)?.silu()?)?)
+    }
+}
+
+/// The whole model, module tree = checkpoint key tree.
+#[derive(Debug)]
+pub struct UniWorldVla {
+    pub config: Config,
+    pub phi: PhiModel,
+    pub lm_head: Linear,
+    pub action_queries: Tensor,
+    pub ego_mlp: EgoMlp,
+    pub action_head: ActionHead,
+}
+
+impl UniWorldVla {
+    pub fn load(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let rows = cfg.total_vocab();
+        let h = cfg.phi.hidden_size;
+        let showo = vb.pp("showo");
+        Ok(Self {
+            phi: PhiModel::load(&cfg.phi, rows, showo.pp("model"))?,
+            lm_head: linear(h, rows, showo.pp("lm_head"))?,
+            action_queries: vb.pp("action_queries").get((cfg.action_queries, h), "weight")?,
+            ego_mlp: EgoMlp::load(cfg, vb.pp("ego_mlps"))?,
+            action_head: ActionHead::load(cfg, vb.clone())?,
+            config: cfg.clone(),
+        })
+    }
+
+    pub fn device(&self) -> &Device {
+        self.action_queries.device()
+    }
+    pub fn dtype(&self) -> DType {
+        self.action_queries.dtype()
+    }
+
+    /// Token embeddings (B, T) -> (B, T, H).
+    pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
+        self.phi.embed_tokens.forward(ids)
+    }
+
+    /// Training-style input embeddings: token embeddings with the ego MLP output at the ego
+    /// placeholder and action query k at the middle `<|act|>` of triple k.
+    pub fn input_embeddings(&self, ids: &Tensor, seq: &Sequence, ego: &Tensor) -> Result<Tensor> {
+        let mut e = self.embed(ids)?;
+        let (b, _, h) = e.dims3()?;
+        let ego_e = self.ego_mlp.forward(&ego.to_dtype(e.dtype())?)?.reshape((b, 1, h))?;
+        e = e.slice_assign(&[0..b, seq.ego_position()..seq.ego_position() + 1, 0..h], &ego_e)?;
+        for (k, p) in seq.action_query_positions().into_iter().enumerate() {
+            let q = self.action_queries.i(k)?.reshape((1, 1, h))?.broadcast_as((b, 1, h))?.contiguous()?;
+            e = e.slice_assign(&[0..b, p..p + 1, 0..h], &q)?;
+        }
+        Ok(e)
+    }
+
+    /// Embeddings of action pass k: [E(<|act|>), query_k, E(<|act|>)], (B, 3, H).
+    pub fn action_pass_embeddings(&self, k: usize, batch: usize) -> Result<Tensor> {
+        let act = self.config.tokens().special(Special::Act);
+        let ids = Tensor::new(&[act], self.device())?;
+        let e = self.embed(&ids)?; // (1, H)
+        let q = self.action_queries.i(k..k + 1)?;
+        let triple = Tensor::cat(&[&e, &q, &e], 0)?.unsqueeze(0)?;
+        triple.broadcast_as((batch, 3, self.config.phi.hidden_size))?.contiguous()
+    }
+
+    pub fn forward(&self, embeds: &Tensor, mask: Option<&Tensor>, cache: Option<&mut Cache>, capture: Capture) -> Result<PassOutput> {
+        self.phi.forward_embeds(embeds, mask, cache, capture)
+    }
+
+    /// lm_head logits in f32.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.lm_head.forward(hidden)?.to_dtype(DType::F32)
+    }
+
+    /// Waypoints (…, 3) from hidden states at action-query positions, f32.
+    pub fn waypoints(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.action_head.forward(hidden)?.to_dtype(DType::F32)
+    }
+
+    /// Greedy frame ids from the logits of a 30-row frame pass (B, 30, V): rows 1..29,
+    /// argmax over the generation range (ids >= vocab_size), wrapped in `<|sod|>`/`<|eod|>`.
+    pub fn greedy_frame(&self, logits30: &Tensor) -> Result<Vec<Vec<u32>>> {
+        let t = self.config.tokens();
+        let range = t.generation_range();
+        let n = self.config.layout.dynamic_tokens;
+        let inner = logits30.narrow(1, 1, n)?.narrow(D::Minus1, range.start as usize, (range.end - range.start) as usize)?;
+        // Ties go to the lowest index, like torch.argmax: candle's argmax keeps the first max.
+        let idx = inner.argmax(D::Minus1)?.to_dtype(DType::U32)?.to_vec2::<u32>()?;
+        Ok(idx
+            .into_iter()
+            .map(|row| {
+                std::iter::once(t.special(Special::Sod)).chain(row.into_iter().map(|j| j + range.start)).chain(std::iter::once(t.special(Special::Eod))).collect()
+            })
+            .collect())
+    }
+}

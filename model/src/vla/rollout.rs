@@ -1,0 +1,277 @@
+//! The interleaved rollout (upstream models/modeling_showo.py `navsim_alt_gen`): a prefill over
+//! the prompt and the current frame, then per step one frame pass (28 greedy codes in one
+//! pass) and one action pass (waypoint), over a KV cache.
+
+use super::mask::{AllowedMask, MaskVariant};
+use super::model::UniWorldVla;
+use super::phi::{Cache, Capture};
+use super::sequence::Sequence;
+use candle_core::{DType, IndexOp, Result, Tensor, D};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutOptions {
+    /// Return the action query's attention rows (head-averaged, per layer).
+    pub capture_attention: bool,
+    /// Keep every pass's embeddings, hidden states and logits (parity checks).
+    pub trace: bool,
+    /// Recompute every pass over the whole sequence instead of using the KV cache.
+    pub no_cache: bool,
+    /// Top-k entries kept per generated position.
+    pub top_k: usize,
+}
+
+impl Default for RolloutOptions {
+    fn default() -> Self {
+        Self { capture_attention: false, trace: false, no_cache: false, top_k: 5 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PassKind {
+    Prefill,
+    Frame,
+    Action,
+}
+
+/// Tensors of one pass, kept when tracing.
+#[derive(Debug, Clone)]
+pub struct PassTrace {
+    pub kind: PassKind,
+    pub embeds: Tensor,
+    pub hidden: Tensor,
+    pub logits: Tensor,
+}
+
+/// What the logits said about each generated position (batch row 0).
+#[derive(Debug, Clone, Default)]
+pub struct LogitSummary {
+    /// Per generated position: the top-k (id, probability) over the generation range.
+    pub top_k: Vec<Vec<(u32, f32)>>,
+    /// Per generated position: entropy (nats) of the softmax over the generation range.
+    pub entropy: Vec<f32>,
+}
+
+/// One frame-action pair.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    /// 1..=actions: frame t+0.5k and waypoint k.
+    pub step: usize,
+    /// Per batch row, the 30 ids `<|sod|> 28 <|eod|>` of frame t+0.5k.
+    pub frame_ids: Vec<Vec<u32>>,
+    /// Per batch row, (x, y, heading) of waypoint k.
+    pub waypoints: Vec<[f32; 3]>,
+    pub logits: LogitSummary,
+    /// Time of the frame pass (for step 1 this was the prefill).
+    pub frame_pass: Duration,
+    pub action_pass: Duration,
+    /// KV length after this step.
+    pub kv_len: usize,
+    /// Per layer, the action query's attention over all keys (batch row 0).
+    pub attention: Option<Vec<Vec<f32>>>,
+}
+
+pub struct Rollout<'m> {
+    model: &'m UniWorldVla,
+    opts: RolloutOptions,
+    cache: Cache,
+    batch: usize,
+    /// Logits of the last frame pass, to be turned into the next frame.
+    pending: Option<Tensor>,
+    pending_duration: Duration,
+    steps_done: usize,
+    /// For `no_cache`: every embedding so far, and the inference mask of the full sequence.
+    all_embeds: Option<Tensor>,
+    full_mask: AllowedMask,
+    pub traces: Vec<PassTrace>,
+    pub prefill_duration: Duration,
+    pub prefix_len: usize,
+}
+
+impl<'m> Rollout<'m> {
+    /// Runs the prefill over `seq`'s prefix (prompt + the current frame slot).
+    /// `ids` is (B, L) (only the prefix is read), `ego` (B, 8).
+    pub fn prefill(model: &'m UniWorldVla, seq: &Sequence, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
+        let prefix_len = seq.prefix_len();
+        let (batch, _) = ids.dims2()?;
+        let device = model.device();
+        let full_mask = AllowedMask::build(&seq.segments, MaskVariant::Inference { prefix_len });
+        let mut embeds = model.embed(&ids.narrow(1, 0, prefix_len)?.contiguous()?)?;
+        let h = model.config.phi.hidden_size;
+        let ego_e = model.ego_mlp.forward(&ego.to_dtype(embeds.dtype())?)?.reshape((batch, 1, h))?;
+        let ep = seq.ego_position();
+        embeds = embeds.slice_assign(&[0..batch, ep..ep + 1, 0..h], &ego_e)?;
+        let mask = full_mask.additive(prefix_len, prefix_len, device)?.to_dtype(DType::F32)?;
+        let mut cache = model.phi.new_cache(seq.len());
+        let start = Instant::now();
+        let out = model.forward(&embeds, Some(&mask), Some(&mut cache), Capture::None)?;
+        let last30 = out.hidden.narrow(1, prefix_len - 30, 30)?;
+        let logits = model.logits(&last30)?;
+        let prefill_duration = start.elapsed();
+        let mut traces = Vec::new();
+        if opts.trace {
+            traces.push(PassTrace { kind: PassKind::Prefill, embeds: embeds.clone(), hidden: last30.clone(), logits: logits.clone() });
+        }
+        Ok(Self {
+            model,
+            opts,
+            cache,
+            batch,
+            pending: Some(logits),
+            pending_duration: prefill_duration,
+            steps_done: 0,
+            all_embeds: opts.no_cache.then_some(embeds),
+            full_mask,
+            traces,
+            prefill_duration,
+            prefix_len,
+        })
+    }
+
+    pub fn steps_done(&self) -> usize {
+        self.steps_done
+    }
+    pub fn kv_len(&self) -> usize {
+        match &self.all_embeds {
+            Some(e) => e.dim(1).unwrap_or(0),
+            None => self.cache.len(),
+        }
+    }
+    pub fn is_done(&self) -> bool {
+        self.steps_done >= self.model.config.layout.actions
+    }
+
+    /// One incremental pass over `embeds` (B, n, H): all-zero mask over cache + new tokens.
+    fn pass(&mut self, embeds: &Tensor, capture: Capture) -> Result<(Tensor, Vec<Tensor>)> {
+        let n = embeds.dim(1)?;
+        match &self.all_embeds {
+            None => {
+                let out = self.model.forward(embeds, None, Some(&mut self.cache), capture)?;
+                Ok((out.hidden, out.attention))
+            }
+            Some(prev) => {
+                let all = Tensor::cat(&[prev, embeds], 1)?;
+                let s = all.dim(1)?;
+                let mask = self.full_mask.additive(s, s, self.model.device())?;
+                let rows: Vec<usize>;
+                let capture = match capture {
+                    Capture::Rows(r) => {
+                        rows = r.iter().map(|x| x + s - n).collect();
+                        Capture::Rows(&rows)
+                    }
+                    Capture::None => Capture::None,
+                };
+                let out = self.model.forward(&all, Some(&mask), None, capture)?;
+                self.all_embeds = Some(all);
+                Ok((out.hidden.narrow(1, s - n, n)?, out.attention))
+            }
+        }
+    }
+
+    /// The next frame-action pair.
+    pub fn step(&mut self) -> Result<StepOutput> {
+        let model = self.model;
+        let k = self.steps_done;
+        assert!(k < model.config.layout.actions, "rollout already finished");
+        // Frame t+0.5(k+1) from the pending frame-pass logits.
+        let logits = match self.pending.take() {
+            Some(l) => l,
+            None => unreachable!("a frame pass precedes every action pass"),
+        };
+        let frame_pass = self.pending_duration;
+        let frame_ids = model.greedy_frame(&logits)?;
+        let summary = summarize(&logits, model, self.opts.top_k)?;
+
+        // Action pass k.
+        let start = Instant::now();
+        let act = model.action_pass_embeddings(k, self.batch)?;
+        let rows = [1usize];
+        let capture = if self.opts.capture_attention { Capture::Rows(&rows) } else { Capture::None };
+        let (hidden, attention) = self.pass(&act, capture)?;
+        let wp = model.waypoints(&hidden.i((.., 1))?)?;
+        let action_pass = start.elapsed();
+        let waypoints: Vec<[f32; 3]> = wp.to_vec2::<f32>()?.into_iter().map(|r| [r[0], r[1], r[2]]).collect();
+        if self.opts.trace {
+            let logits = model.logits(&hidden)?;
+            self.traces.push(PassTrace { kind: PassKind::Action, embeds: act, hidden, logits });
+        }
+        let attention = if attention.is_empty() {
+            None
+        } else {
+            Some(attention.iter().map(|a| a.i((0, 0))?.to_dtype(DType::F32)?.to_vec1::<f32>()).collect::<Result<Vec<_>>>()?)
+        };
+        self.steps_done += 1;
+
+        // Frame pass for the next step (not after the last action).
+        if self.steps_done < model.config.layout.actions {
+            let start = Instant::now();
+            let ids = Tensor::new(frame_ids.clone(), model.device())?;
+            let embeds = model.embed(&ids)?;
+            let (hidden, _) = self.pass(&embeds, Capture::None)?;
+            let logits = model.logits(&hidden)?;
+            self.pending_duration = start.elapsed();
+            if self.opts.trace {
+                self.traces.push(PassTrace { kind: PassKind::Frame, embeds, hidden, logits: logits.clone() });
+            }
+            self.pending = Some(logits);
+        }
+        Ok(StepOutput { step: k + 1, frame_ids, waypoints, logits: summary, frame_pass, action_pass, kv_len: self.kv_len(), attention })
+    }
+}
+
+/// Top-k and entropy over the generation range for the 28 code rows of batch row 0.
+fn summarize(logits30: &Tensor, model: &UniWorldVla, top_k: usize) -> Result<LogitSummary> {
+    let t = model.config.tokens();
+    let range = t.generation_range();
+    let n = model.config.layout.dynamic_tokens;
+    let inner = logits30.i(0)?.narrow(0, 1, n)?.narrow(D::Minus1, range.start as usize, (range.end - range.start) as usize)?.contiguous()?;
+    let probs = candle_nn::ops::softmax_last_dim(&inner)?;
+    let logp = probs.clamp(1e-30, 1.0)?.log()?;
+    let entropy = (probs.mul(&logp)?.sum(D::Minus1)? * -1.0)?.to_vec1::<f32>()?;
+    let rows = probs.to_vec2::<f32>()?;
+    let top_k = rows
+        .iter()
+        .map(|r| {
+            let mut idx: Vec<usize> = (0..r.len()).collect();
+            idx.select_nth_unstable_by(top_k.min(r.len()) - 1, |&a, &b| r[b].total_cmp(&r[a]));
+            let mut top: Vec<(u32, f32)> = idx[..top_k.min(r.len())].iter().map(|&j| (j as u32 + range.start, r[j])).collect();
+            top.sort_by(|a, b| b.1.total_cmp(&a.1));
+            top
+        })
+        .collect();
+    Ok(LogitSummary { top_k, entropy })
+}
+
+/// Events a rollout streams to a consumer thread.
+#[derive(Debug, Clone)]
+pub enum RolloutEvent {
+    Prefilled { prefix_len: usize, duration: Duration },
+    Step(StepOutput),
+    Finished,
+}
+
+/// Runs a whole rollout, sending each event as it happens; stops early when the receiver is
+/// gone or `keep_going` says so (checked between pairs).
+pub fn run_streaming(
+    model: &UniWorldVla,
+    seq: &Sequence,
+    ids: &Tensor,
+    ego: &Tensor,
+    opts: RolloutOptions,
+    events: &crossbeam_channel::Sender<RolloutEvent>,
+    keep_going: &dyn Fn() -> bool,
+) -> Result<Vec<StepOutput>> {
+    let mut r = Rollout::prefill(model, seq, ids, ego, opts)?;
+    let _ = events.send(RolloutEvent::Prefilled { prefix_len: r.prefix_len, duration: r.prefill_duration });
+    let mut out = Vec::new();
+    while !r.is_done() && keep_going() {
+        let s = r.step()?;
+        if events.send(RolloutEvent::Step(s.clone())).is_err() {
+            break;
+        }
+        out.push(s);
+    }
+    let _ = events.send(RolloutEvent::Finished);
+    Ok(out)
+}

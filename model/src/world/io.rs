@@ -1,0 +1,202 @@
+//! On-disk scene format: a folder per scene.
+//!
+//! ```text
+//! SCENE/scene.json            SceneMeta (format_version, camera, ego states, waypoints, agents, map)
+//! SCENE/frames/rgb_NN.png     RGB8, 448x256, NN = 00 (t-1.9) ... 59 (t+4.0)
+//! SCENE/frames/depth_NN.png   16-bit gray, same size: metres = value / 256; 65535 = no surface (sky)
+//! ```
+//! The reader validates everything and names the file and field of the first problem.
+
+use super::render::RenderedFrame;
+use super::scene::{Scene, SceneMeta, FORMAT_VERSION, FRAME_COUNT, FUTURE_FRAMES, WAYPOINTS};
+use super::traffic::N_STATES;
+use image::{ImageBuffer, Luma};
+use std::path::{Path, PathBuf};
+
+/// Depth PNG scale: stored value = round(metres * DEPTH_SCALE).
+pub const DEPTH_SCALE: f32 = 256.0;
+/// Stored value meaning "no surface within range".
+pub const DEPTH_NONE: u16 = u16::MAX;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SceneError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: field `{field}`: {message}")]
+    Field { path: PathBuf, field: String, message: String },
+    #[error("{path}: {message}")]
+    Image { path: PathBuf, message: String },
+}
+
+fn field(path: &Path, field: impl Into<String>, message: impl Into<String>) -> SceneError {
+    SceneError::Field { path: path.to_path_buf(), field: field.into(), message: message.into() }
+}
+
+pub fn rgb_path(dir: &Path, i: usize) -> PathBuf {
+    dir.join("frames").join(format!("rgb_{i:02}.png"))
+}
+pub fn depth_path(dir: &Path, i: usize) -> PathBuf {
+    dir.join("frames").join(format!("depth_{i:02}.png"))
+}
+
+/// Encodes a depth map as the 16-bit PNG payload.
+pub fn encode_depth(depth: &[f32]) -> Vec<u16> {
+    depth
+        .iter()
+        .map(|&d| if d.is_finite() && d * DEPTH_SCALE < DEPTH_NONE as f32 - 0.5 { (d * DEPTH_SCALE).round() as u16 } else { DEPTH_NONE })
+        .collect()
+}
+
+pub fn decode_depth(v: &[u16]) -> Vec<f32> {
+    v.iter().map(|&d| if d == DEPTH_NONE { f32::INFINITY } else { d as f32 / DEPTH_SCALE }).collect()
+}
+
+/// Writes a scene folder (created if missing). Files are written whole; a crash leaves at most
+/// a folder the reader rejects.
+pub fn write_scene(scene: &Scene, dir: &Path) -> Result<(), SceneError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| SceneError::Io { path, source }
+    };
+    std::fs::create_dir_all(dir.join("frames")).map_err(io(dir))?;
+    for (i, f) in scene.frames.iter().enumerate() {
+        let p = rgb_path(dir, i);
+        f.rgb.save(&p).map_err(|e| SceneError::Image { path: p.clone(), message: e.to_string() })?;
+        let (w, h) = f.rgb.dimensions();
+        let d: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(w, h, encode_depth(&f.depth)).expect("depth has w*h values");
+        let p = depth_path(dir, i);
+        d.save(&p).map_err(|e| SceneError::Image { path: p.clone(), message: e.to_string() })?;
+    }
+    let json_path = dir.join("scene.json");
+    let text = serde_json::to_string_pretty(&scene.meta).expect("scene meta serialises");
+    let tmp = dir.join("scene.json.tmp");
+    std::fs::write(&tmp, text).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &json_path).map_err(io(&json_path))?;
+    Ok(())
+}
+
+/// Reads and validates `scene.json` only.
+pub fn read_meta(dir: &Path) -> Result<SceneMeta, SceneError> {
+    let path = dir.join("scene.json");
+    if !dir.is_dir() {
+        return Err(SceneError::Io { path: dir.to_path_buf(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "scene folder not found") });
+    }
+    let text = std::fs::read_to_string(&path).map_err(|source| SceneError::Io { path: path.clone(), source })?;
+    // Check the version before the schema, so that an old or new file says so plainly.
+    let version = serde_json::from_str::<serde_json::Value>(&text)
+        .map_err(|e| field(&path, "<document>", format!("not valid JSON: {e}")))?
+        .get("format_version")
+        .and_then(|v| v.as_u64());
+    match version {
+        Some(v) if v == FORMAT_VERSION as u64 => {}
+        Some(v) => return Err(field(&path, "format_version", format!("is {v}, expected {FORMAT_VERSION}"))),
+        None => return Err(field(&path, "format_version", format!("missing or not an integer, expected {FORMAT_VERSION}"))),
+    }
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    let meta: SceneMeta = serde_path_to_error::deserialize(de).map_err(|e| field(&path, e.path().to_string(), e.inner().to_string()))?;
+    validate_meta(&meta, &path)?;
+    Ok(meta)
+}
+
+fn check_finite(path: &Path, name: &str, values: &[f64]) -> Result<(), SceneError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(field(path, name, format!("value {} is {}, expected a finite number", i, values[i]))),
+        None => Ok(()),
+    }
+}
+
+fn validate_meta(m: &SceneMeta, path: &Path) -> Result<(), SceneError> {
+    let expect_len = |name: &str, got: usize, want: usize| {
+        if got != want {
+            Err(field(path, name, format!("has {got} entries, expected {want}")))
+        } else {
+            Ok(())
+        }
+    };
+    expect_len("waypoints", m.waypoints.len(), WAYPOINTS)?;
+    expect_len("frame_times", m.frame_times.len(), FRAME_COUNT)?;
+    expect_len("future_trajectory", m.future_trajectory.len(), FUTURE_FRAMES)?;
+    expect_len("ego_states", m.ego_states.len(), N_STATES)?;
+    if m.current_frame >= m.frame_times.len() {
+        return Err(field(path, "current_frame", format!("is {}, expected < {}", m.current_frame, m.frame_times.len())));
+    }
+    let c = &m.camera;
+    check_finite(path, "camera", &[c.fx, c.fy, c.cx, c.cy, c.position[0], c.position[1], c.position[2]])?;
+    if c.width == 0 || c.height == 0 || c.fx <= 0.0 || c.fy <= 0.0 {
+        return Err(field(path, "camera", "width, height, fx and fy must be positive"));
+    }
+    check_finite(path, "frame_times", &m.frame_times)?;
+    for (i, p) in m.waypoints.iter().enumerate() {
+        check_finite(path, &format!("waypoints[{i}]"), &[p.x, p.y, p.heading])?;
+    }
+    for (i, p) in m.future_trajectory.iter().enumerate() {
+        check_finite(path, &format!("future_trajectory[{i}]"), &[p.x, p.y, p.heading])?;
+    }
+    for (i, e) in m.ego_states.iter().enumerate() {
+        check_finite(path, &format!("ego_states[{i}]"), &[e.x, e.y, e.heading, e.vx, e.vy, e.ax, e.ay])?;
+    }
+    let s = &m.ego_status;
+    check_finite(path, "ego_status", &[s.velocity[0], s.velocity[1], s.acceleration[0], s.acceleration[1]])?;
+    for (ai, a) in m.agents.iter().enumerate() {
+        check_finite(path, &format!("agents[{ai}]"), &[a.length, a.width, a.height])?;
+        expect_len(&format!("agents[{ai}].states"), a.states.len(), m.ego_states.len())?;
+        for (i, st) in a.states.iter().enumerate() {
+            check_finite(path, &format!("agents[{ai}].states[{i}]"), &[st.x, st.y, st.heading, st.vx, st.vy])?;
+        }
+    }
+    for (pi, p) in m.map.polygons.iter().enumerate() {
+        if p.points.len() < 3 {
+            return Err(field(path, format!("map.polygons[{pi}].points"), format!("has {} points, expected at least 3", p.points.len())));
+        }
+        for (i, q) in p.points.iter().enumerate() {
+            check_finite(path, &format!("map.polygons[{pi}].points[{i}]"), q)?;
+        }
+    }
+    for (i, p) in m.map.route_centerline.iter().enumerate() {
+        check_finite(path, &format!("map.route_centerline[{i}]"), &[p.x, p.y, p.heading])?;
+    }
+    Ok(())
+}
+
+fn load_image(path: &Path) -> Result<image::DynamicImage, SceneError> {
+    if !path.exists() {
+        return Err(SceneError::Io { path: path.to_path_buf(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "frame file missing") });
+    }
+    image::ImageReader::open(path)
+        .map_err(|source| SceneError::Io { path: path.to_path_buf(), source })?
+        .with_guessed_format()
+        .map_err(|source| SceneError::Io { path: path.to_path_buf(), source })?
+        .decode()
+        .map_err(|e| SceneError::Image { path: path.to_path_buf(), message: format!("cannot decode image: {e}") })
+}
+
+/// Reads frame `i` (RGB + depth) of a scene folder and checks its size and pixel format.
+pub fn read_frame(dir: &Path, meta: &SceneMeta, i: usize) -> Result<RenderedFrame, SceneError> {
+    let (w, h) = (meta.camera.width, meta.camera.height);
+    let p = rgb_path(dir, i);
+    let img = load_image(&p)?;
+    if img.color() != image::ColorType::Rgb8 {
+        return Err(SceneError::Image { path: p, message: format!("pixel format is {:?}, expected 8-bit RGB", img.color()) });
+    }
+    if img.width() != w || img.height() != h {
+        return Err(SceneError::Image { path: p, message: format!("is {}x{}, expected {w}x{h} (camera.width x camera.height)", img.width(), img.height()) });
+    }
+    let rgb = img.into_rgb8();
+    let p = depth_path(dir, i);
+    let d = load_image(&p)?;
+    if d.color() != image::ColorType::L16 {
+        return Err(SceneError::Image { path: p, message: format!("pixel format is {:?}, expected 16-bit grayscale depth", d.color()) });
+    }
+    if d.width() != w || d.height() != h {
+        return Err(SceneError::Image { path: p, message: format!("is {}x{}, expected {w}x{h}", d.width(), d.height()) });
+    }
+    let depth = decode_depth(d.into_luma16().as_raw());
+    Ok(RenderedFrame { rgb, depth })
+}
+
+/// Reads a whole scene folder, validating every file.
+pub fn read_scene(dir: &Path) -> Result<Scene, SceneError> {
+    let meta = read_meta(dir)?;
+    let frames = (0..meta.frame_times.len()).map(|i| read_frame(dir, &meta, i)).collect::<Result<Vec<_>, _>>()?;
+    Ok(Scene { meta, frames })
+}
