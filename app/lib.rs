@@ -1,1 +1,8 @@
+//! uniworld: the Uni-World VLA rollout debugger. The model steps on its own thread; a
+//! recorder thread writes Rerun recordings.
+
 pub use uniworld_model as model;
+
+pub mod pipeline;
+pub mod recorder;
+pub mod session;

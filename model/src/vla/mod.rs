@@ -5,6 +5,7 @@ pub mod config;
 pub mod losses;
 pub mod mask;
 pub mod model;
+pub mod patch_codes;
 pub mod phi;
 pub mod rollout;
 pub mod sequence;

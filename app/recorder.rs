@@ -1,0 +1,334 @@
+//! The recorder thread: turns rollout events into Rerun logs under one entity hierarchy.
+//!
+//! ```text
+//! camera/context            256x448 history frames (JPEG) on sim_time, t-1.9 .. t
+//! camera/dynamic            128x224 history frames (JPEG)
+//! camera/depth              metric depth (DepthImage, metres) of the dynamic frames
+//! camera/context/waypoints  GT (green) and predicted (red) waypoints projected into frame t
+//! prediction/frame          decoded predicted frame t+0.5k        (step k, sim_time 0.5k)
+//! prediction/ground_truth   ground-truth frame at the same time
+//! prediction/codes          the predicted code grid; changed cells outlined
+//! attention/mask            the whole sequence's attention mask, segments labelled (static)
+//! attention/action_query/*  share of the action query's attention per segment group
+//! bev/map/*, bev/agents, bev/ego, bev/waypoints/{ground_truth,predicted}
+//! metrics/*, timing/*       per-step scalars
+//! log                       one text line per step
+//! ```
+
+use anyhow::Result;
+use crossbeam_channel::Receiver;
+use image::RgbImage;
+use rerun::RecordingStream;
+use std::sync::Arc;
+use uniworld_model::vla::mask::{AllowedMask, MaskVariant};
+use uniworld_model::vla::rollout::StepOutput;
+use uniworld_model::vla::sequence::{Segment, SegmentKind};
+use uniworld_model::world::geometry::Pose2;
+use uniworld_model::world::io::encode_depth;
+use uniworld_model::world::road::PolygonKind;
+use uniworld_model::world::scene::Scene;
+use uniworld_model::world::traffic::{ego_dims, CURRENT};
+
+pub const GT_COLOR: [u8; 3] = [0x59, 0xa1, 0x4f];
+pub const PRED_COLOR: [u8; 3] = [0xDE, 0x70, 0x61];
+
+/// Static material sent once before the first step.
+pub struct Setup {
+    pub scene: Arc<Scene>,
+    pub segments: Vec<Segment>,
+    pub prefix_len: usize,
+    pub properties: Vec<(String, String)>,
+    pub dynamic_grid: (usize, usize),
+    pub current_codes: Vec<u32>,
+}
+
+/// One frame-action pair, with what the model thread computed for it.
+pub struct StepRecord {
+    pub out: StepOutput,
+    pub predicted: RgbImage,
+    pub ground_truth: RgbImage,
+    pub codes: Vec<u32>,
+    pub changed: Vec<bool>,
+    pub gt_waypoint: Pose2,
+    pub psnr: f64,
+    pub l2: f64,
+    /// (segment group, share of the action query's attention mass), layer-averaged.
+    pub attention_groups: Vec<(&'static str, f32)>,
+}
+
+pub enum RecordMsg {
+    Setup(Box<Setup>),
+    Step(Box<StepRecord>),
+    Finished { note: String },
+}
+
+/// `sim_time`: seconds relative to t (history is negative, which Rerun durations allow).
+fn set_sim_time(rec: &RecordingStream, secs: f64) {
+    rec.set_time("sim_time", rerun::TimeCell::from_duration_nanos((secs * 1e9).round() as i64));
+}
+
+fn jpeg(img: &RgbImage) -> Result<Vec<u8>> {
+    let mut buf = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 85).encode_image(img)?;
+    Ok(buf)
+}
+
+fn png(img: &RgbImage) -> Result<Vec<u8>> {
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut buf, image::ImageFormat::Png)?;
+    Ok(buf.into_inner())
+}
+
+/// BEV coordinates: forward is up, left is left.
+fn bev(x: f64, y: f64) -> [f32; 2] {
+    [-y as f32, -x as f32]
+}
+
+fn box_strip(center: &Pose2, length: f64, width: f64) -> Vec<[f32; 2]> {
+    let c = center.box_corners(0.0, length, width);
+    c.iter().chain(std::iter::once(&c[0])).map(|p| bev(p.0, p.1)).collect()
+}
+
+/// Segment group used for the attention shares.
+pub fn segment_group(s: &Segment, prefix_len: usize) -> &'static str {
+    match s.kind {
+        SegmentKind::TaskTokens | SegmentKind::SystemPrompt => "system prompt",
+        SegmentKind::DynamicFrame => "history dynamic frames",
+        SegmentKind::ContextFrame => "history context frames",
+        SegmentKind::EgoPlaceholder => "ego status",
+        SegmentKind::Sot | SegmentKind::UserPrompt => "user prompt",
+        SegmentKind::FrameSlot if s.end() <= prefix_len => "current frame",
+        SegmentKind::FrameSlot => "imagined frames",
+        SegmentKind::ActionTriple => "actions",
+    }
+}
+
+pub const GROUPS: [&str; 8] =
+    ["system prompt", "history dynamic frames", "history context frames", "ego status", "user prompt", "current frame", "imagined frames", "actions"];
+
+/// Layer-averaged attention mass per segment group for one attention row.
+pub fn attention_by_group(rows: &[Vec<f32>], segments: &[Segment], prefix_len: usize) -> Vec<(&'static str, f32)> {
+    let keys = rows.first().map(|r| r.len()).unwrap_or(0);
+    let mut shares = vec![0f32; GROUPS.len()];
+    for s in segments {
+        let g = GROUPS.iter().position(|&n| n == segment_group(s, prefix_len)).expect("known group");
+        for p in s.start..s.end().min(keys) {
+            shares[g] += rows.iter().map(|r| r[p]).sum::<f32>() / rows.len() as f32;
+        }
+    }
+    GROUPS.iter().copied().zip(shares).collect()
+}
+
+/// The mask as a picture at most `max_px` wide: allowed cells lit, tinted by row segment.
+fn mask_image(segments: &[Segment], prefix_len: usize, max_px: usize) -> RgbImage {
+    let mask = AllowedMask::build(segments, MaskVariant::Inference { prefix_len });
+    let n = mask.len;
+    let px = n.min(max_px);
+    let mut kind_of = vec![0usize; n];
+    for s in segments {
+        let g = GROUPS.iter().position(|&g| g == segment_group(s, prefix_len)).unwrap_or(0);
+        kind_of[s.start..s.end()].iter_mut().for_each(|k| *k = g);
+    }
+    let tints: [[u8; 3]; 8] = [[200, 200, 200], [110, 170, 230], [90, 120, 220], [240, 200, 80], [190, 190, 150], [120, 220, 160], [230, 120, 100], [220, 120, 220]];
+    RgbImage::from_fn(px as u32, px as u32, |x, y| {
+        let (r, c) = (y as usize * n / px, x as usize * n / px);
+        if mask.allowed[r * n + c] {
+            image::Rgb(tints[kind_of[r]])
+        } else {
+            image::Rgb([18, 18, 24])
+        }
+    })
+}
+
+/// Colours each code cell by its code, outlining cells that changed from the previous frame.
+pub fn code_grid_image(codes: &[u32], changed: &[bool], rows: usize, cols: usize, cell: u32) -> RgbImage {
+    RgbImage::from_fn(cols as u32 * cell, rows as u32 * cell, |x, y| {
+        let (r, c) = ((y / cell) as usize, (x / cell) as usize);
+        let i = r * cols + c;
+        let edge = x % cell < 2 || y % cell < 2 || x % cell >= cell - 2 || y % cell >= cell - 2;
+        if edge && changed[i] {
+            return image::Rgb([255, 60, 40]);
+        }
+        let h = codes[i].wrapping_mul(2654435761);
+        image::Rgb([(h >> 24) as u8 / 2 + 64, (h >> 16) as u8 / 2 + 64, (h >> 8) as u8 / 2 + 64])
+    })
+}
+
+pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
+    let mse: f64 = a.as_raw().iter().zip(b.as_raw()).map(|(&x, &y)| ((x as f64 - y as f64) / 255.0).powi(2)).sum::<f64>() / a.as_raw().len() as f64;
+    10.0 * (1.0 / (mse + 1e-8)).log10()
+}
+
+fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
+    let meta = &s.scene.meta;
+    for (k, v) in &s.properties {
+        rec.send_property(k.as_str(), &rerun::TextDocument::new(v.clone()))?;
+    }
+    // History frames at their real times.
+    let cam = meta.camera;
+    let dcam = meta.dynamic_camera();
+    rec.log_static("camera/context", &rerun::Pinhole::from_focal_length_and_resolution([cam.fx as f32, cam.fy as f32], [cam.width as f32, cam.height as f32]))?;
+    rec.log_static("camera/dynamic", &rerun::Pinhole::from_focal_length_and_resolution([dcam.fx as f32, dcam.fy as f32], [dcam.width as f32, dcam.height as f32]))?;
+    for i in 0..=meta.current_frame {
+        set_sim_time(rec, meta.frame_times[i]);
+        rec.log("camera/context/image", &rerun::EncodedImage::from_file_contents(jpeg(&s.scene.frames[i].rgb)?).with_media_type(rerun::MediaType::JPEG))?;
+        let d = s.scene.dynamic_frame(i);
+        rec.log("camera/dynamic/image", &rerun::EncodedImage::from_file_contents(jpeg(&d.rgb)?).with_media_type(rerun::MediaType::JPEG))?;
+        let depth: Vec<u8> = encode_depth(&d.depth).iter().map(|&v| if v == u16::MAX { 0 } else { v }).flat_map(|v| v.to_le_bytes()).collect();
+        rec.log(
+            "camera/dynamic/depth",
+            &rerun::DepthImage::from_gray16(depth, [dcam.width, dcam.height]).with_meter(uniworld_model::world::io::DEPTH_SCALE).with_colormap(rerun::components::Colormap::Turbo),
+        )?;
+    }
+    // GT waypoints projected into the current frame.
+    let ego_now = meta.current_ego().pose();
+    let proj: Vec<[f32; 2]> = meta
+        .waypoints
+        .iter()
+        .filter_map(|w| cam.project_world_point(&ego_now, w.x, w.y, 0.0).map(|(u, v, _)| [u as f32, v as f32]))
+        .collect();
+    rec.log_static("camera/context/image/waypoints/ground_truth", &rerun::Points2D::new(proj).with_colors([GT_COLOR]).with_radii([3.0]))?;
+
+    // BEV map.
+    let drivable: Vec<Vec<[f32; 2]>> = meta
+        .map
+        .polygons
+        .iter()
+        .filter(|p| p.kind == PolygonKind::Roadblock || p.kind == PolygonKind::Intersection)
+        .map(|p| p.points.iter().chain(p.points.first()).map(|q| bev(q[0], q[1])).collect())
+        .collect();
+    rec.log_static("bev/map/drivable_area", &rerun::LineStrips2D::new(drivable).with_colors([[150, 150, 160]]))?;
+    let lines: Vec<Vec<[f32; 2]>> = meta.map.lane_lines.iter().map(|l| l.points.iter().map(|q| bev(q[0], q[1])).collect()).collect();
+    rec.log_static("bev/map/lane_lines", &rerun::LineStrips2D::new(lines).with_colors([[230, 230, 200]]).with_radii([0.08]))?;
+    let route: Vec<[f32; 2]> = meta.map.route_centerline.iter().map(|p| bev(p.x, p.y)).collect();
+    rec.log_static("bev/map/route", &rerun::LineStrips2D::new([route]).with_colors([[90, 140, 220]]).with_radii([0.1]))?;
+    let gt: Vec<[f32; 2]> = meta.waypoints.iter().map(|w| bev(w.x, w.y)).collect();
+    rec.log_static("bev/waypoints/ground_truth", &rerun::Points2D::new(gt).with_colors([GT_COLOR]).with_radii([0.5]))?;
+    // Agents and ego over time (10 Hz, t-1.9 .. t+4.0).
+    for i in 0..meta.frame_times.len() {
+        set_sim_time(rec, meta.frame_times[i]);
+        let strips: Vec<Vec<[f32; 2]>> = meta.agents.iter().map(|a| {
+            let st = &a.states[i];
+            box_strip(&Pose2::new(st.x, st.y, st.heading), a.length, a.width)
+        }).collect();
+        let labels: Vec<String> = meta.agents.iter().map(|a| a.id.clone()).collect();
+        rec.log("bev/agents", &rerun::LineStrips2D::new(strips).with_labels(labels).with_colors([[80, 160, 255]]))?;
+        let e = meta.ego_states[i].pose().compose(&Pose2::new(ego_dims::REAR_AXLE_TO_CENTER, 0.0, 0.0));
+        rec.log("bev/ego", &rerun::LineStrips2D::new([box_strip(&e, ego_dims::LENGTH, ego_dims::WIDTH)]).with_colors([[255, 255, 255]]))?;
+    }
+    // Attention mask with labelled segment groups.
+    let img = mask_image(&s.segments, s.prefix_len, 512);
+    rec.log_static("attention/mask", &rerun::EncodedImage::from_file_contents(png(&img)?).with_media_type(rerun::MediaType::PNG))?;
+    let scale = img.width() as f32 / s.segments.last().map(|x| x.end()).unwrap_or(1) as f32;
+    let mut groups: Vec<(&str, usize, usize)> = Vec::new();
+    for seg in &s.segments {
+        let g = segment_group(seg, s.prefix_len);
+        match groups.last_mut() {
+            Some(last) if last.0 == g => last.2 = seg.end(),
+            _ => groups.push((g, seg.start, seg.end())),
+        }
+    }
+    let (centers, halves): (Vec<[f32; 2]>, Vec<[f32; 2]>) = groups
+        .iter()
+        .map(|(_, a, b)| {
+            let (a, b) = (*a as f32 * scale, *b as f32 * scale);
+            ([(a + b) / 2.0, (a + b) / 2.0], [(b - a) / 2.0, (b - a) / 2.0])
+        })
+        .unzip();
+    let labels: Vec<String> = groups.iter().map(|g| g.0.to_string()).collect();
+    rec.log_static("attention/mask/segments", &rerun::Boxes2D::from_centers_and_half_sizes(centers, halves).with_labels(labels))?;
+    rec.log_static("metrics/waypoint_l2", &rerun::SeriesLines::new().with_names(["waypoint L2 to GT (m)"]))?;
+    rec.log_static("metrics/frame_psnr", &rerun::SeriesLines::new().with_names(["predicted frame PSNR vs GT (dB)"]))?;
+    rec.log_static("metrics/codes_changed", &rerun::SeriesLines::new().with_names(["fraction of codes changed"]))?;
+    rec.set_time_sequence("step", 0);
+    set_sim_time(rec, 0.0);
+    let (rows, cols) = s.dynamic_grid;
+    rec.log("prediction/codes", &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.current_codes, &vec![false; rows * cols], rows, cols, 24))?).with_media_type(rerun::MediaType::PNG))?;
+    rec.log("log", &rerun::TextLog::new("step 0: prefill over the prompt, history and the current frame").with_level(rerun::TextLogLevel::INFO))?;
+    Ok(())
+}
+
+fn log_step(rec: &RecordingStream, s: &StepRecord, dynamic_grid: (usize, usize), scene: &Scene, pred_path: &mut Vec<[f32; 2]>, pred_px: &mut Vec<[f32; 2]>) -> Result<()> {
+    let k = s.out.step;
+    rec.set_time_sequence("step", k as i64);
+    set_sim_time(rec, 0.5 * k as f64);
+    rec.log("prediction/frame", &rerun::EncodedImage::from_file_contents(jpeg(&s.predicted)?).with_media_type(rerun::MediaType::JPEG))?;
+    rec.log("prediction/ground_truth", &rerun::EncodedImage::from_file_contents(jpeg(&s.ground_truth)?).with_media_type(rerun::MediaType::JPEG))?;
+    let (rows, cols) = dynamic_grid;
+    rec.log("prediction/codes", &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.codes, &s.changed, rows, cols, 24))?).with_media_type(rerun::MediaType::PNG))?;
+    let w = s.out.waypoints[0];
+    pred_path.push(bev(w[0] as f64, w[1] as f64));
+    rec.log("bev/waypoints/predicted", &rerun::Points2D::new(pred_path.clone()).with_colors([PRED_COLOR]).with_radii([0.5]))?;
+    let meta = &scene.meta;
+    if let Some((u, v, _)) = meta.camera.project_world_point(&meta.ego_states[CURRENT].pose(), w[0] as f64, w[1] as f64, 0.0) {
+        pred_px.push([u as f32, v as f32]);
+    }
+    rec.log("camera/context/image/waypoints/predicted", &rerun::Points2D::new(pred_px.clone()).with_colors([PRED_COLOR]).with_radii([3.0]))?;
+    rec.log("metrics/waypoint_l2", &rerun::Scalars::single(s.l2))?;
+    rec.log("metrics/frame_psnr", &rerun::Scalars::single(s.psnr))?;
+    let frac = s.changed.iter().filter(|&&c| c).count() as f64 / s.changed.len().max(1) as f64;
+    rec.log("metrics/codes_changed", &rerun::Scalars::single(frac))?;
+    rec.log("timing/frame_pass_ms", &rerun::Scalars::single(s.out.frame_pass.as_secs_f64() * 1e3))?;
+    rec.log("timing/action_pass_ms", &rerun::Scalars::single(s.out.action_pass.as_secs_f64() * 1e3))?;
+    let mean_entropy = s.out.logits.entropy.iter().sum::<f32>() / s.out.logits.entropy.len().max(1) as f32;
+    rec.log("metrics/code_entropy", &rerun::Scalars::single(mean_entropy as f64))?;
+    for (g, share) in &s.attention_groups {
+        rec.log(format!("attention/action_query/{}", g.replace(' ', "_")), &rerun::Scalars::single(*share as f64))?;
+    }
+    let line = format!(
+        "step {k}: waypoint ({:.2}, {:.2}, {:.3}) vs GT ({:.2}, {:.2}), L2 {:.2} m; frame PSNR {:.1} dB, {:.0}% codes changed, entropy {:.2}; frame pass {:.1} ms, action pass {:.1} ms",
+        w[0], w[1], w[2], s.gt_waypoint.x, s.gt_waypoint.y, s.l2, s.psnr, frac * 100.0, mean_entropy,
+        s.out.frame_pass.as_secs_f64() * 1e3, s.out.action_pass.as_secs_f64() * 1e3
+    );
+    rec.log("log", &rerun::TextLog::new(line).with_level(rerun::TextLogLevel::INFO))?;
+    Ok(())
+}
+
+/// Consumes messages until `Finished` or the sender hangs up. Returns steps recorded.
+pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
+    let mut setup: Option<Box<Setup>> = None;
+    let mut steps = 0;
+    let (mut pred_path, mut pred_px) = (Vec::new(), Vec::new());
+    for msg in rx {
+        match msg {
+            RecordMsg::Setup(s) => {
+                log_setup(rec, &s)?;
+                setup = Some(s);
+            }
+            RecordMsg::Step(s) => {
+                let st = setup.as_ref().ok_or_else(|| anyhow::anyhow!("step before setup"))?;
+                log_step(rec, &s, st.dynamic_grid, &st.scene, &mut pred_path, &mut pred_px)?;
+                steps += 1;
+            }
+            RecordMsg::Finished { note } => {
+                rec.log("log", &rerun::TextLog::new(note).with_level(rerun::TextLogLevel::INFO))?;
+                break;
+            }
+        }
+    }
+    Ok(steps)
+}
+
+/// The default layout: camera, prediction vs GT, depth, BEV, attention, plots, log.
+pub fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, TextLogView, TimeSeriesView, Vertical};
+    Blueprint::new(Vertical::new([
+        ContainerLike::from(Horizontal::new([
+            Spatial2DView::new("camera history").with_origin("camera/context").into(),
+            Spatial2DView::new("predicted frame").with_origin("prediction/frame").into(),
+            Spatial2DView::new("ground truth").with_origin("prediction/ground_truth").into(),
+            Spatial2DView::new("depth").with_origin("camera/dynamic").into(),
+        ])),
+        ContainerLike::from(Horizontal::new([
+            Spatial2DView::new("BEV").with_origin("bev").into(),
+            Spatial2DView::new("attention mask").with_origin("attention/mask").into(),
+            Spatial2DView::new("predicted codes").with_origin("prediction/codes").into(),
+            ContainerLike::from(Grid::new([
+                TimeSeriesView::new("metrics").with_origin("metrics").into(),
+                TimeSeriesView::new("action-query attention").with_origin("attention/action_query").into(),
+                TimeSeriesView::new("timing").with_origin("timing").into(),
+                TextLogView::new("log").with_origin("log").into(),
+            ])),
+        ])),
+    ]))
+}

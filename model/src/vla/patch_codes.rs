@@ -1,0 +1,99 @@
+//! A stand-in frame tokenizer for running without a trained MagVIT-v2: each latent-grid cell
+//! of a frame is summarised (2x2 mean colours) and quantised LFQ-style by the signs of a fixed
+//! random projection. It is deterministic and image-dependent, and "decodes" a code to the mean
+//! colour of the patches that produced it. Recordings name it; it is not the paper's tokenizer.
+
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+
+pub const NAME: &str = "patch-sign-projection (placeholder, not MagVIT-v2)";
+
+#[derive(Debug, Clone)]
+pub struct PatchCodes {
+    bits: usize,
+    projection: Vec<[f32; 12]>,
+}
+
+/// Codes of one frame and the mean colour of each cell.
+#[derive(Debug, Clone)]
+pub struct EncodedFrame {
+    pub codes: Vec<u32>,
+    pub colors: Vec<[f32; 3]>,
+}
+
+impl PatchCodes {
+    /// `codebook` must be a power of two.
+    pub fn new(codebook: u32) -> Self {
+        let bits = codebook.trailing_zeros() as usize;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+        let projection = (0..bits).map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0))).collect();
+        Self { bits, projection }
+    }
+
+    /// Encodes `img` on a `rows x cols` grid.
+    pub fn encode(&self, img: &RgbImage, rows: usize, cols: usize) -> EncodedFrame {
+        let (w, h) = img.dimensions();
+        let (cw, ch) = (w as usize / cols, h as usize / rows);
+        let mut codes = Vec::with_capacity(rows * cols);
+        let mut colors = Vec::with_capacity(rows * cols);
+        for r in 0..rows {
+            for c in 0..cols {
+                let mut feat = [0f32; 12];
+                let mut mean = [0f32; 3];
+                for (q, (dy, dx)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
+                    let (x0, y0) = (c * cw + dx * cw / 2, r * ch + dy * ch / 2);
+                    let mut acc = [0f32; 3];
+                    let mut n = 0f32;
+                    for y in (y0..y0 + ch / 2).step_by(2) {
+                        for x in (x0..x0 + cw / 2).step_by(2) {
+                            let p = img.get_pixel(x as u32, y as u32).0;
+                            for k in 0..3 {
+                                acc[k] += p[k] as f32;
+                            }
+                            n += 1.0;
+                        }
+                    }
+                    for k in 0..3 {
+                        feat[q * 3 + k] = acc[k] / n.max(1.0) / 127.5 - 1.0;
+                        mean[k] += acc[k] / n.max(1.0) / 4.0;
+                    }
+                }
+                let avg = feat.iter().sum::<f32>() / 12.0;
+                let code = self.projection.iter().enumerate().fold(0u32, |code, (i, p)| {
+                    let z: f32 = p.iter().zip(&feat).map(|(a, b)| a * (b - avg * 0.5)).sum();
+                    code | (((z > 0.0) as u32) << (self.bits - 1 - i))
+                });
+                codes.push(code);
+                colors.push(mean);
+            }
+        }
+        EncodedFrame { codes, colors }
+    }
+}
+
+/// code -> mean colour of the cells that produced it, learnt from encoded frames.
+#[derive(Debug, Clone, Default)]
+pub struct CodeColors {
+    sums: std::collections::HashMap<u32, ([f32; 3], f32)>,
+}
+
+impl CodeColors {
+    pub fn add(&mut self, f: &EncodedFrame) {
+        for (c, col) in f.codes.iter().zip(&f.colors) {
+            let e = self.sums.entry(*c).or_insert(([0.0; 3], 0.0));
+            for k in 0..3 {
+                e.0[k] += col[k];
+            }
+            e.1 += 1.0;
+        }
+    }
+
+    /// Paints a `rows x cols` code grid at `w x h` (unknown codes: mid grey).
+    pub fn decode(&self, codes: &[u32], rows: usize, cols: usize, w: u32, h: u32) -> RgbImage {
+        RgbImage::from_fn(w, h, |x, y| {
+            let (r, c) = ((y as usize * rows) / h as usize, (x as usize * cols) / w as usize);
+            let color = self.sums.get(&codes[r * cols + c]).map(|(s, n)| s.map(|v| v / n)).unwrap_or([128.0; 3]);
+            image::Rgb(color.map(|v| v.clamp(0.0, 255.0) as u8))
+        })
+    }
+}
