@@ -1,0 +1,107 @@
+//! KV-cache rollout equals full recompute; bad checkpoints fail with clear errors.
+
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use uniworld_model::vla::checkpoint::{expected_tensors, load_model, load_model_from, save_safetensors};
+use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
+use uniworld_model::vla::sequence::{SequenceBuilder, SequenceInputs};
+use uniworld_model::vla::Config;
+
+fn random_weights(cfg: &Config) -> HashMap<String, Tensor> {
+    expected_tensors(cfg)
+        .into_iter()
+        .enumerate()
+        .map(|(i, (k, shape))| {
+            let t = Tensor::randn(0f32, 0.3, shape.as_slice(), &Device::Cpu).unwrap();
+            let _ = i;
+            (k, t)
+        })
+        .collect()
+}
+
+fn tiny_inputs(cfg: &Config) -> (uniworld_model::vla::sequence::Sequence, Tensor, Tensor) {
+    let l = &cfg.layout;
+    let code = |i: usize| (0..l.dynamic_tokens).map(|j| ((i * 7 + j * 3) % 64) as u32).collect::<Vec<_>>();
+    let sys: Vec<u32> = (0..l.system_prompt_len as u32).collect();
+    let usr: Vec<u32> = (0..l.user_prompt_len as u32).collect();
+    let p1: Vec<_> = (0..l.prev_1s_dynamic_frames).map(code).collect();
+    let p2: Vec<_> = (0..l.prev_2s_dynamic_frames).map(|i| code(i + 10)).collect();
+    let ctx: Vec<u32> = (0..l.context_tokens as u32).map(|i| i % 64).collect();
+    let slots: Vec<_> = (0..l.actions).map(|i| code(i + 20)).collect();
+    let seq = SequenceBuilder::new(cfg.tokens(), l)
+        .scheme_e(&SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &p1, prev_2s_context: &ctx, prev_2s_dynamic: &p2, current_context: &ctx, frame_slots: &slots })
+        .unwrap();
+    let ids = Tensor::new(seq.ids.as_slice(), &Device::Cpu).unwrap().unsqueeze(0).unwrap();
+    let ego = Tensor::new(&[3.0f32, 0.1, 0.2, 0.0, 0.0, 1.0, 0.0, 0.0], &Device::Cpu).unwrap().unsqueeze(0).unwrap();
+    (seq, ids, ego)
+}
+
+#[test]
+fn kv_cache_rollout_equals_full_recompute() {
+    let cfg = Config::tiny();
+    let model = load_model_from(random_weights(&cfg), "mem".as_ref(), &cfg, DType::F32, &Device::Cpu).unwrap();
+    let (seq, ids, ego) = tiny_inputs(&cfg);
+    let run = |no_cache: bool| {
+        let mut r = Rollout::prefill(&model, &seq, &ids, &ego, RolloutOptions { no_cache, ..Default::default() }).unwrap();
+        let mut out = vec![];
+        while !r.is_done() {
+            out.push(r.step().unwrap());
+        }
+        out
+    };
+    let (cached, full) = (run(false), run(true));
+    assert_eq!(cached.len(), 8);
+    let distinct: std::collections::HashSet<_> = cached.iter().map(|s| s.waypoints[0][0].to_bits()).collect();
+    assert!(distinct.len() > 1, "waypoints should vary across steps");
+    for (a, b) in cached.iter().zip(&full) {
+        assert_eq!(a.frame_ids, b.frame_ids, "step {}", a.step);
+        for (x, y) in a.waypoints[0].iter().zip(&b.waypoints[0]) {
+            assert!((x - y).abs() < 1e-4, "step {}: {x} vs {y}", a.step);
+        }
+    }
+    assert_eq!(cached.last().unwrap().kv_len, seq.len() - 30, "the last frame slot is never fed back");
+}
+
+#[test]
+fn bad_checkpoints_give_clear_errors() {
+    let cfg = Config::tiny();
+    let dir = tempfile::tempdir().unwrap();
+    let good = random_weights(&cfg);
+    let check = |name: &str, tensors: &HashMap<String, Tensor>, needles: &[&str]| {
+        let p = dir.path().join(name);
+        save_safetensors(tensors, &p).unwrap();
+        let e = load_model(&p, &cfg, DType::F32, &Device::Cpu).expect_err("must fail").to_string();
+        for n in needles {
+            assert!(e.contains(n), "`{e}` lacks `{n}`");
+        }
+        p
+    };
+    let mut missing = good.clone();
+    missing.remove("showo.lm_head.bias");
+    missing.remove("ego_mlps.0.weight");
+    check("missing.safetensors", &missing, &["missing.safetensors", "missing  showo.lm_head.bias", "missing  ego_mlps.0.weight", "2 problem"]);
+    let mut shape = good.clone();
+    shape.insert("pred_trajectory.weight".into(), Tensor::zeros((4, 16), DType::F32, &Device::Cpu).unwrap());
+    check("shape.safetensors", &shape, &["pred_trajectory.weight", "expected [3, 16], found [4, 16]"]);
+    let mut dtype = good.clone();
+    dtype.insert("action_queries.weight".into(), Tensor::zeros((8, 32), DType::I64, &Device::Cpu).unwrap());
+    check("dtype.safetensors", &dtype, &["action_queries.weight", "float"]);
+    let mut extra = good.clone();
+    extra.insert("surprise.weight".into(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap());
+    let p = check("extra.safetensors", &extra, &["extra    surprise.weight"]);
+    // Truncated file.
+    let bytes = std::fs::read(&p).unwrap();
+    let t = dir.path().join("truncated.safetensors");
+    std::fs::write(&t, &bytes[..bytes.len() / 2]).unwrap();
+    let e = load_model(&t, &cfg, DType::F32, &Device::Cpu).expect_err("truncated").to_string();
+    assert!(e.contains("truncated.safetensors"), "{e}");
+    // Not a checkpoint at all.
+    let n = dir.path().join("notes.bin");
+    std::fs::write(&n, b"hello, I am a text file and not a checkpoint").unwrap();
+    let e = load_model(&n, &cfg, DType::F32, &Device::Cpu).expect_err("not a checkpoint").to_string();
+    assert!(e.contains("notes.bin") && e.contains("neither a safetensors"), "{e}");
+    // The good one loads.
+    let g = dir.path().join("good.safetensors");
+    save_safetensors(&good, &g).unwrap();
+    assert!(load_model(&g, &cfg, DType::F32, &Device::Cpu).is_ok());
+}
