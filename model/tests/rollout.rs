@@ -59,7 +59,7 @@ fn kv_cache_rollout_equals_full_recompute() {
             assert!((x - y).abs() < 1e-4, "step {}: {x} vs {y}", a.step);
         }
     }
-    assert_eq!(cached.last().unwrap().kv_len, seq.len() - 30, "the last frame slot is never fed back");
+    assert_eq!(cached.last().unwrap().kv_len, seq.len(), "the final KV cache covers the whole scheme-E sequence (1755 at real size)");
 }
 
 #[test]
