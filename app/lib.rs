@@ -3,6 +3,7 @@
 
 pub use uniworld_model as model;
 
+pub mod bench;
 pub mod pipeline;
 pub mod recorder;
 pub mod session;

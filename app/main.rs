@@ -87,6 +87,17 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         only: Option<Vec<String>>,
     },
+    /// Time prefill, frame and action passes (random weights), with and without the KV cache.
+    Bench {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Frame-action pairs to time with the KV cache.
+        #[arg(long, default_value_t = 8)]
+        steps: usize,
+        /// Pairs to time by full recompute (0 = skip).
+        #[arg(long, default_value_t = 2)]
+        no_cache_steps: usize,
+    },
     /// Checkpoint tools.
     Checkpoint {
         #[command(subcommand)]
@@ -200,6 +211,11 @@ fn main() -> Result<()> {
                 bail!("{failed} of {} fixtures failed", reports.len());
             }
             println!("{} fixtures passed", reports.len());
+            Ok(())
+        }
+        Command::Bench { preset, steps, no_cache_steps } => {
+            let cfg = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
+            print!("{}", uniworld::bench::run(&cfg, steps, no_cache_steps)?);
             Ok(())
         }
         Command::Checkpoint { action: CheckpointCmd::Inspect { file } } => {

@@ -211,8 +211,7 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
             let st = &a.states[i];
             box_strip(&Pose2::new(st.x, st.y, st.heading), a.length, a.width)
         }).collect();
-        let labels: Vec<String> = meta.agents.iter().map(|a| a.id.clone()).collect();
-        rec.log("bev/agents", &rerun::LineStrips2D::new(strips).with_labels(labels).with_colors([[80, 160, 255]]))?;
+        rec.log("bev/agents", &rerun::LineStrips2D::new(strips).with_colors([[80, 160, 255]]))?;
         let e = meta.ego_states[i].pose().compose(&Pose2::new(ego_dims::REAR_AXLE_TO_CENTER, 0.0, 0.0));
         rec.log("bev/ego", &rerun::LineStrips2D::new([box_strip(&e, ego_dims::LENGTH, ego_dims::WIDTH)]).with_colors([[255, 255, 255]]))?;
     }

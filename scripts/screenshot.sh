@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Regenerates docs/demo.png: the demo recording in the real Rerun viewer, headless
+# (software Vulkan). Needs: apt-get install mesa-vulkan-drivers libvulkan1; pip install rerun-sdk==0.36.3
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo run --release -- demo --force --out recordings/demo.rrd
+rerun --headless --bind 127.0.0.1 --port 9878 --screenshot-to docs/demo.png --window-size 1600x900 recordings/demo.rrd
+test -s docs/demo.png
