@@ -135,3 +135,17 @@ fn projected_future_path_lands_on_the_rendered_road() {
         assert!(checked >= 3, "seed {seed}: too few visible path points ({checked})");
     }
 }
+
+#[test]
+fn dynamic_frames_keep_metric_depth() {
+    let s = SyntheticScene::new(4);
+    let scene = s.into_scene();
+    let full = &scene.frames[19];
+    let small = scene.dynamic_frame(19);
+    assert_eq!(small.rgb.dimensions(), (224, 128));
+    // Bottom-centre ground pixel: the 2x resize keeps the metric depth of the same ray region.
+    let want = (full.depth[254 * 448 + 224] + full.depth[255 * 448 + 224]) / 2.0;
+    let got = small.depth[127 * 224 + 112];
+    assert!(got > 1.0 && (got - want).abs() < 0.1 * want, "dynamic depth {got} vs full-res {want}");
+    assert!(small.depth[5 * 224 + 112].is_infinite(), "sky stays without depth");
+}

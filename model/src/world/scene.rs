@@ -133,10 +133,12 @@ pub fn resize_frame(f: &RenderedFrame, w: u32, h: u32) -> RenderedFrame {
     use image::imageops::{resize, FilterType};
     let rgb = resize(&f.rgb, w, h, FilterType::CatmullRom);
     let (sw, sh) = f.rgb.dimensions();
+    // `image` clamps float pixels to [0, 1] while filtering: resize depth / MAX_RANGE.
+    let range = MAX_RANGE as f32;
     let d: image::ImageBuffer<image::Luma<f32>, Vec<f32>> =
-        image::ImageBuffer::from_fn(sw, sh, |x, y| image::Luma([f.depth[(y * sw + x) as usize].min(MAX_RANGE as f32)]));
+        image::ImageBuffer::from_fn(sw, sh, |x, y| image::Luma([f.depth[(y * sw + x) as usize].min(range) / range]));
     let dr = resize(&d, w, h, FilterType::CatmullRom);
-    let depth = dr.pixels().map(|p| if p.0[0] >= MAX_RANGE as f32 - 1e-3 { f32::INFINITY } else { p.0[0].max(0.01) }).collect();
+    let depth = dr.pixels().map(|p| if p.0[0] >= 1.0 - 1e-5 { f32::INFINITY } else { (p.0[0] * range).max(0.01) }).collect();
     RenderedFrame { rgb, depth }
 }
 
