@@ -230,9 +230,7 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
         dynamic_grid: (0, 0),
     };
     let ctor = &j["showo_ctor"];
-    let sot = num(&j, "special_token_ids.<|sot|>", f).or_else(|_| {
-        j["special_token_ids"]["<|sot|>"].as_f64().ok_or_else(|| anyhow!("{}: special_token_ids.<|sot|> missing", f.display()))
-    })? as u32;
+    let sot = j["special_token_ids"]["<|sot|>"].as_u64().ok_or_else(|| anyhow!("{}: special_token_ids.<|sot|> missing", f.display()))? as u32;
     let cfg = fixture_config(
         num(ctor, "llm_vocab_size", f)? as u32,
         sot,

@@ -161,13 +161,11 @@ impl<'a> SequenceBuilder<'a> {
         let t = self.tokens;
         self.push(SegmentKind::TaskTokens, "task <|mmu|><|t2d|>".into(), None, [t.special(Special::Mmu), t.special(Special::T2d)]);
         self.push(SegmentKind::SystemPrompt, "system prompt".into(), None, inp.system_prompt.iter().copied());
-        let n1 = inp.prev_1s_dynamic.len();
         for (i, f) in inp.prev_1s_dynamic.iter().enumerate() {
             let time = -1.9 + 0.1 * i as f64;
             let ids = self.dynamic_frame(f);
             self.push(SegmentKind::DynamicFrame, format!("history dyn {}", fmt_time(time)), Some(round1(time)), ids);
         }
-        let _ = n1;
         let ids = self.context_frame(inp.prev_2s_context);
         self.push(SegmentKind::ContextFrame, "history ctx t-0.8".into(), Some(-0.8), ids);
         let n2 = inp.prev_2s_dynamic.len();
