@@ -2,5 +2,7 @@
 //! driving world, and the metrics used to score rollouts.
 
 pub mod parity;
+pub mod weights;
+pub mod tokenizer;
 pub mod vla;
 pub mod world;

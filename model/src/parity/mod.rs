@@ -15,7 +15,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Fixture kinds this build can check.
-pub const KINDS: [&str; 3] = ["backbone", "mask", "losses"];
+pub const KINDS: [&str; 5] = ["backbone", "mask", "losses", "tokenizer", "depth"];
+
+mod depth;
+mod tokenizer;
 
 /// One compared quantity.
 #[derive(Debug, Clone)]
@@ -130,6 +133,8 @@ pub fn run_dir(dir: &Path, only: Option<&[String]>) -> Result<Vec<FixtureReport>
             "backbone" => backbone(&json),
             "mask" => mask(&json),
             "losses" => losses_fixture(&json),
+            "tokenizer" => tokenizer::run(&json),
+            "depth" => depth::run(&json),
             _ => unreachable!(),
         };
         reports.push(report.unwrap_or_else(|e| FixtureReport {

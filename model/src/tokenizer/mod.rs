@@ -1,0 +1,14 @@
+//! The compressive dual-branch MagVIT-v2 tokenizer (spec §7): contextual frames (256x448) to
+//! 448 codes, dynamic frames (128x224) to 28 codes conditioned on two contextual frames, and
+//! back. Module tree = `tokenizer/diffusion_pytorch_model.safetensors` key tree.
+
+pub mod blocks;
+pub mod config;
+pub mod decoder;
+pub mod encoder;
+pub mod lfq;
+pub mod magvit;
+pub mod resize;
+
+pub use config::MagvitConfig;
+pub use magvit::{CompressiveMagvit, Parts};
