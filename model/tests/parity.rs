@@ -31,3 +31,13 @@ fn real_size_scheme_e_mask_matches_bit_for_bit() {
 fn losses_match_upstream() {
     run("losses");
 }
+
+#[test]
+fn tokenizer_codes_latents_and_reconstructions_match_upstream() {
+    run("tokenizer");
+}
+
+#[test]
+fn depth_encoders_fusion_and_residual_net_match_upstream() {
+    run("depth");
+}
