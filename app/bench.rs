@@ -13,7 +13,8 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize) -> Result<String> 
     let (model, _) = pipeline::load(cfg, None, 0, DType::F32)?;
     let build = t0.elapsed().as_secs_f64();
     let scene = uniworld_model::world::generate(0);
-    let prep = pipeline::prepare(&scene, cfg)?;
+    let mut codec = crate::codec::FrameCodec::load(&crate::codec::TokenizerChoice::Placeholder, cfg, 0, crate::codec::DecodeContext::Causal)?;
+    let prep = pipeline::prepare(&scene, cfg, &mut codec, uniworld_model::depth::DepthMode::Off)?;
     let mut out = format!("preset {} (hidden {}, {} layers), f32, {} threads; model built in {build:.1} s\n", cfg.name, cfg.phi.hidden_size, cfg.phi.num_hidden_layers, rayon_threads());
     let measure = |no_cache: bool, n: usize| -> Result<(f64, Vec<(f64, f64)>, usize)> {
         let t = Instant::now();

@@ -6,6 +6,7 @@ use std::io::BufRead;
 use std::path::PathBuf;
 use std::sync::Arc;
 use uniworld::session::{self, Pace, SessionSpec};
+use uniworld_model::depth::DepthMode;
 use uniworld_model::vla::Config;
 use uniworld_model::world::{self, io};
 
@@ -30,6 +31,38 @@ struct ModelArgs {
     /// Seed for random weights and the synthetic scene.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Frame tokenizer: `placeholder` (no MagVIT weights), `random[:PRESET]` (MagVIT-v2 with
+    /// random weights; presets small, released) or a MagVIT-v2 .safetensors file.
+    #[arg(long, default_value = "placeholder")]
+    tokenizer: uniworld::codec::TokenizerChoice,
+    /// Which context pair decodes predicted frames: upstream-eval (ground-truth future pairs,
+    /// as upstream's evaluation) or causal (only the observed pair).
+    #[arg(long, value_enum, default_value = "upstream-eval")]
+    decode_context: uniworld::codec::DecodeContext,
+    /// Depth: auto (paper when the model has a depth encoder and the scene has depth maps),
+    /// paper (fused context embeddings feed the LLM), upstream-release (fusion computed and
+    /// discarded, as released), off.
+    #[arg(long, value_enum, default_value = "auto")]
+    depth: DepthArg,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum DepthArg {
+    Auto,
+    Paper,
+    UpstreamRelease,
+    Off,
+}
+
+impl DepthArg {
+    fn mode(self) -> Option<DepthMode> {
+        match self {
+            DepthArg::Auto => None,
+            DepthArg::Paper => Some(DepthMode::Paper),
+            DepthArg::UpstreamRelease => Some(DepthMode::UpstreamRelease),
+            DepthArg::Off => Some(DepthMode::Off),
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -83,7 +116,7 @@ enum Command {
     /// Check golden fixtures from the upstream code (../shared/fixtures/parity format).
     Parity {
         dir: PathBuf,
-        /// Comma-separated kinds: backbone, mask, losses.
+        /// Comma-separated kinds: backbone, mask, losses, tokenizer, depth.
         #[arg(long, value_delimiter = ',')]
         only: Option<Vec<String>>,
     },
@@ -135,7 +168,7 @@ fn print_step(r: &uniworld::recorder::StepRecord) {
 
 fn run_session(scene: world::Scene, source: String, model: &ModelArgs, out: PathBuf, force: bool, pace: Pace) -> Result<()> {
     let config = config_of(model)?;
-    let spec = SessionSpec { scene: Arc::new(scene), config, checkpoint: model.checkpoint.as_deref(), seed: model.seed, out, force, pace, record: true, scene_source: source };
+    let spec = SessionSpec { scene: Arc::new(scene), config, checkpoint: model.checkpoint.as_deref(), seed: model.seed, out, force, pace, record: true, scene_source: source, tokenizer: model.tokenizer.clone(), decode: model.decode_context, depth: model.depth.mode() };
     let r = session::run(spec)?;
     let out = r.out.expect("recording written");
     println!(

@@ -1,18 +1,22 @@
 //! From a scene and a model to rollout inputs: tokenised history, the scheme-E sequence,
 //! the ego feature; and deterministic random-weight models for running without a checkpoint.
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use uniworld_model::vla::checkpoint::{expected_tensors, load_model, load_model_from};
-use uniworld_model::vla::patch_codes::{CodeColors, EncodedFrame, PatchCodes};
+use crate::codec::FrameCodec;
+use std::sync::Arc;
+use uniworld_model::depth::DepthMode;
+use uniworld_model::tokenizer::history::HistoryCodes;
+use uniworld_model::vla::checkpoint::{expected_depth_tensors, expected_tensors, load_model, load_model_from};
 use uniworld_model::vla::sequence::{Sequence, SequenceBuilder, SequenceInputs};
+use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
-use uniworld_model::world::scene::{Scene, HISTORY_FRAMES};
+use uniworld_model::weights::{self, Expected};
+use uniworld_model::world::render::RenderedFrame;
+use uniworld_model::world::scene::Scene;
 
 /// Where the weights came from, for the recording's properties.
 #[derive(Debug, Clone)]
@@ -22,25 +26,14 @@ pub struct Provenance {
     pub random_init: bool,
 }
 
-/// Deterministic random weights for a preset (N(0, 0.02) matrices, zero biases, unit norms).
+/// Deterministic random weights for a preset, depth encoder included when the preset has one
+/// (see `weights::random_tensors` for the distributions).
 pub fn random_tensors(cfg: &Config, seed: u64) -> Result<HashMap<String, Tensor>> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let normal = Normal::new(0.0f32, 0.02).expect("valid normal");
-    let mut out = HashMap::new();
-    let mut keys = expected_tensors(cfg);
-    keys.sort();
-    for (name, shape) in keys {
-        let n: usize = shape.iter().product();
-        let data: Vec<f32> = if name.ends_with("layernorm.weight") {
-            vec![1.0; n]
-        } else if name.ends_with(".bias") {
-            vec![0.0; n]
-        } else {
-            (0..n).map(|_| normal.sample(&mut rng)).collect()
-        };
-        out.insert(name, Tensor::from_vec(data, shape, &Device::Cpu)?);
+    let mut expected: Vec<Expected> = expected_tensors(cfg).into_iter().map(|(key, shape)| Expected { key, shape, dtype: DType::F32 }).collect();
+    if let Some(d) = &cfg.depth {
+        expected.extend(expected_depth_tensors(d)?);
     }
-    Ok(out)
+    Ok(weights::random_tensors(&expected, seed)?)
 }
 
 /// Loads `checkpoint`, or builds random weights when `None`.
@@ -81,47 +74,80 @@ pub struct Prepared {
     pub ids: Tensor,
     pub ego: Tensor,
     pub ego_feature: [f32; 8],
-    /// Dynamic-resolution history frames t-1.9 .. t with their codes.
-    pub history_codes: Vec<EncodedFrame>,
-    /// Codes of the ground-truth future frames t+0.5 .. t+4.0 (dynamic grid).
-    pub future_codes: Vec<EncodedFrame>,
-    pub code_colors: CodeColors,
-    pub tokenizer: &'static str,
+    /// Every frame of the scene at the dynamic size (RGB + depth), resized once.
+    pub dynamic_frames: Arc<Vec<RenderedFrame>>,
+    pub history: HistoryCodes,
+    /// Metric depth (F, 1, H, W) of the sequence's context frames, when depth is on.
+    pub context_depth: Option<Tensor>,
 }
 
-pub fn prepare(scene: &Scene, cfg: &Config) -> Result<Prepared> {
+/// Depth beyond this is clamped (sky included): it normalises to +1, the top of upstream's
+/// `norm_transform` range.
+pub const MAX_DEPTH_M: f32 = 200.0;
+
+/// The depth maps of `frames` as (F, 1, H, W) metres; a missing map or a NaN is an error.
+pub fn depth_tensor(scene: &Scene, frames: &[usize]) -> Result<Tensor> {
+    let (w, h) = (scene.meta.camera.width as usize, scene.meta.camera.height as usize);
+    let mut data = Vec::with_capacity(frames.len() * w * h);
+    for &i in frames {
+        let d = &scene.frames[i].depth;
+        if d.is_empty() {
+            bail!("scene `{}`: frame {i} has no depth map (frames/depth_{i:02}.png); add one (e.g. computed offline with Depth Anything 3) or run with --depth off", scene.meta.name);
+        }
+        if d.len() != w * h {
+            bail!("scene `{}`: frame {i} depth has {} values, expected {w}x{h}", scene.meta.name, d.len());
+        }
+        if let Some(p) = d.iter().position(|v| v.is_nan()) {
+            bail!("scene `{}`: frame {i} depth is NaN at pixel ({}, {})", scene.meta.name, p % w, p / w);
+        }
+        data.extend(d.iter().map(|v| v.clamp(0.0, MAX_DEPTH_M)));
+    }
+    Ok(Tensor::from_vec(data, (frames.len(), 1, h, w), &Device::Cpu)?)
+}
+
+pub fn prepare(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth: DepthMode) -> Result<Prepared> {
     let l = &cfg.layout;
-    let dyn_q = PatchCodes::new(cfg.vocab.dynamic_size);
-    let ctx_q = PatchCodes::new(cfg.vocab.codebook_size);
-    let (dr, dc) = l.dynamic_grid;
-    let (cr, cc) = l.context_grid;
-    let dynamic: Vec<_> = (0..scene.frames.len()).map(|i| scene.dynamic_frame(i)).collect();
-    let history_codes: Vec<EncodedFrame> = (0..HISTORY_FRAMES).map(|i| dyn_q.encode(&dynamic[i].rgb, dr, dc)).collect();
     let now = scene.meta.current_frame;
-    let future_codes: Vec<EncodedFrame> = (1..=l.actions).map(|k| dyn_q.encode(&dynamic[now + 5 * k].rgb, dr, dc)).collect();
-    let mut code_colors = CodeColors::default();
-    history_codes.iter().for_each(|f| code_colors.add(f));
-    let ctx = |i: usize| ctx_q.encode(&scene.frames[i].rgb, cr, cc).codes;
+    let needed = now + 5 * l.actions;
+    if now < 19 || scene.frames.len() <= needed {
+        bail!("scene `{}`: needs 20 history frames and {} future frames (current frame {now}, {} frames)", scene.meta.name, 5 * l.actions, scene.frames.len());
+    }
+    let dynamic_frames: Vec<RenderedFrame> = (0..scene.frames.len()).map(|i| scene.dynamic_frame(i)).collect();
+    let rgb: Vec<image::RgbImage> = dynamic_frames.iter().map(|f| f.rgb.clone()).collect();
+    let history = codec.tokenize(scene, &rgb, cfg)?;
     let (sys, usr) = placeholder_prompts(cfg);
-    let n1 = l.prev_1s_dynamic_frames;
-    let n2 = l.prev_2s_dynamic_frames;
-    let prev1: Vec<Vec<u32>> = (0..n1).map(|i| history_codes[i].codes.clone()).collect();
-    let prev2: Vec<Vec<u32>> = (now - n2..now).map(|i| history_codes[i].codes.clone()).collect();
     let mut slots = vec![vec![0u32; l.dynamic_tokens]; l.actions];
-    slots[0] = history_codes[now].codes.clone();
+    slots[0] = history.current_dynamic.clone();
     let seq = SequenceBuilder::new(cfg.tokens(), l)
         .scheme_e(&SequenceInputs {
             system_prompt: &sys,
             user_prompt: &usr,
-            prev_1s_dynamic: &prev1,
-            prev_2s_context: &ctx(now - 8),
-            prev_2s_dynamic: &prev2,
-            current_context: &ctx(now),
+            prev_1s_dynamic: &history.prev_1s_dynamic,
+            prev_2s_context: &history.prev_2s_context,
+            prev_2s_dynamic: &history.prev_2s_dynamic,
+            current_context: &history.current_context,
             frame_slots: &slots,
         })
         .map_err(|e| anyhow::anyhow!("building the sequence: {e}"))?;
     let ids = Tensor::new(seq.ids.as_slice(), &Device::Cpu)?.unsqueeze(0)?;
     let ego_feature = scene.meta.ego_status.feature();
     let ego = Tensor::new(&ego_feature, &Device::Cpu)?.unsqueeze(0)?;
-    Ok(Prepared { sequence: seq, ids, ego, ego_feature, history_codes, future_codes, code_colors, tokenizer: uniworld_model::vla::patch_codes::NAME })
+    // The sequence's two context intervals hold frames now-8 and now (spec §8.3).
+    let context_depth = if depth.needs_depth() { Some(depth_tensor(scene, &[now - 8, now])?) } else { None };
+    Ok(Prepared { sequence: seq, ids, ego, ego_feature, dynamic_frames: Arc::new(dynamic_frames), history, context_depth })
+}
+
+/// Starts the rollout: prefix embeddings, depth fused in as `depth` says, then the prefill.
+pub fn start_rollout<'m>(model: &'m UniWorldVla, prep: &Prepared, depth: DepthMode, opts: RolloutOptions) -> Result<Rollout<'m>> {
+    let embeds = model.prefix_embeddings(&prep.sequence, &prep.ids, &prep.ego)?;
+    let embeds = match (depth, &prep.context_depth) {
+        (DepthMode::Off, _) => embeds,
+        (_, None) => bail!("depth mode {} needs the context depth maps", depth.name()),
+        (mode, Some(d)) => {
+            let fused = model.fuse_context_depth(&embeds, &prep.sequence, &model.context_depth_tokens(d)?)?;
+            // upstream-release computes the fusion and feeds the raw embeddings (spec §8.6).
+            if mode == DepthMode::Paper { fused } else { embeds }
+        }
+    };
+    Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, opts)?)
 }

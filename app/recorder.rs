@@ -40,6 +40,8 @@ pub struct Setup {
     pub properties: Vec<(String, String)>,
     pub dynamic_grid: (usize, usize),
     pub current_codes: Vec<u32>,
+    /// The scene's frames at the dynamic size, resized once by the pipeline.
+    pub dynamic_frames: Arc<Vec<uniworld_model::world::render::RenderedFrame>>,
 }
 
 /// One frame-action pair, with what the model thread computed for it.
@@ -52,6 +54,8 @@ pub struct StepRecord {
     pub gt_waypoint: Pose2,
     pub psnr: f64,
     pub l2: f64,
+    /// Time to decode the predicted frame to RGB.
+    pub decode_time: std::time::Duration,
     /// (segment group, share of the action query's attention mass), layer-averaged.
     pub attention_groups: Vec<(&'static str, f32)>,
 }
@@ -172,8 +176,11 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
     for i in 0..=meta.current_frame {
         set_sim_time(rec, meta.frame_times[i]);
         rec.log("camera/context/image", &rerun::EncodedImage::from_file_contents(jpeg(&s.scene.frames[i].rgb)?).with_media_type(rerun::MediaType::JPEG))?;
-        let d = s.scene.dynamic_frame(i);
+        let d = &s.dynamic_frames[i];
         rec.log("camera/dynamic/image", &rerun::EncodedImage::from_file_contents(jpeg(&d.rgb)?).with_media_type(rerun::MediaType::JPEG))?;
+        if d.depth.is_empty() {
+            continue;
+        }
         let depth: Vec<u8> = encode_depth(&d.depth).iter().map(|&v| if v == u16::MAX { 0 } else { v }).flat_map(|v| v.to_le_bytes()).collect();
         rec.log(
             "camera/dynamic/depth",
@@ -269,6 +276,7 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, dynamic_grid: (usize, usize),
     rec.log("metrics/codes_changed", &rerun::Scalars::single(frac))?;
     rec.log("timing/frame_pass_ms", &rerun::Scalars::single(s.out.frame_pass.as_secs_f64() * 1e3))?;
     rec.log("timing/action_pass_ms", &rerun::Scalars::single(s.out.action_pass.as_secs_f64() * 1e3))?;
+    rec.log("timing/decode_ms", &rerun::Scalars::single(s.decode_time.as_secs_f64() * 1e3))?;
     let mean_entropy = s.out.logits.entropy.iter().sum::<f32>() / s.out.logits.entropy.len().max(1) as f32;
     rec.log("metrics/code_entropy", &rerun::Scalars::single(mean_entropy as f64))?;
     for (g, share) in &s.attention_groups {

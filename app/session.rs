@@ -2,13 +2,15 @@
 //! channel; the recorder thread logs them. Output goes to `<out>.partial` and is renamed to
 //! `<out>` only once the recording is complete and flushed.
 
+use crate::codec::{DecodeContext, FrameCodec, TokenizerChoice};
 use crate::pipeline::{self, Prepared, Provenance};
+use uniworld_model::depth::DepthMode;
 use crate::recorder::{self, RecordMsg, Setup, StepRecord};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
+use uniworld_model::vla::rollout::RolloutOptions;
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::world::scene::Scene;
 
@@ -35,6 +37,10 @@ pub struct SessionSpec<'a> {
     pub record: bool,
     /// Where the scene came from, for the properties.
     pub scene_source: String,
+    pub tokenizer: TokenizerChoice,
+    pub decode: DecodeContext,
+    /// `None` = paper mode when the model has a depth encoder and the scene has depth, else off.
+    pub depth: Option<DepthMode>,
 }
 
 pub struct SessionResult {
@@ -69,7 +75,28 @@ pub fn partial_path(out: &Path) -> PathBuf {
     PathBuf::from(p)
 }
 
-fn properties(spec: &SessionSpec, prov: &Provenance, prepared: &Prepared) -> Vec<(String, String)> {
+/// The depth mode a session runs: an explicit request must be satisfiable; the default
+/// follows what the model and scene offer.
+pub fn resolve_depth(requested: Option<DepthMode>, model: &UniWorldVla, scene: &Scene) -> Result<DepthMode> {
+    let scene_has_depth = scene.frames.iter().all(|f| !f.depth.is_empty());
+    match requested {
+        None => Ok(if model.depth_encoder.is_some() && scene_has_depth { DepthMode::Paper } else { DepthMode::Off }),
+        Some(DepthMode::Off) => Ok(DepthMode::Off),
+        Some(m) if model.depth_encoder.is_none() => bail!("--depth {}: the model has no depth encoder (preset `{}` or its checkpoint lacks `depth_encoder.*`); use --depth off", m.name(), model.config.name),
+        Some(m) => Ok(m),
+    }
+}
+
+fn depth_note(mode: DepthMode) -> String {
+    match mode {
+        DepthMode::Off => "off: no depth input".into(),
+        DepthMode::Paper => "paper: CDE depth tokens of the two context frames fused by cross-attention into the context embeddings fed to the LLM (context stage)".into(),
+        DepthMode::UpstreamRelease => "upstream-release: fusion computed and discarded as the released inference does; tokens and waypoints equal depth off".into(),
+    }
+}
+
+fn properties(spec: &SessionSpec, prov: &Provenance, codec: &FrameCodec, depth: DepthMode) -> Vec<(String, String)> {
+    let (tokenizer, decoding) = codec.describe();
     vec![
         ("checkpoint".into(), prov.checkpoint.clone()),
         ("checkpoint_sha256".into(), prov.sha256.clone()),
@@ -77,9 +104,9 @@ fn properties(spec: &SessionSpec, prov: &Provenance, prepared: &Prepared) -> Vec
         ("config".into(), serde_json::to_string(&spec.config).unwrap_or_default()),
         ("seed".into(), spec.seed.to_string()),
         ("scheme".into(), "E (2 Hz aligned interleaving)".into()),
-        ("depth_mode".into(), "off (depth fusion not yet implemented)".into()),
-        ("frame_decoding".into(), "predicted codes painted with the mean colour of history patches with that code".into()),
-        ("tokenizer".into(), prepared.tokenizer.into()),
+        ("depth_mode".into(), depth_note(depth)),
+        ("frame_decoding".into(), decoding),
+        ("tokenizer".into(), tokenizer),
         ("scene".into(), spec.scene_source.clone()),
         ("uniworld_version".into(), env!("CARGO_PKG_VERSION").into()),
         ("rerun_version".into(), "0.36".into()),
@@ -90,7 +117,9 @@ fn properties(spec: &SessionSpec, prov: &Provenance, prepared: &Prepared) -> Vec
 pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
     let partial = if spec.record { Some(check_output(&spec.out, spec.force)?) } else { None };
     let (model, prov) = pipeline::load(&spec.config, spec.checkpoint, spec.seed, candle_core::DType::F32)?;
-    let prepared = pipeline::prepare(&spec.scene, &spec.config)?;
+    let depth = resolve_depth(spec.depth, &model, &spec.scene)?;
+    let mut codec = FrameCodec::load(&spec.tokenizer, &spec.config, spec.seed, spec.decode)?;
+    let prepared = pipeline::prepare(&spec.scene, &spec.config, &mut codec, depth)?;
     let result = (|| -> Result<SessionResult> {
         let rec = match &partial {
             Some(p) => Some(
@@ -111,14 +140,15 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
             scene: spec.scene.clone(),
             segments: prepared.sequence.segments.clone(),
             prefix_len: prepared.sequence.prefix_len(),
-            properties: properties(&spec, &prov, &prepared),
+            properties: properties(&spec, &prov, &codec, depth),
             dynamic_grid: spec.config.layout.dynamic_grid,
-            current_codes: prepared.history_codes[spec.scene.meta.current_frame].codes.clone(),
+            current_codes: prepared.history.current_dynamic.clone(),
+            dynamic_frames: prepared.dynamic_frames.clone(),
         };
         let send = |m: RecordMsg| if spec.record { tx.send(m).map_err(|_| anyhow::anyhow!("recorder stopped")) } else { Ok(()) };
         send(RecordMsg::Setup(Box::new(setup)))?;
         let t0 = std::time::Instant::now();
-        let (steps, stopped) = step_loop(&model, &spec.scene, &prepared, &mut spec.pace, &send)?;
+        let (steps, stopped) = step_loop(&model, &spec.scene, &prepared, &mut codec, depth, &mut spec.pace, &send)?;
         let rollout_seconds = t0.elapsed().as_secs_f64();
         let note = if stopped { format!("stopped after {steps} of {} pairs", spec.config.layout.actions) } else { format!("rollout complete: {steps} pairs") };
         send(RecordMsg::Finished { note })?;
@@ -149,15 +179,14 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
     }
 }
 
-fn step_loop(model: &UniWorldVla, scene: &Scene, prep: &Prepared, pace: &mut Pace, send: &dyn Fn(RecordMsg) -> Result<()>) -> Result<(usize, bool)> {
+#[allow(clippy::too_many_arguments)]
+fn step_loop(model: &UniWorldVla, scene: &Scene, prep: &Prepared, codec: &mut FrameCodec, depth: DepthMode, pace: &mut Pace, send: &dyn Fn(RecordMsg) -> Result<()>) -> Result<(usize, bool)> {
     let cfg = &model.config;
     let opts = RolloutOptions { capture_attention: true, ..Default::default() };
-    let mut roll = Rollout::prefill(model, &prep.sequence, &prep.ids, &prep.ego, opts)?;
+    let mut roll = pipeline::start_rollout(model, prep, depth, opts)?;
     let t = cfg.tokens();
-    let (rows, cols) = cfg.layout.dynamic_grid;
-    let (w, h) = uniworld_model::world::scene::DYNAMIC_SIZE;
     let now = scene.meta.current_frame;
-    let mut prev_codes = prep.history_codes[now].codes.clone();
+    let mut prev_codes = prep.history.current_dynamic.clone();
     let mut steps = 0;
     while !roll.is_done() {
         if STOP.load(Ordering::SeqCst) {
@@ -167,13 +196,15 @@ fn step_loop(model: &UniWorldVla, scene: &Scene, prep: &Prepared, pace: &mut Pac
         let k = out.step;
         let codes: Vec<u32> = out.frame_ids[0][1..out.frame_ids[0].len() - 1].iter().map(|&id| t.dynamic_code(id)).collect();
         let changed: Vec<bool> = codes.iter().zip(&prev_codes).map(|(a, b)| a != b).collect();
-        let predicted = prep.code_colors.decode(&codes, rows, cols, w, h);
-        let ground_truth = scene.dynamic_frame(now + 5 * k).rgb;
+        let decode_start = std::time::Instant::now();
+        let predicted = codec.decode(scene, k, &codes, cfg)?;
+        let decode_time = decode_start.elapsed();
+        let ground_truth = prep.dynamic_frames[now + 5 * k].rgb.clone();
         let gt_w = scene.meta.waypoints[k - 1];
         let wp = out.waypoints[0];
         let l2 = ((wp[0] as f64 - gt_w.x).powi(2) + (wp[1] as f64 - gt_w.y).powi(2)).sqrt();
         let attention_groups = out.attention.as_ref().map(|a| recorder::attention_by_group(a, &prep.sequence.segments, prep.sequence.prefix_len())).unwrap_or_default();
-        let rec = StepRecord { psnr: recorder::psnr(&predicted, &ground_truth), predicted, ground_truth, codes: codes.clone(), changed, gt_waypoint: gt_w, l2, attention_groups, out };
+        let rec = StepRecord { psnr: recorder::psnr(&predicted, &ground_truth), decode_time, predicted, ground_truth, codes: codes.clone(), changed, gt_waypoint: gt_w, l2, attention_groups, out };
         prev_codes = codes;
         steps += 1;
         let go_on = match pace {

@@ -54,10 +54,12 @@ impl MagvitConfig {
         }
     }
 
-    /// A CPU-trainable tokenizer at the real frame sizes: 32..64 channels, one block per level.
+    /// A CPU-trainable tokenizer at the real frame sizes: 32..64 channels, one block per level,
+    /// 9-bit LFQ (512 codes) to match the `small` VLA preset's codebooks.
     pub fn small() -> Self {
         Self {
             name: "small".into(),
+            z_channels: 9,
             ch: 32,
             encoder_ch_mult: vec![1, 1, 2, 2, 2],
             encoder_num_res_blocks: vec![1, 1, 1, 1, 1],

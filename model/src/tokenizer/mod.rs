@@ -6,6 +6,7 @@ pub mod blocks;
 pub mod config;
 pub mod decoder;
 pub mod encoder;
+pub mod history;
 pub mod lfq;
 pub mod magvit;
 pub mod resize;

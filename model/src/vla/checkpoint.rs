@@ -21,9 +21,6 @@ pub enum CheckpointError {
     Build { path: PathBuf, source: candle_core::Error },
 }
 
-/// Key prefixes that belong to other components and may be present in a full Showo file.
-pub const OPTIONAL_PREFIXES: [&str; 1] = ["depth_encoder."];
-
 /// Every tensor the backbone and heads need, with its shape (PyTorch order).
 pub fn expected_tensors(cfg: &Config) -> Vec<(String, Vec<usize>)> {
     let h = cfg.phi.hidden_size;
@@ -102,27 +99,30 @@ pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>, CheckpointEr
     candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| unreadable(format!("safetensors: {e}")))
 }
 
+/// Every tensor of the depth encoder for `cfg`, under `depth_encoder.`.
+pub fn expected_depth_tensors(cfg: &crate::depth::DepthConfig) -> candle_core::Result<Vec<crate::weights::Expected>> {
+    let mut e = crate::weights::probe(|vb| crate::depth::DepthEncoder::load(cfg, vb))?;
+    e.iter_mut().for_each(|t| t.key = format!("depth_encoder.{}", t.key));
+    Ok(e)
+}
+
 /// Compares tensors against a preset; returns a report of every problem, or `None` if it fits.
+/// Depth tensors are checked when the file has any (they are optional: released inference
+/// does not need them).
 pub fn check_against(tensors: &HashMap<String, Tensor>, cfg: &Config) -> Option<String> {
-    let expected = expected_tensors(cfg);
-    let mut lines = Vec::new();
-    let names: std::collections::HashSet<&str> = expected.iter().map(|(k, _)| k.as_str()).collect();
-    for (key, shape) in &expected {
-        match tensors.get(key) {
-            None => lines.push(format!("  missing  {key}: expected {shape:?}")),
-            Some(t) if t.dims() != shape.as_slice() => lines.push(format!("  shape    {key}: expected {shape:?}, found {:?}", t.dims())),
-            Some(t) if !matches!(t.dtype(), DType::F32 | DType::BF16 | DType::F16 | DType::F64) => {
-                lines.push(format!("  dtype    {key}: expected a float tensor, found {:?}", t.dtype()))
-            }
-            _ => {}
+    use crate::weights::{report, Expected};
+    let mut expected: Vec<Expected> = expected_tensors(cfg).into_iter().map(|(key, shape)| Expected { key, shape, dtype: DType::F32 }).collect();
+    let has_depth = tensors.keys().any(|k| k.starts_with("depth_encoder."));
+    let mut tolerated: Vec<String> = vec!["depth_encoder.".into()];
+    if let (Some(d), true) = (&cfg.depth, has_depth) {
+        match expected_depth_tensors(d) {
+            Ok(e) => expected.extend(e),
+            Err(e) => return Some(format!("depth config `{}`: {e}", d.tokenizer.name)),
         }
+        tolerated = crate::depth::encoder::UNREAD_PREFIXES.iter().map(|p| format!("depth_encoder.{p}")).collect();
     }
-    let mut extra: Vec<&String> = tensors.keys().filter(|k| !names.contains(k.as_str()) && !OPTIONAL_PREFIXES.iter().any(|p| k.starts_with(p))).collect();
-    extra.sort();
-    for k in extra {
-        lines.push(format!("  extra    {k}: {:?}", tensors[k].dims()));
-    }
-    (!lines.is_empty()).then(|| format!("{} problem(s):\n{}", lines.len(), lines.join("\n")))
+    let tolerated: Vec<&str> = tolerated.iter().map(|s| s.as_str()).collect();
+    report(&expected, tensors, &tolerated)
 }
 
 /// Loads the backbone + heads from a checkpoint after validating it against `cfg`.

@@ -70,6 +70,9 @@ pub struct Config {
     /// Rows of `action_queries` (upstream `init_action(8, 3)`: 8 whatever the rollout length).
     #[serde(default = "default_action_queries")]
     pub action_queries: usize,
+    /// The depth encoder under `depth_encoder.*` (spec §8); `None` = a depth-free model.
+    #[serde(default)]
+    pub depth: Option<crate::depth::DepthConfig>,
 }
 
 fn default_action_queries() -> usize {
@@ -107,6 +110,7 @@ impl Config {
             ego_dim: 8,
             waypoint_dim: 3,
             action_queries: 8,
+            depth: Some(crate::depth::DepthConfig::released()),
         }
     }
 
@@ -117,6 +121,7 @@ impl Config {
         c.name = "small".into();
         c.phi = PhiConfig { hidden_size: 128, intermediate_size: 512, num_hidden_layers: 4, num_attention_heads: 4, ..c.phi };
         c.vocab = VocabConfig { text_vocab: 64, endoftext_id: 63, codebook_size: 512, dynamic_size: 512 };
+        c.depth = Some(crate::depth::DepthConfig { width: 128, heads: 8, tokenizer: crate::tokenizer::MagvitConfig::small() });
         c
     }
 
@@ -132,6 +137,7 @@ impl Config {
         c.layout.context_grid = (4, 4);
         c.layout.system_prompt_len = 6;
         c.layout.user_prompt_len = 5;
+        c.depth = None;
         c
     }
 

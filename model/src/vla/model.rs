@@ -6,6 +6,7 @@ use super::phi::{Cache, Capture, PassOutput, PhiModel};
 use super::sequence::Sequence;
 use super::tokens::Special;
 use candle_core::{DType, Device, IndexOp, Module, Result, Tensor, D};
+use crate::depth::DepthEncoder;
 use candle_nn::{linear, Linear, VarBuilder};
 
 /// `ego_mlps`: Linear(8, H/2) -> SiLU -> Linear(H/2, H).
@@ -57,7 +58,12 @@ pub struct UniWorldVla {
     pub action_queries: Tensor,
     pub ego_mlp: EgoMlp,
     pub action_head: ActionHead,
+    /// Present when the config has depth and the checkpoint carries `depth_encoder.*`.
+    pub depth_encoder: Option<DepthEncoder>,
 }
+
+/// A key every depth checkpoint has; its presence decides whether depth is loaded.
+pub const DEPTH_PROBE_KEY: &str = "depth_encoder.context_mlp.0.weight";
 
 impl UniWorldVla {
     pub fn load(cfg: &Config, vb: VarBuilder) -> Result<Self> {
@@ -70,6 +76,10 @@ impl UniWorldVla {
             action_queries: vb.pp("action_queries").get((cfg.action_queries, h), "weight")?,
             ego_mlp: EgoMlp::load(cfg, vb.pp("ego_mlps"))?,
             action_head: ActionHead::load(cfg, vb.clone())?,
+            depth_encoder: match &cfg.depth {
+                Some(d) if vb.contains_tensor(DEPTH_PROBE_KEY) => Some(DepthEncoder::load(d, vb.pp("depth_encoder"))?),
+                _ => None,
+            },
             config: cfg.clone(),
         })
     }
@@ -89,15 +99,49 @@ impl UniWorldVla {
     /// Training-style input embeddings: token embeddings with the ego MLP output at the ego
     /// placeholder and action query k at the middle `<|act|>` of triple k.
     pub fn input_embeddings(&self, ids: &Tensor, seq: &Sequence, ego: &Tensor) -> Result<Tensor> {
-        let mut e = self.embed(ids)?;
+        let mut e = self.with_ego(self.embed(ids)?, seq, ego)?;
         let (b, _, h) = e.dims3()?;
-        let ego_e = self.ego_mlp.forward(&ego.to_dtype(e.dtype())?)?.reshape((b, 1, h))?;
-        e = e.slice_assign(&[0..b, seq.ego_position()..seq.ego_position() + 1, 0..h], &ego_e)?;
         for (k, p) in seq.action_query_positions().into_iter().enumerate() {
             let q = self.action_queries.i(k)?.reshape((1, 1, h))?.broadcast_as((b, 1, h))?.contiguous()?;
             e = e.slice_assign(&[0..b, p..p + 1, 0..h], &q)?;
         }
         Ok(e)
+    }
+
+    /// Writes the ego MLP output over the ego placeholder row of `e` (B, T, H).
+    fn with_ego(&self, e: Tensor, seq: &Sequence, ego: &Tensor) -> Result<Tensor> {
+        let (b, _, h) = e.dims3()?;
+        let ego_e = self.ego_mlp.forward(&ego.to_dtype(e.dtype())?)?.reshape((b, 1, h))?;
+        let ep = seq.ego_position();
+        e.slice_assign(&[0..b, ep..ep + 1, 0..h], &ego_e)
+    }
+
+    /// Prefill embeddings: token embeddings of the prefix with the ego MLP output at the ego
+    /// placeholder (B, prefix, H).
+    pub fn prefix_embeddings(&self, seq: &Sequence, ids: &Tensor, ego: &Tensor) -> Result<Tensor> {
+        self.with_ego(self.embed(&ids.narrow(1, 0, seq.prefix_len())?.contiguous()?)?, seq, ego)
+    }
+
+    /// Context depth tokens (1, F, n, H) from metric depth maps (F, 1, Hc, Wc) of the
+    /// sequence's context frames: CDE, then `context_mlp` (spec §8.2–8.3).
+    pub fn context_depth_tokens(&self, depth_m: &Tensor) -> Result<Tensor> {
+        let d = self.depth()?;
+        let cde = d.cde(&depth_m.to_dtype(self.dtype())?)?;
+        d.context_tokens(&cde.feature)?.unsqueeze(0)
+    }
+
+    /// The fused context embeddings of spec §8.4: the rows inside each context interval of
+    /// `embeds` replaced by the cross-attention fusion with `depth_tokens` (B, F, n, H).
+    pub fn fuse_context_depth(&self, embeds: &Tensor, seq: &Sequence, depth_tokens: &Tensor) -> Result<Tensor> {
+        let intervals: Vec<std::ops::Range<usize>> =
+            seq.segments.iter().filter(|s| s.kind == super::sequence::SegmentKind::ContextFrame).map(|s| s.start + 1..s.end() - 1).collect();
+        let b = embeds.dim(0)?;
+        let tokens = depth_tokens.broadcast_as((b, depth_tokens.dim(1)?, depth_tokens.dim(2)?, depth_tokens.dim(3)?))?.contiguous()?;
+        Ok(self.depth()?.depth_cross_attention_module.fuse(false, embeds, &intervals, &tokens)?.embeddings)
+    }
+
+    fn depth(&self) -> Result<&DepthEncoder> {
+        self.depth_encoder.as_ref().ok_or_else(|| candle_core::Error::Msg("this model has no depth encoder (no `depth_encoder.*` tensors in the checkpoint)".into()))
     }
 
     /// Embeddings of action pass k: [E(<|act|>), query_k, E(<|act|>)], (B, 3, H).

@@ -93,15 +93,18 @@ impl<'m> Rollout<'m> {
     /// Runs the prefill over `seq`'s prefix (prompt + the current frame slot).
     /// `ids` is (B, L) (only the prefix is read), `ego` (B, 8).
     pub fn prefill(model: &'m UniWorldVla, seq: &Sequence, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
+        Self::prefill_embeddings(model, seq, model.prefix_embeddings(seq, ids, ego)?, opts)
+    }
+
+    /// Runs the prefill over given prefix embeddings (B, prefix, H), e.g. with depth fused in.
+    pub fn prefill_embeddings(model: &'m UniWorldVla, seq: &Sequence, embeds: Tensor, opts: RolloutOptions) -> Result<Self> {
         let prefix_len = seq.prefix_len();
-        let (batch, _) = ids.dims2()?;
+        let batch = embeds.dim(0)?;
+        if embeds.dim(1)? != prefix_len {
+            candle_core::bail!("prefill embeddings have {} rows, the prefix has {prefix_len}", embeds.dim(1)?);
+        }
         let device = model.device();
         let full_mask = AllowedMask::build(&seq.segments, MaskVariant::Inference { prefix_len });
-        let mut embeds = model.embed(&ids.narrow(1, 0, prefix_len)?.contiguous()?)?;
-        let h = model.config.phi.hidden_size;
-        let ego_e = model.ego_mlp.forward(&ego.to_dtype(embeds.dtype())?)?.reshape((batch, 1, h))?;
-        let ep = seq.ego_position();
-        embeds = embeds.slice_assign(&[0..batch, ep..ep + 1, 0..h], &ego_e)?;
         let mask = full_mask.additive(prefix_len, prefix_len, device)?.to_dtype(DType::F32)?;
         let mut cache = model.phi.new_cache(seq.len());
         let start = Instant::now();

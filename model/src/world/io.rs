@@ -3,7 +3,9 @@
 //! ```text
 //! SCENE/scene.json            SceneMeta (format_version, camera, ego states, waypoints, agents, map)
 //! SCENE/frames/rgb_NN.png     RGB8, 448x256, NN = 00 (t-1.9) ... 59 (t+4.0)
-//! SCENE/frames/depth_NN.png   16-bit gray, same size: metres = value / 256; 65535 = no surface (sky)
+//! SCENE/frames/depth_NN.png   16-bit gray, same size: metres = value / 256; 65535 = no surface (sky).
+//!                              Optional: the synthetic world's exact depth, or maps computed
+//!                              offline (e.g. Depth Anything 3); needed only with depth on.
 //! ```
 //! The reader validates everything and names the file and field of the first problem.
 
@@ -62,9 +64,13 @@ pub fn write_scene(scene: &Scene, dir: &Path) -> Result<(), SceneError> {
     for (i, f) in scene.frames.iter().enumerate() {
         let p = rgb_path(dir, i);
         f.rgb.save(&p).map_err(|e| SceneError::Image { path: p.clone(), message: e.to_string() })?;
+        if f.depth.is_empty() {
+            continue;
+        }
         let (w, h) = f.rgb.dimensions();
-        let d: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(w, h, encode_depth(&f.depth)).expect("depth has w*h values");
         let p = depth_path(dir, i);
+        let d: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(w, h, encode_depth(&f.depth))
+            .ok_or_else(|| SceneError::Image { path: p.clone(), message: format!("depth has {} values, expected {w}x{h}", f.depth.len()) })?;
         d.save(&p).map_err(|e| SceneError::Image { path: p.clone(), message: e.to_string() })?;
     }
     let json_path = dir.join("scene.json");
@@ -183,6 +189,10 @@ pub fn read_frame(dir: &Path, meta: &SceneMeta, i: usize) -> Result<RenderedFram
     }
     let rgb = img.into_rgb8();
     let p = depth_path(dir, i);
+    if !p.exists() {
+        // Depth is optional: a scene without depth maps runs with depth off.
+        return Ok(RenderedFrame { rgb, depth: Vec::new() });
+    }
     let d = load_image(&p)?;
     if d.color() != image::ColorType::L16 {
         return Err(SceneError::Image { path: p, message: format!("pixel format is {:?}, expected 16-bit grayscale depth", d.color()) });

@@ -133,6 +133,9 @@ pub fn resize_frame(f: &RenderedFrame, w: u32, h: u32) -> RenderedFrame {
     use image::imageops::{resize, FilterType};
     let rgb = resize(&f.rgb, w, h, FilterType::CatmullRom);
     let (sw, sh) = f.rgb.dimensions();
+    if f.depth.is_empty() {
+        return RenderedFrame { rgb, depth: Vec::new() };
+    }
     // `image` clamps float pixels to [0, 1] while filtering: resize depth / MAX_RANGE.
     let range = MAX_RANGE as f32;
     let d: image::ImageBuffer<image::Luma<f32>, Vec<f32>> =

@@ -1,0 +1,175 @@
+//! The frame tokenizer a session runs: the MagVIT-v2 (from a file, or random weights) or the
+//! named placeholder. It tokenises a scene's history the way upstream's lists do and decodes
+//! predicted frames with a chosen context pair.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use image::RgbImage;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use uniworld_model::tokenizer::history::{context_pair, decode_pair_second, tokenize_history, HistoryCodes};
+use uniworld_model::tokenizer::resize::{images_to_tensor, tensor_to_images};
+use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
+use uniworld_model::vla::patch_codes::{CodeColors, PatchCodes};
+use uniworld_model::vla::Config;
+use uniworld_model::weights;
+use uniworld_model::world::scene::{Scene, DYNAMIC_SIZE};
+
+/// Which tokenizer to run (CLI `--tokenizer`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum TokenizerChoice {
+    /// The stand-in patch quantiser (no MagVIT weights needed).
+    Placeholder,
+    /// A MagVIT-v2 preset with seeded random weights.
+    Random(String),
+    /// A MagVIT-v2 safetensors file (`tokenizer/diffusion_pytorch_model.safetensors` layout).
+    File(PathBuf),
+}
+
+impl std::str::FromStr for TokenizerChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "placeholder" => TokenizerChoice::Placeholder,
+            s if s.starts_with("random") => TokenizerChoice::Random(s.strip_prefix("random:").unwrap_or("small").to_string()),
+            s => TokenizerChoice::File(PathBuf::from(s)),
+        })
+    }
+}
+
+/// Which context pair decodes predicted frame k (spec §7.6, §12).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DecodeContext {
+    /// As upstream's evaluation: the ground-truth context pair of second floor((k-1)/2),
+    /// future frames included.
+    UpstreamEval,
+    /// Only what the model saw: the pair (t-0.1, t) for every step.
+    Causal,
+}
+
+impl DecodeContext {
+    pub fn describe(self) -> &'static str {
+        match self {
+            DecodeContext::UpstreamEval => "upstream-eval: frame k decoded with the ground-truth context pair (t+s-0.1, t+s), s = floor((k-1)/2) (future frames for k >= 3)",
+            DecodeContext::Causal => "causal: every frame decoded with the observed context pair (t-0.1, t)",
+        }
+    }
+}
+
+pub enum FrameCodec {
+    Placeholder { dynamic: PatchCodes, context: PatchCodes, colors: CodeColors },
+    Magvit { model: Box<CompressiveMagvit>, source: String, decode: DecodeContext, pair_cache: HashMap<usize, Vec<Tensor>> },
+}
+
+fn check_fits(tok: &MagvitConfig, cfg: &Config, source: &str) -> Result<()> {
+    let l = &cfg.layout;
+    let problems: Vec<String> = [
+        (tok.codebook_size() as u32 != cfg.vocab.codebook_size, format!("{} codes vs the model's context codebook of {}", tok.codebook_size(), cfg.vocab.codebook_size)),
+        (tok.codebook_size() as u32 != cfg.vocab.dynamic_size, format!("{} codes vs the model's dynamic codebook of {}", tok.codebook_size(), cfg.vocab.dynamic_size)),
+        (tok.context_grid() != l.context_grid, format!("context grid {:?} vs the layout's {:?}", tok.context_grid(), l.context_grid)),
+        (tok.dynamic_grid() != l.dynamic_grid, format!("dynamic grid {:?} vs the layout's {:?}", tok.dynamic_grid(), l.dynamic_grid)),
+    ]
+    .into_iter()
+    .filter_map(|(bad, msg)| bad.then_some(msg))
+    .collect();
+    if !problems.is_empty() {
+        bail!("{source}: tokenizer `{}` does not fit model preset `{}`: {}", tok.name, cfg.name, problems.join("; "));
+    }
+    Ok(())
+}
+
+/// Finds the preset whose key set and shapes a tokenizer file matches.
+fn load_file(path: &Path) -> Result<CompressiveMagvit> {
+    let tensors = uniworld_model::vla::checkpoint::read_tensors(path)?;
+    let mut reports = Vec::new();
+    for name in MagvitConfig::PRESETS {
+        let cfg = MagvitConfig::preset(name).expect("listed preset");
+        let expected = weights::probe(|vb| CompressiveMagvit::load(&cfg, Parts::Full, vb))?;
+        match weights::report(&expected, &tensors, &[]) {
+            None => return Ok(CompressiveMagvit::load(&cfg, Parts::Full, VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu))?),
+            Some(r) => reports.push(format!("preset `{name}`: {}", r.lines().take(6).collect::<Vec<_>>().join("\n"))),
+        }
+    }
+    bail!("{}: not a MagVIT-v2 tokenizer of a known preset:\n{}", path.display(), reports.join("\n"))
+}
+
+impl FrameCodec {
+    pub fn load(choice: &TokenizerChoice, cfg: &Config, seed: u64, decode: DecodeContext) -> Result<Self> {
+        let (model, source) = match choice {
+            TokenizerChoice::Placeholder => {
+                return Ok(FrameCodec::Placeholder { dynamic: PatchCodes::new(cfg.vocab.dynamic_size), context: PatchCodes::new(cfg.vocab.codebook_size), colors: CodeColors::default() })
+            }
+            TokenizerChoice::Random(preset) => {
+                let tc = MagvitConfig::preset(preset).with_context(|| format!("--tokenizer random:{preset}: unknown preset (known: {:?})", MagvitConfig::PRESETS))?;
+                let expected = weights::probe(|vb| CompressiveMagvit::load(&tc, Parts::Full, vb))?;
+                let t = weights::random_tensors(&expected, seed ^ 0x70c)?;
+                (CompressiveMagvit::load(&tc, Parts::Full, VarBuilder::from_tensors(t, DType::F32, &Device::Cpu))?, format!("random-init:{preset}:seed{seed}"))
+            }
+            TokenizerChoice::File(p) => (load_file(p)?, p.display().to_string()),
+        };
+        check_fits(&model.config, cfg, &source)?;
+        Ok(FrameCodec::Magvit { model: Box::new(model), source, decode, pair_cache: HashMap::new() })
+    }
+
+    /// What the recording says about the tokenizer and frame decoding.
+    pub fn describe(&self) -> (String, String) {
+        match self {
+            FrameCodec::Placeholder { .. } => (uniworld_model::vla::patch_codes::NAME.into(), "predicted codes painted with the mean colour of history patches with that code".into()),
+            FrameCodec::Magvit { model, source, decode, .. } => (format!("MagVIT-v2 dual-branch `{}` from {source}", model.config.name), decode.describe().into()),
+        }
+    }
+
+    /// Tokenises the history of `scene` (`dynamic` = its frames at the dynamic size).
+    pub fn tokenize(&mut self, scene: &Scene, dynamic: &[RgbImage], cfg: &Config) -> Result<HistoryCodes> {
+        let l = &cfg.layout;
+        let now = scene.meta.current_frame;
+        match self {
+            FrameCodec::Placeholder { dynamic: dq, context: cq, colors } => {
+                let enc = |i: usize| dq.encode(&dynamic[i], l.dynamic_grid.0, l.dynamic_grid.1);
+                let frames: Vec<_> = (0..=now).map(enc).collect();
+                frames.iter().for_each(|f| colors.add(f));
+                let ctx = |i: usize| cq.encode(&scene.frames[i].rgb, l.context_grid.0, l.context_grid.1).codes;
+                let start_2s = now - 9;
+                Ok(HistoryCodes {
+                    prev_1s_dynamic: (0..l.prev_1s_dynamic_frames).map(|i| frames[i].codes.clone()).collect(),
+                    prev_2s_context: ctx(start_2s + 1),
+                    prev_2s_dynamic: (start_2s..start_2s + l.prev_2s_dynamic_frames).map(|i| frames[i].codes.clone()).collect(),
+                    current_context: ctx(now),
+                    current_dynamic: frames[now].codes.clone(),
+                })
+            }
+            FrameCodec::Magvit { model, .. } => {
+                let ctx: Vec<&RgbImage> = scene.frames.iter().map(|f| &f.rgb).collect();
+                let dy: Vec<&RgbImage> = dynamic.iter().collect();
+                Ok(tokenize_history(model, &ctx, &dy, now, l.prev_1s_dynamic_frames, l.prev_2s_dynamic_frames, &Device::Cpu)?)
+            }
+        }
+    }
+
+    /// Decodes the codes of predicted frame `step` (1-based) to an RGB image at the dynamic size.
+    pub fn decode(&mut self, scene: &Scene, step: usize, codes: &[u32], cfg: &Config) -> Result<RgbImage> {
+        let (w, h) = DYNAMIC_SIZE;
+        match self {
+            FrameCodec::Placeholder { colors, .. } => Ok(colors.decode(codes, cfg.layout.dynamic_grid.0, cfg.layout.dynamic_grid.1, w, h)),
+            FrameCodec::Magvit { model, decode, pair_cache, .. } => {
+                let s = match decode {
+                    DecodeContext::UpstreamEval => decode_pair_second(step),
+                    DecodeContext::Causal => 0,
+                };
+                let now = scene.meta.current_frame;
+                let pair = context_pair(now, s);
+                if pair[1] >= scene.frames.len() {
+                    bail!("decoding frame {step} needs context frame {} but the scene has {} frames", pair[1], scene.frames.len());
+                }
+                if !pair_cache.contains_key(&s) {
+                    let px = images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?;
+                    let codes = model.encode_context(&px)?.codes;
+                    pair_cache.insert(s, model.decode_context(&codes)?.cond_features);
+                }
+                let img = model.decode_dynamic(&[codes.to_vec()], &pair_cache[&s])?;
+                Ok(tensor_to_images(&img)?.remove(0))
+            }
+        }
+    }
+}
