@@ -4,6 +4,7 @@
 pub use uniworld_model as model;
 
 pub mod bench;
+pub mod bench_tokenizer;
 pub mod codec;
 pub mod pipeline;
 pub mod recorder;

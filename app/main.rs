@@ -130,6 +130,12 @@ enum Command {
         /// Pairs to time by full recompute (0 = skip).
         #[arg(long, default_value_t = 2)]
         no_cache_steps: usize,
+        /// Time the MagVIT-v2 tokenizer of this preset (small, released) instead of the backbone.
+        #[arg(long)]
+        tokenizer: Option<String>,
+        /// Repetitions per tokenizer timing (median reported).
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
     },
     /// Checkpoint tools.
     Checkpoint {
@@ -246,7 +252,11 @@ fn main() -> Result<()> {
             println!("{} fixtures passed", reports.len());
             Ok(())
         }
-        Command::Bench { preset, steps, no_cache_steps } => {
+        Command::Bench { tokenizer: Some(t), reps, .. } => {
+            print!("{}", uniworld::bench_tokenizer::run(&t, reps)?);
+            Ok(())
+        }
+        Command::Bench { preset, steps, no_cache_steps, tokenizer: None, .. } => {
             let cfg = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
             print!("{}", uniworld::bench::run(&cfg, steps, no_cache_steps)?);
             Ok(())
