@@ -1,12 +1,13 @@
 //! `uniworld`: run, step through and record Uni-World VLA rollouts.
 
 use anyhow::{bail, Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
 use std::io::BufRead;
 use std::path::PathBuf;
 use std::sync::Arc;
 use uniworld::session::{self, Pace, SessionSpec};
 use uniworld_model::depth::DepthMode;
+use uniworld_model::world::scene::Command as DrivingCommand;
 use uniworld_model::vla::Config;
 use uniworld_model::world::{self, io};
 
@@ -46,7 +47,48 @@ struct ModelArgs {
     depth: DepthArg,
 }
 
-#[derive(Clone, Copy, clap::ValueEnum)]
+/// Live viewing, in addition to the file.
+#[derive(clap::Args, Clone, Default)]
+struct LiveArgs {
+    /// Serve the recording over gRPC while it is made (and until Ctrl-C) for a viewer on
+    /// another machine: `rerun --connect rerun+http://127.0.0.1:PORT/proxy` through an SSH tunnel.
+    #[arg(long)]
+    serve: bool,
+    /// Address the server binds (127.0.0.1 = reachable only through a tunnel). Use 0.0.0.0 to
+    /// expose it on every interface.
+    #[arg(long, default_value = "127.0.0.1", requires = "serve")]
+    bind: String,
+    #[arg(long, default_value_t = 9876, requires = "serve")]
+    port: u16,
+    /// Also stream to a running viewer: HOST:PORT or rerun+http://HOST:PORT/proxy.
+    #[arg(long)]
+    connect: Option<String>,
+}
+
+impl LiveArgs {
+    fn live(&self) -> session::Live {
+        session::Live { serve: self.serve.then(|| format!("{}:{}", self.bind, self.port)), connect: self.connect.clone() }
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum CommandArg {
+    Left,
+    Straight,
+    Right,
+}
+
+impl CommandArg {
+    fn command(self) -> DrivingCommand {
+        match self {
+            CommandArg::Left => DrivingCommand::Left,
+            CommandArg::Straight => DrivingCommand::Straight,
+            CommandArg::Right => DrivingCommand::Right,
+        }
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
 enum DepthArg {
     Auto,
     Paper,
@@ -76,6 +118,8 @@ enum Command {
         /// Overwrite an existing output file.
         #[arg(long)]
         force: bool,
+        #[command(flatten)]
+        live: LiveArgs,
     },
     /// Roll out on a scene folder (see README: scene format) and record it.
     Record {
@@ -87,6 +131,8 @@ enum Command {
         out: PathBuf,
         #[arg(long)]
         force: bool,
+        #[command(flatten)]
+        live: LiveArgs,
     },
     /// Step through a rollout one frame-action pair at a time: Enter = next, c = run to the end,
     /// q = stop and keep the file. Works with stdin closed (runs to the end).
@@ -100,6 +146,36 @@ enum Command {
         out: PathBuf,
         #[arg(long)]
         force: bool,
+        #[command(flatten)]
+        live: LiveArgs,
+    },
+    /// Two rollouts of one scene side by side in one recording (sibling entity roots), with
+    /// per-step divergence: depth vs no-depth by default, or two checkpoints or commands.
+    /// Branch A takes the model options; branch B copies A except where --b-* says otherwise.
+    Compare {
+        /// Scene folder; without it, the synthetic scene of --seed.
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
+        /// Branch B's checkpoint.
+        #[arg(long)]
+        b_checkpoint: Option<PathBuf>,
+        /// Branch B's depth mode.
+        #[arg(long, value_enum)]
+        b_depth: Option<DepthArg>,
+        /// Override branch A's driving command.
+        #[arg(long, value_enum)]
+        a_command: Option<CommandArg>,
+        /// Override branch B's driving command.
+        #[arg(long, value_enum)]
+        b_command: Option<CommandArg>,
+        #[arg(long, default_value = "recordings/compare.rrd")]
+        out: PathBuf,
+        #[arg(long)]
+        force: bool,
+        #[command(flatten)]
+        live: LiveArgs,
     },
     /// Write synthetic scenes to disk (and optionally a contact sheet PNG per scene).
     Synth {
@@ -172,16 +248,87 @@ fn print_step(r: &uniworld::recorder::StepRecord) {
     );
 }
 
-fn run_session(scene: world::Scene, source: String, model: &ModelArgs, out: PathBuf, force: bool, pace: Pace) -> Result<()> {
+struct Run {
+    scene: world::Scene,
+    source: String,
+    out: PathBuf,
+    force: bool,
+    pace: Pace,
+    branches: Vec<session::BranchSpec>,
+    live: session::Live,
+}
+
+fn single_branch(model: &ModelArgs) -> Vec<session::BranchSpec> {
+    vec![session::BranchSpec { root: String::new(), checkpoint: model.checkpoint.clone(), depth: model.depth.mode(), command: None }]
+}
+
+fn run_session(model: &ModelArgs, r: Run) -> Result<()> {
     let config = config_of(model)?;
-    let spec = SessionSpec { scene: Arc::new(scene), config, checkpoint: model.checkpoint.as_deref(), seed: model.seed, out, force, pace, record: true, scene_source: source, tokenizer: model.tokenizer.clone(), decode: model.decode_context, depth: model.depth.mode() };
-    let r = session::run(spec)?;
-    let out = r.out.expect("recording written");
+    let progress = matches!(r.pace, Pace::Run);
+    let spec = SessionSpec {
+        scene: Arc::new(r.scene),
+        config,
+        seed: model.seed,
+        out: r.out,
+        force: r.force,
+        pace: r.pace,
+        record: true,
+        scene_source: r.source,
+        tokenizer: model.tokenizer.clone(),
+        decode: model.decode_context,
+        branches: r.branches,
+        live: r.live,
+        progress,
+    };
+    let res = session::run(spec)?;
+    let out = res.out.expect("recording written");
     println!(
         "wrote {} ({} pairs{}, {:.1} KiB, rollout {:.2} s)",
-        out.display(), r.steps, if r.stopped_early { ", stopped early" } else { "" }, r.bytes as f64 / 1024.0, r.rollout_seconds
+        out.display(), res.steps, if res.stopped_early { ", stopped early" } else { "" }, res.bytes as f64 / 1024.0, res.rollout_seconds
     );
     Ok(())
+}
+
+fn scene_or_synthetic(scene: &Option<PathBuf>, seed: u64) -> Result<(world::Scene, String)> {
+    Ok(match scene {
+        Some(p) => (io::read_scene(p)?, p.display().to_string()),
+        None => (world::generate(seed), format!("synthetic seed {seed} (in memory)")),
+    })
+}
+
+/// Branch roots named for what differs, e.g. `depth_paper` / `depth_off`.
+fn compare_branches(model: &ModelArgs, b_checkpoint: Option<PathBuf>, b_depth: Option<DepthArg>, a_command: Option<CommandArg>, b_command: Option<CommandArg>) -> Result<Vec<session::BranchSpec>> {
+    let untouched = b_checkpoint.is_none() && b_depth.is_none() && a_command.is_none() && b_command.is_none();
+    // Default comparison: depth (paper) vs no depth.
+    let (a_depth, b_depth) = if untouched { (DepthArg::Paper, DepthArg::Off) } else { (model.depth, b_depth.unwrap_or(model.depth)) };
+    let b_ckpt = b_checkpoint.or_else(|| model.checkpoint.clone());
+    let mut names = (Vec::new(), Vec::new());
+    if a_depth != b_depth {
+        let n = |d: DepthArg| format!("depth_{}", d.to_possible_value().map(|v| v.get_name().replace('-', "_")).unwrap_or_default());
+        names.0.push(n(a_depth));
+        names.1.push(n(b_depth));
+    }
+    if model.checkpoint != b_ckpt {
+        let n = |c: &Option<PathBuf>| c.as_ref().and_then(|p| p.file_stem()).map(|s| s.to_string_lossy().replace(|c: char| !c.is_ascii_alphanumeric(), "_")).unwrap_or_else(|| "random".into());
+        names.0.push(format!("ckpt_{}", n(&model.checkpoint)));
+        names.1.push(format!("ckpt_{}", n(&b_ckpt)));
+    }
+    if a_command != b_command {
+        let n = |c: Option<CommandArg>| format!("command_{}", c.and_then(|c| c.to_possible_value()).map(|v| v.get_name().to_string()).unwrap_or_else(|| "scene".into()));
+        names.0.push(n(a_command));
+        names.1.push(n(b_command));
+    }
+    let (mut a, mut b) = (names.0.join("+"), names.1.join("+"));
+    if a.is_empty() {
+        bail!("compare: branch B is identical to branch A; give --b-checkpoint, --b-depth or a --a-/--b-command that differs");
+    }
+    if a == b {
+        (a, b) = (format!("a_{a}"), format!("b_{b}"));
+    }
+    Ok(vec![
+        session::BranchSpec { root: a, checkpoint: model.checkpoint.clone(), depth: a_depth.mode(), command: a_command.map(CommandArg::command) },
+        session::BranchSpec { root: b, checkpoint: b_ckpt, depth: b_depth.mode(), command: b_command.map(CommandArg::command) },
+    ])
 }
 
 fn main() -> Result<()> {
@@ -189,20 +336,21 @@ fn main() -> Result<()> {
     ctrlc::set_handler(|| session::STOP.store(true, std::sync::atomic::Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
     let cli = Cli::parse();
     match cli.command {
-        Command::Demo { model, out, force } => {
-            let scene = world::generate(model.seed);
-            let source = format!("synthetic seed {} (in memory)", model.seed);
-            run_session(scene, source, &model, out, force, Pace::Run)
+        Command::Demo { model, out, force, live } => {
+            let (scene, source) = scene_or_synthetic(&None, model.seed)?;
+            run_session(&model, Run { scene, source, out, force, pace: Pace::Run, branches: single_branch(&model), live: live.live() })
         }
-        Command::Record { scene, model, out, force } => {
-            let s = io::read_scene(&scene)?;
-            run_session(s, scene.display().to_string(), &model, out, force, Pace::Run)
+        Command::Record { scene, model, out, force, live } => {
+            let (scene, source) = scene_or_synthetic(&Some(scene), model.seed)?;
+            run_session(&model, Run { scene, source, out, force, pace: Pace::Run, branches: single_branch(&model), live: live.live() })
         }
-        Command::Step { scene, model, out, force } => {
-            let (s, source) = match &scene {
-                Some(p) => (io::read_scene(p)?, p.display().to_string()),
-                None => (world::generate(model.seed), format!("synthetic seed {} (in memory)", model.seed)),
-            };
+        Command::Compare { scene, model, b_checkpoint, b_depth, a_command, b_command, out, force, live } => {
+            let branches = compare_branches(&model, b_checkpoint, b_depth, a_command, b_command)?;
+            let (scene, source) = scene_or_synthetic(&scene, model.seed)?;
+            run_session(&model, Run { scene, source, out, force, pace: Pace::Run, branches, live: live.live() })
+        }
+        Command::Step { scene, model, out, force, live } => {
+            let (s, source) = scene_or_synthetic(&scene, model.seed)?;
             let mut run_to_end = false;
             let pace = Pace::Interactive(Box::new(move |r| {
                 print_step(r);
@@ -226,7 +374,7 @@ fn main() -> Result<()> {
                     },
                 }
             }));
-            run_session(s, source, &model, out, force, pace)
+            run_session(&model, Run { scene: s, source, out, force, pace, branches: single_branch(&model), live: live.live() })
         }
         Command::Synth { seed, count, out, sheet } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;

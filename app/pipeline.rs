@@ -16,7 +16,7 @@ use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::weights::{self, Expected};
 use uniworld_model::world::render::RenderedFrame;
-use uniworld_model::world::scene::Scene;
+use uniworld_model::world::scene::{Command, Scene};
 
 /// Where the weights came from, for the recording's properties.
 #[derive(Debug, Clone)]
@@ -69,6 +69,7 @@ pub fn placeholder_prompts(cfg: &Config) -> (Vec<u32>, Vec<u32>) {
 }
 
 /// Everything a rollout of one scene needs.
+#[derive(Clone)]
 pub struct Prepared {
     pub sequence: Sequence,
     pub ids: Tensor,
@@ -79,6 +80,17 @@ pub struct Prepared {
     pub history: HistoryCodes,
     /// Metric depth (F, 1, H, W) of the sequence's context frames, when depth is on.
     pub context_depth: Option<Tensor>,
+}
+
+impl Prepared {
+    /// The same inputs with another driving command in the ego feature (a `compare` branch).
+    pub fn with_command(&self, command: Command) -> Result<Prepared> {
+        let mut p = self.clone();
+        let c = command.one_hot();
+        p.ego_feature[4..].copy_from_slice(&c);
+        p.ego = Tensor::new(&p.ego_feature, &Device::Cpu)?.unsqueeze(0)?;
+        Ok(p)
+    }
 }
 
 /// Depth beyond this is clamped (sky included): it normalises to +1, the top of upstream's

@@ -32,8 +32,17 @@ use uniworld_model::world::traffic::{ego_dims, CURRENT};
 pub const GT_COLOR: [u8; 3] = [0x59, 0xa1, 0x4f];
 pub const PRED_COLOR: [u8; 3] = [0xDE, 0x70, 0x61];
 
-/// Static material sent once before the first step.
+/// `p` under a branch's entity root ("" = top level).
+pub fn at(root: &str, p: &str) -> String {
+    if root.is_empty() { p.to_string() } else { format!("{root}/{p}") }
+}
+
+/// Static material sent once per branch before the first step.
 pub struct Setup {
+    /// Index of the branch in the session.
+    pub branch: usize,
+    /// Entity root of the branch ("" for a single rollout).
+    pub root: String,
     pub scene: Arc<Scene>,
     pub segments: Vec<Segment>,
     pub prefix_len: usize,
@@ -60,9 +69,31 @@ pub struct StepRecord {
     pub attention_groups: Vec<(&'static str, f32)>,
 }
 
+/// How far two branches are apart after one pair (`compare`).
+pub struct Divergence {
+    pub step: usize,
+    /// Distance between the branches' waypoints (m).
+    pub waypoint_distance: f64,
+    /// Fraction of the predicted frame's codes that differ.
+    pub codes_differ: f64,
+}
+
+impl Divergence {
+    pub fn between(a: &StepRecord, b: &StepRecord) -> Divergence {
+        let (wa, wb) = (a.out.waypoints[0], b.out.waypoints[0]);
+        let differ = a.codes.iter().zip(&b.codes).filter(|(x, y)| x != y).count();
+        Divergence {
+            step: a.out.step,
+            waypoint_distance: ((wa[0] - wb[0]) as f64).hypot((wa[1] - wb[1]) as f64),
+            codes_differ: differ as f64 / a.codes.len().max(1) as f64,
+        }
+    }
+}
+
 pub enum RecordMsg {
     Setup(Box<Setup>),
-    Step(Box<StepRecord>),
+    Divergence(Divergence),
+    Step { branch: usize, record: Box<StepRecord> },
     Finished { note: String },
 }
 
@@ -164,6 +195,7 @@ pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
 }
 
 fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
+    let root = s.root.as_str();
     let meta = &s.scene.meta;
     for (k, v) in &s.properties {
         rec.send_property(k.as_str(), &rerun::TextDocument::new(v.clone()))?;
@@ -171,13 +203,13 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
     // History frames at their real times.
     let cam = meta.camera;
     let dcam = meta.dynamic_camera();
-    rec.log_static("camera/context", &rerun::Pinhole::from_focal_length_and_resolution([cam.fx as f32, cam.fy as f32], [cam.width as f32, cam.height as f32]))?;
-    rec.log_static("camera/dynamic", &rerun::Pinhole::from_focal_length_and_resolution([dcam.fx as f32, dcam.fy as f32], [dcam.width as f32, dcam.height as f32]))?;
+    rec.log_static(at(root, "camera/context"), &rerun::Pinhole::from_focal_length_and_resolution([cam.fx as f32, cam.fy as f32], [cam.width as f32, cam.height as f32]))?;
+    rec.log_static(at(root, "camera/dynamic"), &rerun::Pinhole::from_focal_length_and_resolution([dcam.fx as f32, dcam.fy as f32], [dcam.width as f32, dcam.height as f32]))?;
     for i in 0..=meta.current_frame {
         set_sim_time(rec, meta.frame_times[i]);
-        rec.log("camera/context/image", &rerun::EncodedImage::from_file_contents(jpeg(&s.scene.frames[i].rgb)?).with_media_type(rerun::MediaType::JPEG))?;
+        rec.log(at(root, "camera/context/image"), &rerun::EncodedImage::from_file_contents(jpeg(&s.scene.frames[i].rgb)?).with_media_type(rerun::MediaType::JPEG))?;
         let d = &s.dynamic_frames[i];
-        rec.log("camera/dynamic/image", &rerun::EncodedImage::from_file_contents(jpeg(&d.rgb)?).with_media_type(rerun::MediaType::JPEG))?;
+        rec.log(at(root, "camera/dynamic/image"), &rerun::EncodedImage::from_file_contents(jpeg(&d.rgb)?).with_media_type(rerun::MediaType::JPEG))?;
         if d.depth.is_empty() {
             continue;
         }
@@ -194,7 +226,7 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
         .iter()
         .filter_map(|w| cam.project_world_point(&ego_now, w.x, w.y, 0.0).map(|(u, v, _)| [u as f32, v as f32]))
         .collect();
-    rec.log_static("camera/context/image/waypoints/ground_truth", &rerun::Points2D::new(proj).with_colors([GT_COLOR]).with_radii([3.0]))?;
+    rec.log_static(at(root, "camera/context/image/waypoints/ground_truth"), &rerun::Points2D::new(proj).with_colors([GT_COLOR]).with_radii([3.0]))?;
 
     // BEV map.
     let drivable: Vec<Vec<[f32; 2]>> = meta
@@ -204,13 +236,13 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
         .filter(|p| p.kind == PolygonKind::Roadblock || p.kind == PolygonKind::Intersection)
         .map(|p| p.points.iter().chain(p.points.first()).map(|q| bev(q[0], q[1])).collect())
         .collect();
-    rec.log_static("bev/map/drivable_area", &rerun::LineStrips2D::new(drivable).with_colors([[150, 150, 160]]))?;
+    rec.log_static(at(root, "bev/map/drivable_area"), &rerun::LineStrips2D::new(drivable).with_colors([[150, 150, 160]]))?;
     let lines: Vec<Vec<[f32; 2]>> = meta.map.lane_lines.iter().map(|l| l.points.iter().map(|q| bev(q[0], q[1])).collect()).collect();
-    rec.log_static("bev/map/lane_lines", &rerun::LineStrips2D::new(lines).with_colors([[230, 230, 200]]).with_radii([0.08]))?;
+    rec.log_static(at(root, "bev/map/lane_lines"), &rerun::LineStrips2D::new(lines).with_colors([[230, 230, 200]]).with_radii([0.08]))?;
     let route: Vec<[f32; 2]> = meta.map.route_centerline.iter().map(|p| bev(p.x, p.y)).collect();
-    rec.log_static("bev/map/route", &rerun::LineStrips2D::new([route]).with_colors([[90, 140, 220]]).with_radii([0.1]))?;
+    rec.log_static(at(root, "bev/map/route"), &rerun::LineStrips2D::new([route]).with_colors([[90, 140, 220]]).with_radii([0.1]))?;
     let gt: Vec<[f32; 2]> = meta.waypoints.iter().map(|w| bev(w.x, w.y)).collect();
-    rec.log_static("bev/waypoints/ground_truth", &rerun::Points2D::new(gt).with_colors([GT_COLOR]).with_radii([0.5]))?;
+    rec.log_static(at(root, "bev/waypoints/ground_truth"), &rerun::Points2D::new(gt).with_colors([GT_COLOR]).with_radii([0.5]))?;
     // Agents and ego over time (10 Hz, t-1.9 .. t+4.0).
     for i in 0..meta.frame_times.len() {
         set_sim_time(rec, meta.frame_times[i]);
@@ -218,13 +250,13 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
             let st = &a.states[i];
             box_strip(&Pose2::new(st.x, st.y, st.heading), a.length, a.width)
         }).collect();
-        rec.log("bev/agents", &rerun::LineStrips2D::new(strips).with_colors([[80, 160, 255]]))?;
+        rec.log(at(root, "bev/agents"), &rerun::LineStrips2D::new(strips).with_colors([[80, 160, 255]]))?;
         let e = meta.ego_states[i].pose().compose(&Pose2::new(ego_dims::REAR_AXLE_TO_CENTER, 0.0, 0.0));
-        rec.log("bev/ego", &rerun::LineStrips2D::new([box_strip(&e, ego_dims::LENGTH, ego_dims::WIDTH)]).with_colors([[255, 255, 255]]))?;
+        rec.log(at(root, "bev/ego"), &rerun::LineStrips2D::new([box_strip(&e, ego_dims::LENGTH, ego_dims::WIDTH)]).with_colors([[255, 255, 255]]))?;
     }
     // Attention mask with labelled segment groups.
     let img = mask_image(&s.segments, s.prefix_len, 512);
-    rec.log_static("attention/mask", &rerun::EncodedImage::from_file_contents(png(&img)?).with_media_type(rerun::MediaType::PNG))?;
+    rec.log_static(at(root, "attention/mask"), &rerun::EncodedImage::from_file_contents(png(&img)?).with_media_type(rerun::MediaType::PNG))?;
     let scale = img.width() as f32 / s.segments.last().map(|x| x.end()).unwrap_or(1) as f32;
     let mut groups: Vec<(&str, usize, usize)> = Vec::new();
     for seg in &s.segments {
@@ -242,73 +274,98 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
         })
         .unzip();
     let labels: Vec<String> = groups.iter().map(|g| g.0.to_string()).collect();
-    rec.log_static("attention/mask/segments", &rerun::Boxes2D::from_centers_and_half_sizes(centers, halves).with_labels(labels))?;
-    rec.log_static("metrics/waypoint_l2", &rerun::SeriesLines::new().with_names(["waypoint L2 to GT (m)"]))?;
-    rec.log_static("metrics/frame_psnr", &rerun::SeriesLines::new().with_names(["predicted frame PSNR vs GT (dB)"]))?;
-    rec.log_static("metrics/codes_changed", &rerun::SeriesLines::new().with_names(["fraction of codes changed"]))?;
+    rec.log_static(at(root, "attention/mask/segments"), &rerun::Boxes2D::from_centers_and_half_sizes(centers, halves).with_labels(labels))?;
+    rec.log_static(at(root, "metrics/waypoint_l2"), &rerun::SeriesLines::new().with_names(["waypoint L2 to GT (m)"]))?;
+    rec.log_static(at(root, "metrics/frame_psnr"), &rerun::SeriesLines::new().with_names(["predicted frame PSNR vs GT (dB)"]))?;
+    rec.log_static(at(root, "metrics/codes_changed"), &rerun::SeriesLines::new().with_names(["fraction of codes changed"]))?;
     rec.set_time_sequence("step", 0);
     set_sim_time(rec, 0.0);
     let (rows, cols) = s.dynamic_grid;
-    rec.log("prediction/codes", &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.current_codes, &vec![false; rows * cols], rows, cols, 24))?).with_media_type(rerun::MediaType::PNG))?;
-    rec.log("log", &rerun::TextLog::new("step 0: prefill over the prompt, history and the current frame").with_level(rerun::TextLogLevel::INFO))?;
+    rec.log(at(root, "prediction/codes"), &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.current_codes, &vec![false; rows * cols], rows, cols, 24))?).with_media_type(rerun::MediaType::PNG))?;
+    rec.log(at(root, "log"), &rerun::TextLog::new("step 0: prefill over the prompt, history and the current frame").with_level(rerun::TextLogLevel::INFO))?;
     Ok(())
 }
 
-fn log_step(rec: &RecordingStream, s: &StepRecord, dynamic_grid: (usize, usize), scene: &Scene, pred_path: &mut Vec<[f32; 2]>, pred_px: &mut Vec<[f32; 2]>) -> Result<()> {
+fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> Result<()> {
+    let root = branch.setup.root.as_str();
+    let dynamic_grid = branch.setup.dynamic_grid;
+    let scene = &branch.setup.scene;
+    let (pred_path, pred_px) = (&mut branch.pred_path, &mut branch.pred_px);
     let k = s.out.step;
     rec.set_time_sequence("step", k as i64);
     set_sim_time(rec, 0.5 * k as f64);
-    rec.log("prediction/frame", &rerun::EncodedImage::from_file_contents(jpeg(&s.predicted)?).with_media_type(rerun::MediaType::JPEG))?;
-    rec.log("prediction/ground_truth", &rerun::EncodedImage::from_file_contents(jpeg(&s.ground_truth)?).with_media_type(rerun::MediaType::JPEG))?;
+    rec.log(at(root, "prediction/frame"), &rerun::EncodedImage::from_file_contents(jpeg(&s.predicted)?).with_media_type(rerun::MediaType::JPEG))?;
+    rec.log(at(root, "prediction/ground_truth"), &rerun::EncodedImage::from_file_contents(jpeg(&s.ground_truth)?).with_media_type(rerun::MediaType::JPEG))?;
     let (rows, cols) = dynamic_grid;
-    rec.log("prediction/codes", &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.codes, &s.changed, rows, cols, 24))?).with_media_type(rerun::MediaType::PNG))?;
+    rec.log(at(root, "prediction/codes"), &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.codes, &s.changed, rows, cols, 24))?).with_media_type(rerun::MediaType::PNG))?;
     let w = s.out.waypoints[0];
     pred_path.push(bev(w[0] as f64, w[1] as f64));
-    rec.log("bev/waypoints/predicted", &rerun::Points2D::new(pred_path.clone()).with_colors([PRED_COLOR]).with_radii([0.5]))?;
+    rec.log(at(root, "bev/waypoints/predicted"), &rerun::Points2D::new(pred_path.clone()).with_colors([PRED_COLOR]).with_radii([0.5]))?;
     let meta = &scene.meta;
     if let Some((u, v, _)) = meta.camera.project_world_point(&meta.ego_states[CURRENT].pose(), w[0] as f64, w[1] as f64, 0.0) {
         pred_px.push([u as f32, v as f32]);
     }
-    rec.log("camera/context/image/waypoints/predicted", &rerun::Points2D::new(pred_px.clone()).with_colors([PRED_COLOR]).with_radii([3.0]))?;
-    rec.log("metrics/waypoint_l2", &rerun::Scalars::single(s.l2))?;
-    rec.log("metrics/frame_psnr", &rerun::Scalars::single(s.psnr))?;
+    rec.log(at(root, "camera/context/image/waypoints/predicted"), &rerun::Points2D::new(pred_px.clone()).with_colors([PRED_COLOR]).with_radii([3.0]))?;
+    rec.log(at(root, "metrics/waypoint_l2"), &rerun::Scalars::single(s.l2))?;
+    rec.log(at(root, "metrics/frame_psnr"), &rerun::Scalars::single(s.psnr))?;
     let frac = s.changed.iter().filter(|&&c| c).count() as f64 / s.changed.len().max(1) as f64;
-    rec.log("metrics/codes_changed", &rerun::Scalars::single(frac))?;
-    rec.log("timing/frame_pass_ms", &rerun::Scalars::single(s.out.frame_pass.as_secs_f64() * 1e3))?;
-    rec.log("timing/action_pass_ms", &rerun::Scalars::single(s.out.action_pass.as_secs_f64() * 1e3))?;
-    rec.log("timing/decode_ms", &rerun::Scalars::single(s.decode_time.as_secs_f64() * 1e3))?;
+    rec.log(at(root, "metrics/codes_changed"), &rerun::Scalars::single(frac))?;
+    rec.log(at(root, "timing/frame_pass_ms"), &rerun::Scalars::single(s.out.frame_pass.as_secs_f64() * 1e3))?;
+    rec.log(at(root, "timing/action_pass_ms"), &rerun::Scalars::single(s.out.action_pass.as_secs_f64() * 1e3))?;
+    rec.log(at(root, "timing/decode_ms"), &rerun::Scalars::single(s.decode_time.as_secs_f64() * 1e3))?;
     let mean_entropy = s.out.logits.entropy.iter().sum::<f32>() / s.out.logits.entropy.len().max(1) as f32;
-    rec.log("metrics/code_entropy", &rerun::Scalars::single(mean_entropy as f64))?;
+    rec.log(at(root, "metrics/code_entropy"), &rerun::Scalars::single(mean_entropy as f64))?;
     for (g, share) in &s.attention_groups {
-        rec.log(format!("attention/action_query/{}", g.replace(' ', "_")), &rerun::Scalars::single(*share as f64))?;
+        rec.log(at(root, &format!("attention/action_query/{}", g.replace(' ', "_"))), &rerun::Scalars::single(*share as f64))?;
     }
     let line = format!(
         "step {k}: waypoint ({:.2}, {:.2}, {:.3}) vs GT ({:.2}, {:.2}), L2 {:.2} m; frame PSNR {:.1} dB, {:.0}% codes changed, entropy {:.2}; frame pass {:.1} ms, action pass {:.1} ms",
         w[0], w[1], w[2], s.gt_waypoint.x, s.gt_waypoint.y, s.l2, s.psnr, frac * 100.0, mean_entropy,
         s.out.frame_pass.as_secs_f64() * 1e3, s.out.action_pass.as_secs_f64() * 1e3
     );
-    rec.log("log", &rerun::TextLog::new(line).with_level(rerun::TextLogLevel::INFO))?;
+    rec.log(at(root, "log"), &rerun::TextLog::new(line).with_level(rerun::TextLogLevel::INFO))?;
+    Ok(())
+}
+
+/// What the recorder keeps per branch between steps.
+struct BranchState {
+    setup: Box<Setup>,
+    pred_path: Vec<[f32; 2]>,
+    pred_px: Vec<[f32; 2]>,
+}
+
+fn log_divergence(rec: &RecordingStream, d: &Divergence) -> Result<()> {
+    rec.set_time_sequence("step", d.step as i64);
+    set_sim_time(rec, 0.5 * d.step as f64);
+    rec.log("compare/waypoint_distance", &rerun::Scalars::single(d.waypoint_distance))?;
+    rec.log("compare/codes_differ", &rerun::Scalars::single(d.codes_differ))?;
     Ok(())
 }
 
 /// Consumes messages until `Finished` or the sender hangs up. Returns steps recorded.
 pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
-    let mut setup: Option<Box<Setup>> = None;
+    let mut branches: Vec<BranchState> = Vec::new();
     let mut steps = 0;
-    let (mut pred_path, mut pred_px) = (Vec::new(), Vec::new());
     for msg in rx {
         match msg {
             RecordMsg::Setup(s) => {
                 log_setup(rec, &s)?;
-                setup = Some(s);
+                if s.branch == 1 {
+                    rec.log_static("compare/waypoint_distance", &rerun::SeriesLines::new().with_names(["distance between the branches' waypoints (m)"]))?;
+                    rec.log_static("compare/codes_differ", &rerun::SeriesLines::new().with_names(["fraction of predicted codes that differ"]))?;
+                }
+                branches.push(BranchState { setup: s, pred_path: Vec::new(), pred_px: Vec::new() });
             }
-            RecordMsg::Step(s) => {
-                let st = setup.as_ref().ok_or_else(|| anyhow::anyhow!("step before setup"))?;
-                log_step(rec, &s, st.dynamic_grid, &st.scene, &mut pred_path, &mut pred_px)?;
+            RecordMsg::Step { branch, record } => {
+                let st = branches.get_mut(branch).ok_or_else(|| anyhow::anyhow!("step for branch {branch} before its setup"))?;
+                log_step(rec, &record, st)?;
                 steps += 1;
             }
+            RecordMsg::Divergence(d) => log_divergence(rec, &d)?,
             RecordMsg::Finished { note } => {
-                rec.log("log", &rerun::TextLog::new(note).with_level(rerun::TextLogLevel::INFO))?;
+                for b in &branches {
+                    rec.log(at(&b.setup.root, "log"), &rerun::TextLog::new(note.clone()).with_level(rerun::TextLogLevel::INFO))?;
+                }
                 break;
             }
         }
@@ -316,26 +373,42 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
     Ok(steps)
 }
 
-/// The default layout: camera, prediction vs GT, depth, BEV, attention, plots, log.
-pub fn blueprint() -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, TextLogView, TimeSeriesView, Vertical};
-    Blueprint::new(Vertical::new([
+/// One branch's views: camera, prediction vs GT, depth, BEV, attention, plots, log.
+fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
+    use rerun::blueprint::{ContainerLike, Grid, Horizontal, Spatial2DView, TextLogView, TimeSeriesView, Vertical};
+    let name = |n: &str| if root.is_empty() { n.to_string() } else { format!("{root}: {n}") };
+    ContainerLike::from(Vertical::new([
         ContainerLike::from(Horizontal::new([
-            Spatial2DView::new("camera history").with_origin("camera/context").into(),
-            Spatial2DView::new("predicted frame").with_origin("prediction/frame").into(),
-            Spatial2DView::new("ground truth").with_origin("prediction/ground_truth").into(),
-            Spatial2DView::new("depth").with_origin("camera/dynamic").into(),
+            Spatial2DView::new(name("camera history")).with_origin(at(root, "camera/context")).into(),
+            Spatial2DView::new(name("predicted frame")).with_origin(at(root, "prediction/frame")).into(),
+            Spatial2DView::new(name("ground truth")).with_origin(at(root, "prediction/ground_truth")).into(),
+            Spatial2DView::new(name("depth")).with_origin(at(root, "camera/dynamic")).into(),
         ])),
         ContainerLike::from(Horizontal::new([
-            Spatial2DView::new("BEV").with_origin("bev").into(),
-            Spatial2DView::new("attention mask").with_origin("attention/mask").into(),
-            Spatial2DView::new("predicted codes").with_origin("prediction/codes").into(),
+            Spatial2DView::new(name("BEV")).with_origin(at(root, "bev")).into(),
+            Spatial2DView::new(name("attention mask")).with_origin(at(root, "attention/mask")).into(),
+            Spatial2DView::new(name("predicted codes")).with_origin(at(root, "prediction/codes")).into(),
             ContainerLike::from(Grid::new([
-                TimeSeriesView::new("metrics").with_origin("metrics").into(),
-                TimeSeriesView::new("action-query attention").with_origin("attention/action_query").into(),
-                TimeSeriesView::new("timing").with_origin("timing").into(),
-                TextLogView::new("log").with_origin("log").into(),
+                TimeSeriesView::new(name("metrics")).with_origin(at(root, "metrics")).into(),
+                TimeSeriesView::new(name("action-query attention")).with_origin(at(root, "attention/action_query")).into(),
+                TimeSeriesView::new(name("timing")).with_origin(at(root, "timing")).into(),
+                TextLogView::new(name("log")).with_origin(at(root, "log")).into(),
             ])),
         ])),
     ]))
+}
+
+/// The default layout: one branch's views, or the branches side by side with the divergence
+/// plots below.
+pub fn blueprint(roots: &[String]) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{Blueprint, ContainerLike, Horizontal, TimeSeriesView, Vertical};
+    match roots {
+        [one] => Blueprint::new(branch_views(one)),
+        many => Blueprint::new(Vertical::new([
+            ContainerLike::from(Horizontal::new(many.iter().map(|r| branch_views(r)).collect::<Vec<_>>())),
+            ContainerLike::from(Horizontal::new([
+                TimeSeriesView::new("divergence between branches").with_origin("compare").into(),
+            ])),
+        ])),
+    }
 }

@@ -1,18 +1,19 @@
-//! A recording session: the model steps on its own thread and sends events over a bounded
+//! A recording session: the model steps on this thread and sends events over a bounded
 //! channel; the recorder thread logs them. Output goes to `<out>.partial` and is renamed to
-//! `<out>` only once the recording is complete and flushed.
+//! `<out>` only once the recording is complete and flushed. A session runs one branch, or
+//! several in lockstep (`compare`), each under its own entity root.
 
 use crate::codec::{DecodeContext, FrameCodec, TokenizerChoice};
 use crate::pipeline::{self, Prepared, Provenance};
-use uniworld_model::depth::DepthMode;
-use crate::recorder::{self, RecordMsg, Setup, StepRecord};
+use crate::recorder::{self, Divergence, RecordMsg, Setup, StepRecord};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use uniworld_model::vla::rollout::RolloutOptions;
+use uniworld_model::depth::DepthMode;
+use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
-use uniworld_model::world::scene::Scene;
+use uniworld_model::world::scene::{Command, Scene};
 
 /// Set by Ctrl-C: finish the current pair, flush, close a valid file.
 pub static STOP: AtomicBool = AtomicBool::new(false);
@@ -21,14 +22,34 @@ pub static STOP: AtomicBool = AtomicBool::new(false);
 pub enum Pace {
     /// Run every pair.
     Run,
-    /// Call back after each pair; `false` stops.
+    /// Call back after each pair (first branch's record); `false` stops.
     Interactive(Box<dyn FnMut(&StepRecord) -> bool + Send>),
 }
 
-pub struct SessionSpec<'a> {
+/// One rollout of the session: which weights, which depth mode, which command.
+#[derive(Debug, Clone, Default)]
+pub struct BranchSpec {
+    /// Entity root of this branch ("" = the top level, for single rollouts).
+    pub root: String,
+    pub checkpoint: Option<PathBuf>,
+    /// `None` = paper when the model has a depth encoder and the scene has depth, else off.
+    pub depth: Option<DepthMode>,
+    /// Overrides the scene's driving command in the ego feature.
+    pub command: Option<Command>,
+}
+
+/// Live viewing in addition to the file.
+#[derive(Debug, Clone, Default)]
+pub struct Live {
+    /// Serve gRPC on this address (`rerun --connect rerun+http://ADDR/proxy`).
+    pub serve: Option<String>,
+    /// Stream to a running viewer at this address or URL.
+    pub connect: Option<String>,
+}
+
+pub struct SessionSpec {
     pub scene: Arc<Scene>,
     pub config: Config,
-    pub checkpoint: Option<&'a Path>,
     pub seed: u64,
     pub out: PathBuf,
     pub force: bool,
@@ -39,8 +60,10 @@ pub struct SessionSpec<'a> {
     pub scene_source: String,
     pub tokenizer: TokenizerChoice,
     pub decode: DecodeContext,
-    /// `None` = paper mode when the model has a depth encoder and the scene has depth, else off.
-    pub depth: Option<DepthMode>,
+    pub branches: Vec<BranchSpec>,
+    pub live: Live,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
 }
 
 pub struct SessionResult {
@@ -75,7 +98,7 @@ pub fn partial_path(out: &Path) -> PathBuf {
     PathBuf::from(p)
 }
 
-/// The depth mode a session runs: an explicit request must be satisfiable; the default
+/// The depth mode a branch runs: an explicit request must be satisfiable; the default
 /// follows what the model and scene offer.
 pub fn resolve_depth(requested: Option<DepthMode>, model: &UniWorldVla, scene: &Scene) -> Result<DepthMode> {
     let scene_has_depth = scene.frames.iter().all(|f| !f.depth.is_empty());
@@ -95,40 +118,101 @@ fn depth_note(mode: DepthMode) -> String {
     }
 }
 
-fn properties(spec: &SessionSpec, prov: &Provenance, codec: &FrameCodec, depth: DepthMode) -> Vec<(String, String)> {
-    let (tokenizer, decoding) = codec.describe();
-    vec![
-        ("checkpoint".into(), prov.checkpoint.clone()),
-        ("checkpoint_sha256".into(), prov.sha256.clone()),
-        ("weights".into(), if prov.random_init { "RANDOM (untrained) weights: frames and waypoints are noise".into() } else { "checkpoint".into() }),
-        ("config".into(), serde_json::to_string(&spec.config).unwrap_or_default()),
-        ("seed".into(), spec.seed.to_string()),
-        ("scheme".into(), "E (2 Hz aligned interleaving)".into()),
-        ("depth_mode".into(), depth_note(depth)),
-        ("frame_decoding".into(), decoding),
-        ("tokenizer".into(), tokenizer),
-        ("scene".into(), spec.scene_source.clone()),
-        ("uniworld_version".into(), env!("CARGO_PKG_VERSION").into()),
-        ("rerun_version".into(), "0.36".into()),
-    ]
+/// A branch ready to roll out.
+struct Branch {
+    spec: BranchSpec,
+    model: Arc<UniWorldVla>,
+    prov: Provenance,
+    depth: DepthMode,
+    prepared: Prepared,
 }
 
-/// Runs one rollout of `spec.scene`, recording it unless `spec.record` is false.
+impl Branch {
+    fn properties(&self, spec: &SessionSpec, codec: &FrameCodec) -> Vec<(String, String)> {
+        let (tokenizer, decoding) = codec.describe();
+        let p = |k: &str| if self.spec.root.is_empty() { k.to_string() } else { format!("{}.{k}", self.spec.root) };
+        let command = self.spec.command.map(|c| format!("{c:?} (overridden)")).unwrap_or_else(|| format!("{:?} (scene)", spec.scene.meta.ego_status.driving_command));
+        let mut v = vec![
+            (p("checkpoint"), self.prov.checkpoint.clone()),
+            (p("checkpoint_sha256"), self.prov.sha256.clone()),
+            (p("weights"), if self.prov.random_init { "RANDOM (untrained) weights: frames and waypoints are noise".into() } else { "checkpoint".into() }),
+            (p("depth_mode"), depth_note(self.depth)),
+            (p("driving_command"), command),
+        ];
+        if self.spec.root.is_empty() || spec.branches.first().is_some_and(|b| b.root == self.spec.root) {
+            v.extend([
+                ("config".into(), serde_json::to_string(&spec.config).unwrap_or_default()),
+                ("seed".into(), spec.seed.to_string()),
+                ("scheme".into(), "E (2 Hz aligned interleaving)".into()),
+                ("frame_decoding".into(), decoding),
+                ("tokenizer".into(), tokenizer),
+                ("scene".into(), spec.scene_source.clone()),
+                ("uniworld_version".into(), env!("CARGO_PKG_VERSION").into()),
+                ("rerun_version".into(), "0.36".into()),
+            ]);
+        }
+        v
+    }
+}
+
+/// The recording's sinks: the `.partial` file, plus a gRPC server and/or a viewer connection.
+fn open_stream(spec: &SessionSpec, partial: &Path, blueprint: rerun::blueprint::Blueprint) -> Result<rerun::RecordingStream> {
+    use rerun::sink::LogSink;
+    let mut sinks: Vec<Box<dyn LogSink>> = vec![Box::new(rerun::sink::FileSink::new(partial).with_context(|| format!("{}: cannot create recording", partial.display()))?)];
+    if let Some(addr) = &spec.live.serve {
+        let (ip, port) = addr.rsplit_once(':').with_context(|| format!("--serve {addr}: expected IP:PORT"))?;
+        let port: u16 = port.parse().with_context(|| format!("--serve {addr}: bad port"))?;
+        let server = rerun::grpc_server::GrpcServerSink::new(ip, port, rerun::ServerOptions { memory_limit: rerun::MemoryLimit::from_fraction_of_total(0.25), ..Default::default() })
+            .with_context(|| format!("--serve {addr}: not an IP:PORT address"))?;
+        eprintln!("serving the recording live: on your laptop run `rerun --connect {}` (through `ssh -L {port}:localhost:{port} HOST` if remote)", server.uri());
+        sinks.push(Box::new(server));
+    }
+    if let Some(target) = &spec.live.connect {
+        let url = if target.contains("://") { target.clone() } else { format!("rerun+http://{target}/proxy") };
+        let uri = match url.parse::<rerun::external::re_uri::RedapUri>() {
+            Ok(rerun::external::re_uri::RedapUri::Proxy(u)) => u,
+            _ => bail!("--connect {target}: expected HOST:PORT or rerun+http://HOST:PORT/proxy"),
+        };
+        sinks.push(Box::new(rerun::sink::GrpcSink::new(uri)));
+    }
+    Ok(rerun::RecordingStreamBuilder::new("uniworld").recording_id(format!("uniworld-{}-{}", spec.scene.meta.name, spec.seed)).with_blueprint(blueprint).set_sinks(sinks)?)
+}
+
+/// Runs the session's branches of `spec.scene`, recording them unless `spec.record` is false.
 pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
+    if spec.branches.is_empty() {
+        bail!("a session needs at least one branch");
+    }
     let partial = if spec.record { Some(check_output(&spec.out, spec.force)?) } else { None };
-    let (model, prov) = pipeline::load(&spec.config, spec.checkpoint, spec.seed, candle_core::DType::F32)?;
-    let depth = resolve_depth(spec.depth, &model, &spec.scene)?;
     let mut codec = FrameCodec::load(&spec.tokenizer, &spec.config, spec.seed, spec.decode)?;
-    let prepared = pipeline::prepare(&spec.scene, &spec.config, &mut codec, depth)?;
-    let result = (|| -> Result<SessionResult> {
+    let mut branches: Vec<Branch> = Vec::new();
+    let mut shared: Option<Prepared> = None;
+    for b in &spec.branches {
+        // Branches with the same checkpoint share one model.
+        let loaded = branches.iter().find(|o| o.spec.checkpoint == b.checkpoint).map(|o| (o.model.clone(), o.prov.clone()));
+        let (model, prov) = match loaded {
+            Some(m) => m,
+            None => {
+                let (m, p) = pipeline::load(&spec.config, b.checkpoint.as_deref(), spec.seed, candle_core::DType::F32)?;
+                (Arc::new(m), p)
+            }
+        };
+        let depth = resolve_depth(b.depth, &model, &spec.scene)?;
+        let base = match &shared {
+            Some(p) if depth.needs_depth() == p.context_depth.is_some() => p.clone(),
+            _ => pipeline::prepare(&spec.scene, &spec.config, &mut codec, depth)?,
+        };
+        shared.get_or_insert_with(|| base.clone());
+        let prepared = match b.command {
+            Some(c) => base.with_command(c)?,
+            None => base,
+        };
+        branches.push(Branch { spec: b.clone(), model, prov, depth, prepared });
+    }
+    let roots: Vec<String> = branches.iter().map(|b| b.spec.root.clone()).collect();
+    let result = (|| -> Result<(SessionResult, Option<rerun::RecordingStream>)> {
         let rec = match &partial {
-            Some(p) => Some(
-                rerun::RecordingStreamBuilder::new("uniworld")
-                    .recording_id(format!("uniworld-{}-{}", spec.scene.meta.name, spec.seed))
-                    .with_blueprint(recorder::blueprint())
-                    .save(p)
-                    .with_context(|| format!("{}: cannot create recording", p.display()))?,
-            ),
+            Some(p) => Some(open_stream(&spec, p, recorder::blueprint(&roots))?),
             None => None,
         };
         let (tx, rx) = crossbeam_channel::bounded::<RecordMsg>(4);
@@ -136,19 +220,22 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
         if let Some(rec) = &rec {
             rec.send_recording_name(format!("uniworld {} seed {}", spec.scene.meta.name, spec.seed))?;
         }
-        let setup = Setup {
-            scene: spec.scene.clone(),
-            segments: prepared.sequence.segments.clone(),
-            prefix_len: prepared.sequence.prefix_len(),
-            properties: properties(&spec, &prov, &codec, depth),
-            dynamic_grid: spec.config.layout.dynamic_grid,
-            current_codes: prepared.history.current_dynamic.clone(),
-            dynamic_frames: prepared.dynamic_frames.clone(),
-        };
         let send = |m: RecordMsg| if spec.record { tx.send(m).map_err(|_| anyhow::anyhow!("recorder stopped")) } else { Ok(()) };
-        send(RecordMsg::Setup(Box::new(setup)))?;
+        for (i, b) in branches.iter().enumerate() {
+            send(RecordMsg::Setup(Box::new(Setup {
+                branch: i,
+                root: b.spec.root.clone(),
+                scene: spec.scene.clone(),
+                segments: b.prepared.sequence.segments.clone(),
+                prefix_len: b.prepared.sequence.prefix_len(),
+                properties: b.properties(&spec, &codec),
+                dynamic_grid: spec.config.layout.dynamic_grid,
+                current_codes: b.prepared.history.current_dynamic.clone(),
+                dynamic_frames: b.prepared.dynamic_frames.clone(),
+            })))?;
+        }
         let t0 = std::time::Instant::now();
-        let (steps, stopped) = step_loop(&model, &spec.scene, &prepared, &mut codec, depth, &mut spec.pace, &send)?;
+        let (steps, stopped) = step_loop(&branches, &spec.scene, &mut codec, &mut spec.pace, spec.progress, &send)?;
         let rollout_seconds = t0.elapsed().as_secs_f64();
         let note = if stopped { format!("stopped after {steps} of {} pairs", spec.config.layout.actions) } else { format!("rollout complete: {steps} pairs") };
         send(RecordMsg::Finished { note })?;
@@ -156,20 +243,28 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
         if let Some(h) = recorder_thread {
             h.join().map_err(|_| anyhow::anyhow!("recorder thread panicked"))??;
         }
-        if let Some(rec) = rec {
+        if let Some(rec) = &rec {
             rec.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the recording: {e}"))?;
-            drop(rec);
         }
-        Ok(SessionResult { steps, out: None, rollout_seconds, bytes: 0, stopped_early: stopped })
+        Ok((SessionResult { steps, out: None, rollout_seconds, bytes: 0, stopped_early: stopped }, rec))
     })();
     match (result, partial) {
-        (Ok(mut r), Some(p)) => {
+        (Ok((mut r, rec)), Some(p)) => {
             std::fs::rename(&p, &spec.out).with_context(|| format!("renaming {} to {}", p.display(), spec.out.display()))?;
             r.bytes = std::fs::metadata(&spec.out).map(|m| m.len()).unwrap_or(0);
             r.out = Some(spec.out.clone());
+            if spec.live.serve.is_some() {
+                // The server lives as long as the stream: keep serving until Ctrl-C.
+                eprintln!("{} written; still serving it live, press Ctrl-C to stop", spec.out.display());
+                STOP.store(false, Ordering::SeqCst);
+                while !STOP.load(Ordering::SeqCst) {
+                    std::thread::sleep(std::time::Duration::from_millis(200));
+                }
+            }
+            drop(rec);
             Ok(r)
         }
-        (Ok(r), None) => Ok(r),
+        (Ok((r, _)), None) => Ok(r),
         (Err(e), p) => {
             if let Some(p) = p {
                 let _ = std::fs::remove_file(&p);
@@ -179,42 +274,63 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn step_loop(model: &UniWorldVla, scene: &Scene, prep: &Prepared, codec: &mut FrameCodec, depth: DepthMode, pace: &mut Pace, send: &dyn Fn(RecordMsg) -> Result<()>) -> Result<(usize, bool)> {
-    let cfg = &model.config;
-    let opts = RolloutOptions { capture_attention: true, ..Default::default() };
-    let mut roll = pipeline::start_rollout(model, prep, depth, opts)?;
+/// One branch's next pair, decoded and measured against the ground truth.
+fn next_record(roll: &mut Rollout, b: &Branch, scene: &Scene, codec: &mut FrameCodec, prev_codes: &[u32]) -> Result<StepRecord> {
+    let cfg = &b.model.config;
     let t = cfg.tokens();
-    let now = scene.meta.current_frame;
-    let mut prev_codes = prep.history.current_dynamic.clone();
+    let out = roll.step()?;
+    let k = out.step;
+    let codes: Vec<u32> = out.frame_ids[0][1..out.frame_ids[0].len() - 1].iter().map(|&id| t.dynamic_code(id)).collect();
+    let changed: Vec<bool> = codes.iter().zip(prev_codes).map(|(a, b)| a != b).collect();
+    let decode_start = std::time::Instant::now();
+    let predicted = codec.decode(scene, k, &codes, cfg)?;
+    let decode_time = decode_start.elapsed();
+    let ground_truth = b.prepared.dynamic_frames[scene.meta.current_frame + 5 * k].rgb.clone();
+    let gt_waypoint = scene.meta.waypoints[k - 1];
+    let wp = out.waypoints[0];
+    let l2 = ((wp[0] as f64 - gt_waypoint.x).powi(2) + (wp[1] as f64 - gt_waypoint.y).powi(2)).sqrt();
+    let attention_groups = out.attention.as_ref().map(|a| recorder::attention_by_group(a, &b.prepared.sequence.segments, b.prepared.sequence.prefix_len())).unwrap_or_default();
+    Ok(StepRecord { psnr: recorder::psnr(&predicted, &ground_truth), decode_time, predicted, ground_truth, codes, changed, gt_waypoint, l2, attention_groups, out })
+}
+
+fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &mut Pace, progress: bool, send: &dyn Fn(RecordMsg) -> Result<()>) -> Result<(usize, bool)> {
+    let actions = branches[0].model.config.layout.actions;
+    let opts = RolloutOptions { capture_attention: true, ..Default::default() };
+    let bar = if progress { indicatif::ProgressBar::new((actions * branches.len()) as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} passes  {elapsed_precise}").expect("valid template").progress_chars("=> "));
+    bar.set_message("prefill");
+    let mut rolls: Vec<Rollout> = branches.iter().map(|b| pipeline::start_rollout(&b.model, &b.prepared, b.depth, opts)).collect::<Result<_>>()?;
+    let mut prev: Vec<Vec<u32>> = branches.iter().map(|b| b.prepared.history.current_dynamic.clone()).collect();
     let mut steps = 0;
-    while !roll.is_done() {
+    while !rolls[0].is_done() {
         if STOP.load(Ordering::SeqCst) {
+            bar.abandon_with_message("stopped");
             return Ok((steps, true));
         }
-        let out = roll.step()?;
-        let k = out.step;
-        let codes: Vec<u32> = out.frame_ids[0][1..out.frame_ids[0].len() - 1].iter().map(|&id| t.dynamic_code(id)).collect();
-        let changed: Vec<bool> = codes.iter().zip(&prev_codes).map(|(a, b)| a != b).collect();
-        let decode_start = std::time::Instant::now();
-        let predicted = codec.decode(scene, k, &codes, cfg)?;
-        let decode_time = decode_start.elapsed();
-        let ground_truth = prep.dynamic_frames[now + 5 * k].rgb.clone();
-        let gt_w = scene.meta.waypoints[k - 1];
-        let wp = out.waypoints[0];
-        let l2 = ((wp[0] as f64 - gt_w.x).powi(2) + (wp[1] as f64 - gt_w.y).powi(2)).sqrt();
-        let attention_groups = out.attention.as_ref().map(|a| recorder::attention_by_group(a, &prep.sequence.segments, prep.sequence.prefix_len())).unwrap_or_default();
-        let rec = StepRecord { psnr: recorder::psnr(&predicted, &ground_truth), decode_time, predicted, ground_truth, codes: codes.clone(), changed, gt_waypoint: gt_w, l2, attention_groups, out };
-        prev_codes = codes;
+        let mut records = Vec::with_capacity(branches.len());
+        for (i, (roll, b)) in rolls.iter_mut().zip(branches).enumerate() {
+            bar.set_message(format!("pair {}", steps + 1));
+            let r = next_record(roll, b, scene, codec, &prev[i])?;
+            prev[i] = r.codes.clone();
+            bar.inc(1);
+            records.push(r);
+        }
         steps += 1;
         let go_on = match pace {
             Pace::Run => true,
-            Pace::Interactive(f) => f(&rec),
+            Pace::Interactive(f) => f(&records[0]),
         };
-        send(RecordMsg::Step(Box::new(rec)))?;
+        if records.len() >= 2 {
+            send(RecordMsg::Divergence(Divergence::between(&records[0], &records[1])))?;
+        }
+        for (i, r) in records.into_iter().enumerate() {
+            send(RecordMsg::Step { branch: i, record: Box::new(r) })?;
+        }
         if !go_on {
-            return Ok((steps, steps < cfg.layout.actions));
+            bar.abandon_with_message("stopped");
+            return Ok((steps, steps < actions));
         }
     }
+    bar.finish_with_message("done");
     Ok((steps, false))
 }
