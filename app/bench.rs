@@ -48,3 +48,50 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize) -> Result<String> 
 fn rayon_threads() -> String {
     std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| std::thread::available_parallelism().map(|n| n.to_string()).unwrap_or_else(|_| "?".into()))
 }
+
+/// Recorder overhead: the same demo rollout with and without recording, alternated `reps`
+/// times in one run; medians, their ratio, and `.rrd` bytes per step.
+pub fn recording_overhead(cfg: &Config, reps: usize) -> Result<String> {
+    use crate::session::{self, BranchSpec, Pace, SessionSpec};
+    let scene = std::sync::Arc::new(uniworld_model::world::generate(0));
+    let dir = std::env::temp_dir().join(format!("uniworld-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let once = |record: bool, i: usize| -> Result<session::SessionResult> {
+        session::run(SessionSpec {
+            scene: scene.clone(),
+            config: cfg.clone(),
+            seed: 0,
+            out: dir.join(format!("run{i}.rrd")),
+            force: true,
+            pace: Pace::Run,
+            record,
+            scene_source: "bench".into(),
+            tokenizer: crate::codec::TokenizerChoice::Placeholder,
+            decode: crate::codec::DecodeContext::Causal,
+            branches: vec![BranchSpec::default()],
+            live: Default::default(),
+            progress: false,
+        })
+    };
+    let (mut with, mut without, mut bytes) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..reps.max(1) {
+        without.push(once(false, i)?.rollout_seconds);
+        let r = once(true, i)?;
+        with.push(r.rollout_seconds);
+        bytes.push(r.bytes as f64 / r.steps.max(1) as f64);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (a, b, per_step) = (med(&mut without), med(&mut with), med(&mut bytes));
+    Ok(format!(
+        "recording overhead, preset {}, median of {reps}: rollout {a:.3} s without recording, {b:.3} s with -> x{:.3} ({:+.1} %); {:.0} KiB per step, {:.2} MB per 8-step rollout\n",
+        cfg.name,
+        b / a,
+        (b / a - 1.0) * 100.0,
+        per_step / 1024.0,
+        per_step * 8.0 / 1e6
+    ))
+}

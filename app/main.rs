@@ -209,9 +209,12 @@ enum Command {
         /// Time the MagVIT-v2 tokenizer of this preset (small, released) instead of the backbone.
         #[arg(long)]
         tokenizer: Option<String>,
-        /// Repetitions per tokenizer timing (median reported).
+        /// Repetitions per tokenizer or recording timing (median reported).
         #[arg(long, default_value_t = 3)]
         reps: usize,
+        /// Measure the recorder's overhead (rollout with vs without recording) and bytes per step.
+        #[arg(long)]
+        recording: bool,
     },
     /// Checkpoint tools.
     Checkpoint {
@@ -398,6 +401,11 @@ fn main() -> Result<()> {
                 bail!("{failed} of {} fixtures failed", reports.len());
             }
             println!("{} fixtures passed", reports.len());
+            Ok(())
+        }
+        Command::Bench { preset, recording: true, reps, .. } => {
+            let cfg = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
+            print!("{}", uniworld::bench::recording_overhead(&cfg, reps)?);
             Ok(())
         }
         Command::Bench { tokenizer: Some(t), reps, .. } => {

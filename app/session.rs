@@ -156,10 +156,20 @@ impl Branch {
 }
 
 /// The recording's sinks: the `.partial` file, plus a gRPC server and/or a viewer connection.
-fn open_stream(spec: &SessionSpec, partial: &Path, blueprint: rerun::blueprint::Blueprint) -> Result<rerun::RecordingStream> {
+/// Nice the calling thread (Linux: per thread) so the recorder never competes with the model.
+fn lower_thread_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority on the calling thread's id only changes its scheduling priority.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+    }
+}
+
+fn open_stream(recording_id: &str, live: &Live, partial: &Path, blueprint: rerun::blueprint::Blueprint) -> Result<rerun::RecordingStream> {
     use rerun::sink::LogSink;
     let mut sinks: Vec<Box<dyn LogSink>> = vec![Box::new(rerun::sink::FileSink::new(partial).with_context(|| format!("{}: cannot create recording", partial.display()))?)];
-    if let Some(addr) = &spec.live.serve {
+    if let Some(addr) = &live.serve {
         let (ip, port) = addr.rsplit_once(':').with_context(|| format!("--serve {addr}: expected IP:PORT"))?;
         let port: u16 = port.parse().with_context(|| format!("--serve {addr}: bad port"))?;
         let server = rerun::grpc_server::GrpcServerSink::new(ip, port, rerun::ServerOptions { memory_limit: rerun::MemoryLimit::from_fraction_of_total(0.25), ..Default::default() })
@@ -167,7 +177,7 @@ fn open_stream(spec: &SessionSpec, partial: &Path, blueprint: rerun::blueprint::
         eprintln!("serving the recording live: on your laptop run `rerun --connect {}` (through `ssh -L {port}:localhost:{port} HOST` if remote)", server.uri());
         sinks.push(Box::new(server));
     }
-    if let Some(target) = &spec.live.connect {
+    if let Some(target) = &live.connect {
         let url = if target.contains("://") { target.clone() } else { format!("rerun+http://{target}/proxy") };
         let uri = match url.parse::<rerun::external::re_uri::RedapUri>() {
             Ok(rerun::external::re_uri::RedapUri::Proxy(u)) => u,
@@ -175,7 +185,7 @@ fn open_stream(spec: &SessionSpec, partial: &Path, blueprint: rerun::blueprint::
         };
         sinks.push(Box::new(rerun::sink::GrpcSink::new(uri)));
     }
-    Ok(rerun::RecordingStreamBuilder::new("uniworld").recording_id(format!("uniworld-{}-{}", spec.scene.meta.name, spec.seed)).with_blueprint(blueprint).set_sinks(sinks)?)
+    Ok(rerun::RecordingStreamBuilder::new("uniworld").recording_id(recording_id).with_blueprint(blueprint).set_sinks(sinks)?)
 }
 
 /// Runs the session's branches of `spec.scene`, recording them unless `spec.record` is false.
@@ -211,15 +221,35 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
     }
     let roots: Vec<String> = branches.iter().map(|b| b.spec.root.clone()).collect();
     let result = (|| -> Result<(SessionResult, Option<rerun::RecordingStream>)> {
-        let rec = match &partial {
-            Some(p) => Some(open_stream(&spec, p, recorder::blueprint(&roots))?),
+        let (tx, rx) = crossbeam_channel::bounded::<RecordMsg>(4);
+        // The recorder thread opens the stream itself at a lower CPU priority, so that it and
+        // the SDK threads it spawns (batcher, file sink) yield the cores to the model.
+        let recorder_thread = match &partial {
+            Some(p) => {
+                let (opened_tx, opened_rx) = crossbeam_channel::bounded::<Result<()>>(1);
+                let (partial, live, blueprint) = (p.clone(), spec.live.clone(), recorder::blueprint(&roots));
+                let (id, name) = (format!("uniworld-{}-{}", spec.scene.meta.name, spec.seed), format!("uniworld {} seed {}", spec.scene.meta.name, spec.seed));
+                let handle = std::thread::Builder::new().name("recorder".into()).spawn(move || -> Result<Option<rerun::RecordingStream>> {
+                    lower_thread_priority();
+                    let rec = match open_stream(&id, &live, &partial, blueprint).and_then(|r| Ok(r.send_recording_name(name).map(|_| r)?)) {
+                        Ok(r) => {
+                            let _ = opened_tx.send(Ok(()));
+                            r
+                        }
+                        Err(e) => {
+                            let _ = opened_tx.send(Err(e));
+                            return Ok(None);
+                        }
+                    };
+                    recorder::run(&rec, rx)?;
+                    rec.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the recording: {e}"))?;
+                    Ok(Some(rec))
+                })?;
+                opened_rx.recv().map_err(|_| anyhow::anyhow!("recorder thread ended before opening the recording"))??;
+                Some(handle)
+            }
             None => None,
         };
-        let (tx, rx) = crossbeam_channel::bounded::<RecordMsg>(4);
-        let recorder_thread = rec.clone().map(|rec| std::thread::spawn(move || recorder::run(&rec, rx)));
-        if let Some(rec) = &rec {
-            rec.send_recording_name(format!("uniworld {} seed {}", spec.scene.meta.name, spec.seed))?;
-        }
         let send = |m: RecordMsg| if spec.record { tx.send(m).map_err(|_| anyhow::anyhow!("recorder stopped")) } else { Ok(()) };
         for (i, b) in branches.iter().enumerate() {
             send(RecordMsg::Setup(Box::new(Setup {
@@ -240,12 +270,10 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
         let note = if stopped { format!("stopped after {steps} of {} pairs", spec.config.layout.actions) } else { format!("rollout complete: {steps} pairs") };
         send(RecordMsg::Finished { note })?;
         drop(tx);
-        if let Some(h) = recorder_thread {
-            h.join().map_err(|_| anyhow::anyhow!("recorder thread panicked"))??;
-        }
-        if let Some(rec) = &rec {
-            rec.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the recording: {e}"))?;
-        }
+        let rec = match recorder_thread {
+            Some(h) => h.join().map_err(|_| anyhow::anyhow!("recorder thread panicked"))??,
+            None => None,
+        };
         Ok((SessionResult { steps, out: None, rollout_seconds, bytes: 0, stopped_early: stopped }, rec))
     })();
     match (result, partial) {

@@ -9,18 +9,33 @@ fn uniworld() -> Command {
     Command::new(env!("CARGO_BIN_EXE_uniworld"))
 }
 
-/// entity path -> (values on the `step` timeline, component names)
-fn read_back(path: &Path) -> BTreeMap<String, (BTreeSet<i64>, BTreeSet<String>)> {
+/// What one entity holds in a recording.
+#[derive(Default, Debug)]
+struct Entity {
+    /// Values on the `step` timeline.
+    steps: BTreeSet<i64>,
+    components: BTreeSet<String>,
+    /// (width, height) of every encoded image logged there (decoded from the JPEG/PNG bytes).
+    image_sizes: BTreeSet<(u32, u32)>,
+}
+
+fn read_back(path: &Path) -> BTreeMap<String, Entity> {
     let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
-    let mut out: BTreeMap<String, (BTreeSet<i64>, BTreeSet<String>)> = BTreeMap::new();
+    let mut out: BTreeMap<String, Entity> = BTreeMap::new();
     for msg in re_log_encoding::DecoderApp::decode_lazy(file) {
         if let re_log_types::LogMsg::ArrowMsg(_, arrow) = msg.expect("decodable message") {
             let chunk = re_chunk::Chunk::from_arrow_msg(&arrow).expect("chunk");
             let e = out.entry(chunk.entity_path().to_string()).or_default();
             if let Some(col) = chunk.timelines().get(&"step".into()) {
-                e.0.extend(col.times_raw().iter().copied());
+                e.steps.extend(col.times_raw().iter().copied());
             }
-            e.1.extend(chunk.component_descriptors().map(|d| d.component.to_string()));
+            e.components.extend(chunk.component_descriptors().map(|d| d.component.to_string()));
+            for blobs in chunk.iter_component::<rerun::components::Blob>("EncodedImage:blob".into()) {
+                for b in blobs.iter() {
+                    let img = image::load_from_memory(&b.0 .0[..]).expect("logged image decodes");
+                    e.image_sizes.insert((img.width(), img.height()));
+                }
+            }
         }
     }
     out
@@ -59,14 +74,96 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
     ] {
         assert!(e.contains_key(path), "missing entity {path}; have {:?}", e.keys().collect::<Vec<_>>());
     }
-    let steps: Vec<i64> = e["/prediction/frame"].0.iter().copied().collect();
+    let steps: Vec<i64> = e["/prediction/frame"].steps.iter().copied().collect();
     assert_eq!(steps, (1..=8).collect::<Vec<_>>(), "one predicted frame per step 1..8");
-    assert_eq!(e["/bev/waypoints/predicted"].0.len(), 8);
-    assert!(e["/prediction/codes"].0.contains(&0), "step 0 holds the current frame's codes");
+    assert_eq!(e["/bev/waypoints/predicted"].steps.len(), 8);
+    assert!(e["/prediction/codes"].steps.contains(&0), "step 0 holds the current frame's codes");
+    let sizes = |p: &str| e[p].image_sizes.iter().copied().collect::<Vec<_>>();
+    assert_eq!(sizes("/camera/context/image"), [(448, 256)], "contextual history is 256x448");
+    assert_eq!(sizes("/camera/dynamic/image"), [(224, 128)], "dynamic history is 128x224");
+    assert_eq!(sizes("/prediction/frame"), [(224, 128)]);
+    assert_eq!(sizes("/prediction/ground_truth"), [(224, 128)]);
+    assert_eq!(sizes("/prediction/codes"), [(7 * 24, 4 * 24)], "4x7 code grid, 24 px cells");
     for p in ["checkpoint", "checkpoint_sha256", "config", "seed", "scheme", "depth_mode", "uniworld_version", "rerun_version", "tokenizer"] {
         assert!(e.contains_key(&format!("/__properties/{p}")), "missing property {p}");
     }
-    assert!(e["/camera/dynamic/depth"].1.iter().any(|c| c.contains("DepthMeter") || c.contains("meter")), "depth carries its meter: {:?}", e["/camera/dynamic/depth"].1);
+    assert!(e["/camera/dynamic/depth"].components.iter().any(|c| c.contains("DepthMeter") || c.contains("meter")), "depth carries its meter: {:?}", e["/camera/dynamic/depth"].components);
+}
+
+#[test]
+fn compare_records_both_branches_under_sibling_roots_with_divergence() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cmp.rrd");
+    let o = uniworld().args(["compare", "--seed", "2", "--out"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = read_back(&out);
+    for root in ["depth_paper", "depth_off"] {
+        for p in ["prediction/frame", "bev/waypoints/predicted", "metrics/waypoint_l2", "camera/context/image"] {
+            assert!(e.contains_key(&format!("/{root}/{p}")), "missing /{root}/{p}");
+        }
+        assert!(e.contains_key(&format!("/__properties/{root}.depth_mode")));
+        assert_eq!(e[&format!("/{root}/prediction/frame")].steps.len(), 8);
+    }
+    assert_eq!(e["/compare/waypoint_distance"].steps.iter().copied().collect::<Vec<_>>(), (1..=8).collect::<Vec<_>>());
+    assert!(e.contains_key("/compare/codes_differ"));
+    assert!(!e.contains_key("/prediction/frame"), "nothing at the top level besides compare/");
+    // Identical branches are refused.
+    let o = uniworld().args(["compare", "--b-depth", "auto", "--out"]).arg(dir.path().join("same.rrd")).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("identical"));
+}
+
+/// Sends SIGINT to `child` (the same as Ctrl-C in its terminal).
+#[cfg(unix)]
+fn interrupt(child: &std::process::Child) {
+    assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
+}
+
+#[cfg(unix)]
+#[test]
+fn ctrl_c_mid_rollout_still_leaves_a_valid_recording() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("int.rrd");
+    // The MagVIT tokenizer makes pairs slow enough to interrupt one in the middle.
+    let mut child = uniworld().args(["step", "--tokenizer", "random", "--out"]).arg(&out).stdin(std::process::Stdio::piped()).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = std::io::BufReader::new(stdout).lines();
+    let first = lines.next().unwrap().unwrap();
+    assert!(first.starts_with("pair 1/8"), "{first}");
+    // Paused at the prompt after pair 1: interrupt, then let it go on to finish the pair.
+    interrupt(&child);
+    drop(child.stdin.take());
+    let rest: Vec<String> = lines.map_while(|l| l.ok()).collect();
+    assert!(child.wait().unwrap().success());
+    let e = read_back(&out);
+    let steps = e["/prediction/frame"].steps.len();
+    assert!((1..8).contains(&steps), "stopped early with the finished pairs recorded: {steps}; {rest:?}");
+    assert!(!dir.path().join("int.rrd.partial").exists());
+}
+
+#[cfg(unix)]
+#[test]
+fn serve_binds_localhost_prints_the_url_and_keeps_serving_until_ctrl_c() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("live.rrd");
+    let port = 19000 + (std::process::id() % 1000) as u16;
+    let mut child = uniworld().args(["demo", "--serve", "--port", &port.to_string(), "--out"]).arg(&out).stderr(std::process::Stdio::piped()).stdout(std::process::Stdio::null()).spawn().unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut seen = Vec::new();
+    while let Some(Ok(l)) = err.next() {
+        seen.push(l.clone());
+        if l.contains("still serving") {
+            break;
+        }
+    }
+    let text = seen.join("\n");
+    assert!(text.contains(&format!("rerun --connect rerun+http://127.0.0.1:{port}/proxy")), "{text}");
+    assert!(out.exists(), "the file is complete while serving");
+    assert!(std::net::TcpStream::connect(("127.0.0.1", port)).is_ok(), "server accepts connections on localhost");
+    interrupt(&child);
+    assert!(child.wait().unwrap().success());
 }
 
 #[test]
@@ -118,4 +215,7 @@ fn bad_input_gives_clear_errors_and_leaves_no_partial_recording() {
             fails_without_partial(&["demo", "--out", ro.join("x.rrd").to_str().unwrap()], &ro, "not writable");
         }
     }
+    // Unwritable even for root.
+    #[cfg(target_os = "linux")]
+    fails_without_partial(&["demo", "--out", "/proc/uniworld-test.rrd"], d, "not writable");
 }
