@@ -215,7 +215,7 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
         }
         let depth: Vec<u8> = encode_depth(&d.depth).iter().map(|&v| if v == u16::MAX { 0 } else { v }).flat_map(|v| v.to_le_bytes()).collect();
         rec.log(
-            "camera/dynamic/depth",
+            at(root, "camera/dynamic/depth"),
             &rerun::DepthImage::from_gray16(depth, [dcam.width, dcam.height]).with_meter(uniworld_model::world::io::DEPTH_SCALE).with_colormap(rerun::components::Colormap::Turbo),
         )?;
     }
@@ -401,8 +401,11 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
 /// The default layout: one branch's views, or the branches side by side with the divergence
 /// plots below.
 pub fn blueprint(roots: &[String]) -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{Blueprint, ContainerLike, Horizontal, TimeSeriesView, Vertical};
-    match roots {
+    use rerun::blueprint::{Blueprint, ContainerLike, Horizontal, TimePanel, TimeSeriesView, Vertical};
+    // Open at the end of the rollout on sim_time: every waypoint and the last predicted frame
+    // are on screen; scrub back from there.
+    let time = TimePanel::new().with_timeline("sim_time").with_play_state(rerun::blueprint::components::PlayState::Following);
+    let bp = match roots {
         [one] => Blueprint::new(branch_views(one)),
         many => Blueprint::new(Vertical::new([
             ContainerLike::from(Horizontal::new(many.iter().map(|r| branch_views(r)).collect::<Vec<_>>())),
@@ -410,5 +413,6 @@ pub fn blueprint(roots: &[String]) -> rerun::blueprint::Blueprint {
                 TimeSeriesView::new("divergence between branches").with_origin("compare").into(),
             ])),
         ])),
-    }
+    };
+    bp.with_time_panel(time)
 }

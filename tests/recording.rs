@@ -23,7 +23,11 @@ fn read_back(path: &Path) -> BTreeMap<String, Entity> {
     let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
     let mut out: BTreeMap<String, Entity> = BTreeMap::new();
     for msg in re_log_encoding::DecoderApp::decode_lazy(file) {
-        if let re_log_types::LogMsg::ArrowMsg(_, arrow) = msg.expect("decodable message") {
+        // The recording's own store; the blueprint store holds view/container entities.
+        if let re_log_types::LogMsg::ArrowMsg(store, arrow) = msg.expect("decodable message") {
+            if !store.is_recording() {
+                continue;
+            }
             let chunk = re_chunk::Chunk::from_arrow_msg(&arrow).expect("chunk");
             let e = out.entry(chunk.entity_path().to_string()).or_default();
             if let Some(col) = chunk.timelines().get(&"step".into()) {
@@ -106,7 +110,8 @@ fn compare_records_both_branches_under_sibling_roots_with_divergence() {
     }
     assert_eq!(e["/compare/waypoint_distance"].steps.iter().copied().collect::<Vec<_>>(), (1..=8).collect::<Vec<_>>());
     assert!(e.contains_key("/compare/codes_differ"));
-    assert!(!e.contains_key("/prediction/frame"), "nothing at the top level besides compare/");
+    let stray: Vec<&String> = e.keys().filter(|k| !k.starts_with("/depth_paper/") && !k.starts_with("/depth_off/") && !k.starts_with("/compare/") && !k.starts_with("/__properties")).collect();
+    assert!(stray.is_empty(), "every entity lives under a branch root or compare/: {stray:?}");
     // Identical branches are refused.
     let o = uniworld().args(["compare", "--b-depth", "auto", "--out"]).arg(dir.path().join("same.rrd")).output().unwrap();
     assert!(!o.status.success());

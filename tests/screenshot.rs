@@ -1,0 +1,36 @@
+//! The demo recording in the real Rerun viewer, rendered headless (software Vulkan): the
+//! screenshot is produced, not blank, and the camera panel shows an image, not an empty view.
+//! Opt-in: needs the `rerun` CLI (pip rerun-sdk==0.36.3) and Mesa's Vulkan driver; run with
+//! UNIWORLD_SCREENSHOT=1 (`.ci/run` does).
+
+use std::process::Command;
+
+#[test]
+fn demo_screenshot_in_the_headless_viewer_is_not_blank() {
+    if std::env::var_os("UNIWORLD_SCREENSHOT").is_none() {
+        eprintln!("skipped: set UNIWORLD_SCREENSHOT=1 to render the viewer headless");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("demo.rrd");
+    let png = dir.path().join("shot.png");
+    assert!(Command::new(env!("CARGO_BIN_EXE_uniworld")).args(["demo", "--out"]).arg(&rrd).status().unwrap().success());
+    let port = (29000 + std::process::id() % 1000).to_string();
+    let st = Command::new("rerun").args(["--headless", "--bind", "127.0.0.1", "--port", &port, "--window-size", "1600x900", "--screenshot-to"]).arg(&png).arg(&rrd).status().expect("rerun CLI on PATH");
+    assert!(st.success());
+    let img = image::open(&png).expect("screenshot decodes").into_rgb8();
+    let (w, h) = img.dimensions();
+    assert!(w >= 1600 && h >= 900, "{w}x{h}");
+    let colours: std::collections::HashSet<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+    assert!(colours.len() > 500, "screenshot looks blank: {} colours", colours.len());
+    // The camera-history view (top left of the viewport, right of the side panel) must show
+    // the rendered frame: many colours there, not an empty dark view.
+    let (x0, y0, x1, y1) = (w * 13 / 100, h * 13 / 100, w * 29 / 100, h * 30 / 100);
+    let mut panel = std::collections::HashSet::new();
+    for y in y0..y1 {
+        for x in x0..x1 {
+            panel.insert(img.get_pixel(x, y).0);
+        }
+    }
+    assert!(panel.len() > 200, "camera panel is empty ({} colours)", panel.len());
+}
