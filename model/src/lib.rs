@@ -2,6 +2,7 @@
 //! driving world, and the metrics used to score rollouts.
 
 pub mod depth;
+pub mod metrics;
 pub mod parity;
 pub mod weights;
 pub mod tokenizer;

@@ -1,0 +1,3 @@
+//! Metrics: the NAVSIM v1.1 PDM score and the video metrics (metrics reference).
+
+pub mod pdm;
