@@ -82,3 +82,120 @@ fn interpolation_tracking_and_bicycle_match_navsim() {
         close(name, "simulated_states", &states.iter().flat_map(|s| s.to_row()).collect::<Vec<_>>(), &rows(&e["simulated_states"]).concat(), 1e-9);
     }
 }
+
+fn state_rows(v: &Value) -> Vec<EgoState> {
+    rows(v).iter().map(|r| EgoState::from_row(&r.as_slice().try_into().unwrap())).collect()
+}
+
+#[test]
+fn comfort_signals_and_checks_match_navsim() {
+    use uniworld_model::metrics::pdm::comfort;
+    let fx = fixture("comfort.json");
+    for case in fx["cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let states = state_rows(&case["states"]);
+        let s = comfort::signals(&states);
+        let e = &case["expected"];
+        let fl = &e["filtered"];
+        for (key, got, tol) in [
+            ("lon_acceleration_filtered", &s.lon_acceleration_filtered, 1e-12),
+            ("lat_acceleration_filtered", &s.lat_acceleration_filtered, 1e-12),
+            ("acceleration_magnitude_raw", &s.acceleration_magnitude_raw, 1e-12),
+            ("acceleration_magnitude_presmoothed_w8", &s.acceleration_magnitude_presmoothed_w8, 1e-12),
+            ("jerk_magnitude", &s.jerk_magnitude, 1e-12),
+            ("lon_acceleration_presmoothed_w8", &s.lon_acceleration_presmoothed_w8, 1e-12),
+            ("lon_jerk", &s.lon_jerk, 1e-12),
+            ("heading_unwrapped", &s.heading_unwrapped, 1e-12),
+            ("yaw_rate", &s.yaw_rate, 1e-12),
+            ("yaw_acceleration", &s.yaw_acceleration, 1e-12),
+        ] {
+            close(name, key, got, &vecf(&fl[key]), tol);
+        }
+        let (checks, c) = comfort::comfort(&states);
+        for (check, ok) in checks {
+            assert_eq!(ok, e["metrics_within_bounds"][check].as_bool().unwrap(), "{name}: {check}");
+        }
+        assert_eq!(c, f(&e["comfort"]), "{name}: comfort");
+    }
+}
+
+#[test]
+fn aggregation_and_dataset_mean_match_navsim() {
+    use uniworld_model::metrics::pdm::scorer::{aggregate, dataset_mean, PdmResult, SubScores};
+    let fx = fixture("aggregate.json");
+    for case in fx["scene_cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let props: Vec<SubScores> = case["proposals"].as_array().unwrap().iter().map(|p| SubScores { nc: f(&p["nc"]), dac: f(&p["dac"]), ddc: f(&p["ddc"]), ttc: f(&p["ttc"]), comfort: f(&p["comfort"]), raw_progress_m: f(&p["raw_progress_m"]) }).collect();
+        let r = aggregate(&props);
+        close(name, "ep", &r.iter().map(|x| x.ep).collect::<Vec<_>>(), &vecf(&case["expected"]["ep_per_proposal"]), 1e-15);
+        close(name, "score", &r.iter().map(|x| x.score).collect::<Vec<_>>(), &vecf(&case["expected"]["score_per_proposal"]), 1e-15);
+    }
+    let ex = &fx["dataset_example"];
+    let rows: Vec<Option<PdmResult>> = ex["rows"].as_array().unwrap().iter().map(|r| {
+        r["valid"].as_bool().unwrap().then(|| PdmResult {
+            nc: f(&r["no_at_fault_collisions"]),
+            dac: f(&r["drivable_area_compliance"]),
+            ep: f(&r["ego_progress"]),
+            ttc: f(&r["time_to_collision_within_bound"]),
+            comfort: f(&r["comfort"]),
+            ddc: f(&r["driving_direction_compliance"]),
+            score: f(&r["score"]),
+        })
+    }).collect();
+    let m = dataset_mean(&rows).unwrap();
+    let a = &ex["expected"]["average"];
+    close("dataset", "means", &[m.nc, m.dac, m.ep, m.ttc, m.comfort, m.ddc, m.score], &["no_at_fault_collisions", "drivable_area_compliance", "ego_progress", "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score"].map(|k| f(&a[k])), 1e-15);
+    assert_eq!(m.score, f(&ex["expected"]["dataset_pdms"]));
+}
+
+fn scoring_scene(s: &Value) -> (uniworld_model::metrics::pdm::scorer::ScoringScene, EgoState, i64, Vec<[f64; 3]>) {
+    use uniworld_model::metrics::pdm::scorer::{MapPolygon, ObservedObject, ScoringScene};
+    let map = s["map_polygons"].as_array().unwrap().iter().map(|p| MapPolygon {
+        token: p["token"].as_str().unwrap().into(),
+        layer: serde_json::from_value(p["layer"].clone()).unwrap(),
+        polygon: geo::Polygon::new(geo::LineString::from(rows(&p["exterior"]).iter().map(|r| (r[0], r[1])).collect::<Vec<_>>()), vec![]),
+    }).collect();
+    let observation = s["observation_frames"].as_array().unwrap().iter().map(|fr| serde_json::from_value::<Vec<ObservedObject>>(fr.clone()).unwrap()).collect();
+    let scene = ScoringScene {
+        map,
+        route_lane_ids: s["route_lane_ids"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().into()).collect(),
+        centerline: rows(&s["centerline_xyh"]).iter().map(|r| [r[0], r[1], r[2]]).collect(),
+        observation,
+    };
+    let stand_in = rows(&s["pdm_closed_stand_in_waypoints_ego_frame"]).iter().map(|r| [r[0], r[1], r[2]]).collect();
+    (scene, ego(&s["initial_ego_state"]), s["initial_ego_state"]["time_us"].as_i64().unwrap(), stand_in)
+}
+
+#[test]
+fn full_pdm_score_matches_navsim_on_crafted_scenes() {
+    use uniworld_model::metrics::pdm::score_waypoints;
+    let fx = fixture("scorer.json");
+    let top = scoring_scene(&fx["scene"]);
+    for case in fx["cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let own = case.get("scene").map(scoring_scene);
+        let (scene, init, t0, stand_in) = own.as_ref().unwrap_or(&top);
+        let wps: Vec<[f64; 3]> = rows(&case["model_waypoints_ego_frame"]).iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let s = score_waypoints(scene, init, *t0, stand_in, &wps);
+        let e = &case["expected"];
+        let p = &e["proposals"];
+        for i in 0..2 {
+            let m = &s.metrics[i];
+            let tag = format!("{name} proposal {i}");
+            close(&tag, "simulated_states", &s.simulated[i].iter().flat_map(|x| x.to_row()).collect::<Vec<_>>(), &rows(&p["simulated_states"][i]).concat(), 1e-9);
+            close(&tag, "corners", &m.corners_and_center.iter().flatten().flatten().copied().collect::<Vec<_>>(), &p["ego_corners_and_center"][i].as_array().unwrap().iter().flat_map(|r| rows(r).concat()).collect::<Vec<_>>(), 1e-9);
+            let flags = |v: &Vec<bool>| v.iter().map(|&b| b as u8 as f64).collect::<Vec<_>>();
+            close(&tag, "multiple_lanes", &flags(&m.multiple_lanes), &vecf(&p["ego_area_multiple_lanes"][i]), 0.0);
+            close(&tag, "non_drivable", &flags(&m.non_drivable), &vecf(&p["ego_area_non_drivable"][i]), 0.0);
+            close(&tag, "oncoming", &flags(&m.oncoming_traffic), &vecf(&p["ego_area_oncoming_traffic"][i]), 0.0);
+            let r = &s.results[i];
+            close(&tag, "nc dac ep ttc comfort ddc", &[r.nc, r.dac, r.ep, r.ttc, r.comfort, r.ddc], &[&p["nc"][i], &p["dac"][i], &p["ep"][i], &p["ttc"][i], &p["comfort"][i], &p["ddc"][i]].map(f), 1e-9);
+            close(&tag, "raw progress", &[m.raw_progress_m], &[f(&p["raw_progress_m"][i])], 1e-9);
+            assert_eq!(m.first_at_fault_collision_step.map(|v| v as i64), p["first_at_fault_collision_step"][i].as_i64(), "{tag}: first at-fault step");
+            assert_eq!(m.first_ttc_violation_step.map(|v| v as i64), p["first_ttc_violation_step"][i].as_i64(), "{tag}: first TTC step");
+        }
+        let want = &e["pdm_results"];
+        let r = s.model();
+        close(name, "pdm_results", &[r.nc, r.dac, r.ep, r.ttc, r.comfort, r.ddc, r.score], &["no_at_fault_collisions", "drivable_area_compliance", "ego_progress", "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score"].map(|k| f(&want[k])), 1e-12);
+    }
+}

@@ -1,3 +1,4 @@
 //! Metrics: the NAVSIM v1.1 PDM score and the video metrics (metrics reference).
 
 pub mod pdm;
+pub mod savgol;

@@ -1,6 +1,45 @@
 //! The NAVSIM v1.1 PDM score (metrics reference §1): interpolation of the 2 Hz waypoints,
 //! LQR + kinematic bicycle simulation, the scorer's sub-metrics and their aggregation.
 
+pub mod comfort;
 pub mod interpolate;
+pub mod scorer;
 pub mod state;
 pub mod tracker;
+
+use scorer::{aggregate, PdmResult, ProposalMetrics, ScoringScene, SubScores};
+use state::EgoState;
+
+/// Everything `pdm_score` computes for one scene: index 0 = the reference proposal
+/// (PDM-Closed), index 1 = the model.
+#[derive(Debug, Clone)]
+pub struct SceneScore {
+    pub simulated: [Vec<EgoState>; 2],
+    pub metrics: [ProposalMetrics; 2],
+    pub results: [PdmResult; 2],
+}
+
+impl SceneScore {
+    /// The model's PDM results.
+    pub fn model(&self) -> &PdmResult {
+        &self.results[1]
+    }
+}
+
+/// `pdm_score`: simulates the reference's and the model's 41-state references from the
+/// initial state, scores both, normalises EP across them.
+pub fn score_references(scene: &ScoringScene, initial: &EgoState, reference: &[EgoState], model: &[EgoState]) -> SceneScore {
+    let sim = |r: &[EgoState]| tracker::simulate(initial, r).0;
+    let simulated = [sim(reference), sim(model)];
+    let metrics = [scene.evaluate(&simulated[0]), scene.evaluate(&simulated[1])];
+    let r = aggregate(&[SubScores::from(&metrics[0]), SubScores::from(&metrics[1])]);
+    SceneScore { simulated, metrics, results: [r[0], r[1]] }
+}
+
+/// `pdm_score` for 8 ego-frame waypoints of the model against a reference given as waypoints
+/// too (e.g. a stand-in); both are interpolated the same way.
+pub fn score_waypoints(scene: &ScoringScene, initial: &EgoState, t0_us: i64, reference_waypoints: &[[f64; 3]], model_waypoints: &[[f64; 3]]) -> SceneScore {
+    let reference = interpolate::reference_states(initial, t0_us, reference_waypoints);
+    let model = interpolate::reference_states(initial, t0_us, model_waypoints);
+    score_references(scene, initial, &reference, &model)
+}
