@@ -159,7 +159,7 @@ fn scoring_scene(s: &Value) -> (uniworld_model::metrics::pdm::scorer::ScoringSce
     let scene = ScoringScene {
         map,
         route_lane_ids: s["route_lane_ids"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().into()).collect(),
-        centerline: rows(&s["centerline_xyh"]).iter().map(|r| [r[0], r[1], r[2]]).collect(),
+        centerline: uniworld_model::world::geometry::Path::new(rows(&s["centerline_xyh"]).iter().map(|r| uniworld_model::world::geometry::Pose2::new(r[0], r[1], r[2])).collect()),
         observation,
     };
     let stand_in = rows(&s["pdm_closed_stand_in_waypoints_ego_frame"]).iter().map(|r| [r[0], r[1], r[2]]).collect();
@@ -198,4 +198,28 @@ fn full_pdm_score_matches_navsim_on_crafted_scenes() {
         let r = s.model();
         close(name, "pdm_results", &[r.nc, r.dac, r.ep, r.ttc, r.comfort, r.ddc, r.score], &["no_at_fault_collisions", "drivable_area_compliance", "ego_progress", "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score"].map(|k| f(&want[k])), 1e-12);
     }
+}
+
+#[test]
+fn synthetic_expert_scores_high_and_a_trajectory_off_the_road_scores_zero() {
+    use uniworld_model::metrics::pdm::score_scene;
+    let mut scores = Vec::new();
+    for seed in 0..12 {
+        let meta = uniworld_model::world::scene::SyntheticScene::new(seed).meta;
+        let expert: Vec<[f64; 3]> = meta.waypoints.iter().map(|w| [w.x, w.y, w.heading]).collect();
+        let s = score_scene(&meta, &expert);
+        let m = s.model();
+        assert_eq!((m.nc, m.dac), (1.0, 1.0), "seed {seed}: the expert is collision-free and on the road: {m:?}");
+        scores.push(m.score);
+        // Veering 3 m per step to the right on a straight route: past the shoulder.
+        if meta.maneuver != uniworld_model::world::road::Maneuver::Straight {
+            continue;
+        }
+        let off: Vec<[f64; 3]> = expert.iter().enumerate().map(|(k, w)| [w[0], w[1] - 3.0 * (k + 1) as f64, w[2]]).collect();
+        let o = score_scene(&meta, &off);
+        assert_eq!(o.model().dac, 0.0, "seed {seed}: off-road: {:?}", o.model());
+        assert_eq!(o.model().score, 0.0);
+    }
+    let mean = scores.iter().sum::<f64>() / scores.len() as f64;
+    assert!(mean > 0.85, "expert PDMS {mean} ({scores:?})");
 }

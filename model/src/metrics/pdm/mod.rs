@@ -1,10 +1,12 @@
 //! The NAVSIM v1.1 PDM score (metrics reference §1): interpolation of the 2 Hz waypoints,
 //! LQR + kinematic bicycle simulation, the scorer's sub-metrics and their aggregation.
 
+pub mod closed;
 pub mod comfort;
 pub mod interpolate;
 pub mod scorer;
 pub mod state;
+pub mod synthetic;
 pub mod tracker;
 
 use scorer::{aggregate, PdmResult, ProposalMetrics, ScoringScene, SubScores};
@@ -42,4 +44,13 @@ pub fn score_waypoints(scene: &ScoringScene, initial: &EgoState, t0_us: i64, ref
     let reference = interpolate::reference_states(initial, t0_us, reference_waypoints);
     let model = interpolate::reference_states(initial, t0_us, model_waypoints);
     score_references(scene, initial, &reference, &model)
+}
+
+/// Scores 8 ego-frame waypoints on a synthetic scene against its PDM-Closed reference.
+pub fn score_scene(meta: &crate::world::scene::SceneMeta, waypoints: &[[f64; 3]]) -> SceneScore {
+    let scene = synthetic::scoring_scene(meta);
+    let initial = synthetic::initial_state(meta);
+    let reference = closed::reference(&scene, &initial, meta.map.speed_limit);
+    let model = interpolate::reference_states(&initial, synthetic::T0_US, waypoints);
+    score_references(&scene, &initial, &reference, &model)
 }

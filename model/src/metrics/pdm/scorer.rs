@@ -5,6 +5,7 @@
 
 use super::comfort;
 use super::state::{footprint, EgoState};
+use crate::world::geometry::Path;
 use geo::{Centroid, Contains, Coord, Intersects, Line, LineString, Point, Polygon};
 use serde::{Deserialize, Serialize};
 
@@ -88,8 +89,8 @@ impl ObservedObject {
 pub struct ScoringScene {
     pub map: Vec<MapPolygon>,
     pub route_lane_ids: Vec<String>,
-    /// Route centreline (x, y, heading), for progress.
-    pub centerline: Vec<[f64; 3]>,
+    /// Route centreline, for progress (shapely `LineString.project` = `Path::project`).
+    pub centerline: Path,
     /// 10 Hz frames from t0, at least 50 (TTC looks 0.9 s past the 41st state).
     pub observation: Vec<Vec<ObservedObject>>,
 }
@@ -154,25 +155,6 @@ fn is_ahead(ego: &EgoState, p: Point<f64>) -> bool {
 
 fn is_behind(ego: &EgoState, p: Point<f64>) -> bool {
     relative_angle(ego, p) > 150f64.to_radians()
-}
-
-/// shapely `LineString.project`: arc length of the nearest point of the polyline.
-pub fn project(line: &[[f64; 3]], p: [f64; 2]) -> f64 {
-    let (mut best_d, mut best_s, mut acc) = (f64::INFINITY, 0.0, 0.0);
-    for w in line.windows(2) {
-        let (ax, ay, bx, by) = (w[0][0], w[0][1], w[1][0], w[1][1]);
-        let (dx, dy) = (bx - ax, by - ay);
-        let len2 = dx * dx + dy * dy;
-        let t = if len2 > 0.0 { (((p[0] - ax) * dx + (p[1] - ay) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
-        let (qx, qy) = (ax + t * dx, ay + t * dy);
-        let d = (p[0] - qx).hypot(p[1] - qy);
-        if d < best_d {
-            best_d = d;
-            best_s = acc + t * len2.sqrt();
-        }
-        acc += len2.sqrt();
-    }
-    best_s
 }
 
 impl ScoringScene {
@@ -268,7 +250,7 @@ impl ScoringScene {
         let worst = (0..d.len()).map(|t| d[t.saturating_sub(DDC_HORIZON)..=t].iter().sum::<f64>()).fold(0.0, f64::max);
         let ddc = if worst < DDC_COMPLIANCE_M { 1.0 } else if worst < DDC_VIOLATION_M { 0.5 } else { 0.0 };
 
-        let progress = |i: usize| project(&self.centerline, pts[i][4]);
+        let progress = |i: usize| self.centerline.project(pts[i][4][0], pts[i][4][1]).s;
         let raw_progress_m = (progress(states.len() - 1) - progress(0)).max(0.0);
         ProposalMetrics {
             nc,
