@@ -6,6 +6,7 @@ pub use uniworld_model as model;
 pub mod bench;
 pub mod bench_tokenizer;
 pub mod codec;
+pub mod eval;
 pub mod pipeline;
 pub mod recorder;
 pub mod session;

@@ -216,11 +216,129 @@ enum Command {
         #[arg(long)]
         recording: bool,
     },
+    /// PDM score (NAVSIM v1.1) of one 8-waypoint trajectory on a scene, every sub-score.
+    Score {
+        /// Scene folder (see README: scene format).
+        #[arg(long)]
+        scene: PathBuf,
+        /// Trajectory JSON: {"waypoints": [[x, y, heading] x 8]} in the ego rear-axle frame at t.
+        #[arg(long, required_unless_present = "expert", conflicts_with = "expert")]
+        trajectory: Option<PathBuf>,
+        /// Score the scene's own expert waypoints instead.
+        #[arg(long)]
+        expert: bool,
+        /// Print one JSON object: pdms and nc, dac, ttc, ep, comfort, ddc.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Evaluate over a scene set: PDMS and sub-scores, L2 at 1/2/3/4 s, PSNR/SSIM per horizon,
+    /// Fréchet distance; rows per model and depth mode plus constant-velocity and expert baselines.
+    #[command(args_conflicts_with_subcommands = true)]
+    Eval {
+        #[command(subcommand)]
+        merge: Option<EvalCmd>,
+        #[command(flatten)]
+        args: EvalArgs,
+    },
     /// Checkpoint tools.
     Checkpoint {
         #[command(subcommand)]
         action: CheckpointCmd,
     },
+}
+
+#[derive(Subcommand)]
+enum EvalCmd {
+    /// Join shard results (JSON from `eval --json`) into one table.
+    Merge {
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
+}
+
+#[derive(clap::Args, Clone)]
+struct EvalArgs {
+    /// Folder of scene folders (or one scene folder). Without it: synthetic scenes of --seeds.
+    #[arg(long)]
+    scenes: Option<PathBuf>,
+    /// Synthetic seeds START..END (held out from training: >= 1000).
+    #[arg(long, default_value = "1000..1010")]
+    seeds: String,
+    /// Model checkpoints, one row (per depth mode) each. None: the preset with random weights.
+    #[arg(long)]
+    checkpoint: Vec<PathBuf>,
+    #[arg(long, default_value = "small")]
+    preset: String,
+    #[arg(long, default_value = "placeholder")]
+    tokenizer: uniworld::codec::TokenizerChoice,
+    #[arg(long, value_enum, default_value = "upstream-eval")]
+    decode_context: uniworld::codec::DecodeContext,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Evaluate only scenes i, i+n, i+2n, … (`I/N`), for a cluster scheduler; join with `eval merge`.
+    #[arg(long)]
+    shard: Option<String>,
+    #[arg(long)]
+    json: Option<PathBuf>,
+    #[arg(long)]
+    markdown: Option<PathBuf>,
+}
+
+fn write_eval(r: &uniworld::eval::EvalResults, json: &Option<PathBuf>, markdown: &Option<PathBuf>) -> Result<()> {
+    let table = uniworld::eval::markdown(r);
+    print!("{table}");
+    if let Some(p) = json {
+        let tmp = p.with_extension("json.partial");
+        std::fs::write(&tmp, serde_json::to_string(r)?).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, p).with_context(|| format!("renaming to {}", p.display()))?;
+    }
+    if let Some(p) = markdown {
+        std::fs::write(p, &table).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn run_eval(a: EvalArgs) -> Result<()> {
+    let config = Config::preset(&a.preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{}` (known: {:?})", a.preset, Config::PRESETS))?;
+    let (shard_i, shard_n) = match &a.shard {
+        Some(s) => uniworld::eval::parse_shard(s)?,
+        None => (0, 1),
+    };
+    let checkpoints: Vec<(String, Option<PathBuf>)> = if a.checkpoint.is_empty() {
+        vec![(format!("{} (random weights)", config.name), None)]
+    } else {
+        a.checkpoint.iter().map(|p| (p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(), Some(p.clone()))).collect()
+    };
+    let sources: Vec<Result<PathBuf, u64>> = match &a.scenes {
+        Some(dir) if dir.join("scene.json").exists() => vec![Ok(dir.clone())],
+        Some(dir) => {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(dir).with_context(|| format!("{}: cannot list scenes", dir.display()))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("scene.json").exists()).collect();
+            v.sort();
+            if v.is_empty() {
+                bail!("{}: no scene folders (with scene.json) inside", dir.display());
+            }
+            v.into_iter().map(Ok).collect()
+        }
+        None => {
+            let (s, e) = a.seeds.split_once("..").with_context(|| format!("--seeds {}: expected START..END", a.seeds))?;
+            let (s, e): (u64, u64) = (s.parse().context("--seeds start")?, e.parse().context("--seeds end")?);
+            (s..e).map(Err).collect()
+        }
+    };
+    let mine: Vec<Result<PathBuf, u64>> = sources.into_iter().enumerate().filter(|(i, _)| i % shard_n == shard_i).map(|(_, s)| s).collect();
+    let bar = indicatif::ProgressBar::new(mine.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} scenes {elapsed_precise} (eta {eta})").expect("valid template").progress_chars("=> "));
+    let scenes = mine.into_iter().map(|s| match s {
+        Ok(dir) => io::read_scene(&dir).map_err(anyhow::Error::from),
+        Err(seed) => Ok(world::generate(seed)),
+    });
+    let spec = uniworld::eval::EvalSpec { config, checkpoints, tokenizer: a.tokenizer, decode: a.decode_context, seed: a.seed };
+    let r = uniworld::eval::evaluate(&spec, scenes, &format!("{shard_i}/{shard_n}"), &bar)?;
+    bar.finish_and_clear();
+    write_eval(&r, &a.json, &a.markdown)
 }
 
 #[derive(Subcommand)]
@@ -417,6 +535,26 @@ fn main() -> Result<()> {
             print!("{}", uniworld::bench::run(&cfg, steps, no_cache_steps)?);
             Ok(())
         }
+        Command::Score { scene, trajectory, expert, json } => {
+            let meta = io::read_meta(&scene)?;
+            let wps = match (trajectory, expert) {
+                (Some(t), false) => uniworld::eval::read_trajectory(&t)?,
+                _ => uniworld::eval::expert_waypoints(&meta),
+            };
+            print!("{}", uniworld::eval::score_report(&meta, &wps, json));
+            Ok(())
+        }
+        Command::Eval { merge: Some(EvalCmd::Merge { files, json, markdown }), .. } => {
+            let parts = files
+                .iter()
+                .map(|f| -> Result<uniworld::eval::EvalResults> {
+                    let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+                    serde_json::from_str(&text).with_context(|| format!("{}: not an `eval --json` result", f.display()))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
+        }
+        Command::Eval { merge: None, args } => run_eval(args),
         Command::Checkpoint { action: CheckpointCmd::Inspect { file } } => {
             print!("{}", uniworld_model::vla::checkpoint::inspect(&file)?);
             Ok(())

@@ -11,7 +11,8 @@
 //! attention/mask            the whole sequence's attention mask, segments labelled (static)
 //! attention/action_query/*  share of the action query's attention per segment group
 //! bev/map/*, bev/agents, bev/ego, bev/waypoints/{ground_truth,predicted}
-//! metrics/*, timing/*       per-step scalars
+//! metrics/*, timing/*       per-step scalars; metrics/pdm/* the rollout's PDM sub-scores
+//! bev/pdm/*                 the tracked (LQR + bicycle) model trajectory and PDM-Closed
 //! log                       one text line per step
 //! ```
 
@@ -92,6 +93,8 @@ impl Divergence {
 
 pub enum RecordMsg {
     Setup(Box<Setup>),
+    /// The PDM score of a branch's whole trajectory (after the last pair).
+    Pdm { branch: usize, score: Box<uniworld_model::metrics::pdm::SceneScore> },
     Divergence(Divergence),
     Step { branch: usize, record: Box<StepRecord> },
     Finished { note: String },
@@ -187,11 +190,6 @@ pub fn code_grid_image(codes: &[u32], changed: &[bool], rows: usize, cols: usize
         let h = codes[i].wrapping_mul(2654435761);
         image::Rgb([(h >> 24) as u8 / 2 + 64, (h >> 16) as u8 / 2 + 64, (h >> 8) as u8 / 2 + 64])
     })
-}
-
-pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
-    let mse: f64 = a.as_raw().iter().zip(b.as_raw()).map(|(&x, &y)| ((x as f64 - y as f64) / 255.0).powi(2)).sum::<f64>() / a.as_raw().len() as f64;
-    10.0 * (1.0 / (mse + 1e-8)).log10()
 }
 
 fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
@@ -334,6 +332,27 @@ struct BranchState {
     pred_px: Vec<[f32; 2]>,
 }
 
+/// Sub-scores at the last step, and the tracker's simulated paths (model and PDM-Closed) in BEV.
+fn log_pdm(rec: &RecordingStream, root: &str, s: &uniworld_model::metrics::pdm::SceneScore) -> Result<()> {
+    let r = s.model();
+    rec.set_time_sequence("step", 8);
+    set_sim_time(rec, 4.0);
+    for (name, v) in [("pdms", r.score), ("nc", r.nc), ("dac", r.dac), ("ep", r.ep), ("ttc", r.ttc), ("comfort", r.comfort), ("ddc", r.ddc)] {
+        rec.log(at(root, &format!("metrics/pdm/{name}")), &rerun::Scalars::single(v))?;
+    }
+    let path = |states: &[uniworld_model::metrics::pdm::state::EgoState]| states.iter().map(|e| bev(e.x, e.y)).collect::<Vec<_>>();
+    rec.log(at(root, "bev/pdm/simulated_model"), &rerun::LineStrips2D::new([path(&s.simulated[1])]).with_colors([PRED_COLOR]).with_radii([0.12]).with_labels(["model, tracked (LQR + bicycle)"]))?;
+    rec.log(at(root, "bev/pdm/pdm_closed"), &rerun::LineStrips2D::new([path(&s.simulated[0])]).with_colors([[200, 200, 90]]).with_radii([0.08]).with_labels(["PDM-Closed reference"]))?;
+    let m = &s.metrics[1];
+    let step = |v: Option<usize>| v.map(|t| format!("t+{:.1} s", t as f64 * 0.1)).unwrap_or_else(|| "never".into());
+    let line = format!(
+        "PDM score (NAVSIM v1.1) {:.3} = NC {} x DAC {} x (5 EP {:.3} + 5 TTC {} + 2 C {}) / 12; first at-fault collision {}, first TTC violation {}; progress {:.1} m vs PDM-Closed {:.1} m",
+        r.score, r.nc, r.dac, r.ep, r.ttc, r.comfort, step(m.first_at_fault_collision_step), step(m.first_ttc_violation_step), m.raw_progress_m, s.metrics[0].raw_progress_m
+    );
+    rec.log(at(root, "log"), &rerun::TextLog::new(line).with_level(rerun::TextLogLevel::INFO))?;
+    Ok(())
+}
+
 fn log_divergence(rec: &RecordingStream, d: &Divergence) -> Result<()> {
     rec.set_time_sequence("step", d.step as i64);
     set_sim_time(rec, 0.5 * d.step as f64);
@@ -362,6 +381,10 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
                 steps += 1;
             }
             RecordMsg::Divergence(d) => log_divergence(rec, &d)?,
+            RecordMsg::Pdm { branch, score } => {
+                let st = branches.get(branch).ok_or_else(|| anyhow::anyhow!("PDM score for branch {branch} before its setup"))?;
+                log_pdm(rec, &st.setup.root, &score)?;
+            }
             RecordMsg::Finished { note } => {
                 for b in &branches {
                     rec.log(at(&b.setup.root, "log"), &rerun::TextLog::new(note.clone()).with_level(rerun::TextLogLevel::INFO))?;

@@ -318,7 +318,7 @@ fn next_record(roll: &mut Rollout, b: &Branch, scene: &Scene, codec: &mut FrameC
     let wp = out.waypoints[0];
     let l2 = ((wp[0] as f64 - gt_waypoint.x).powi(2) + (wp[1] as f64 - gt_waypoint.y).powi(2)).sqrt();
     let attention_groups = out.attention.as_ref().map(|a| recorder::attention_by_group(a, &b.prepared.sequence.segments, b.prepared.sequence.prefix_len())).unwrap_or_default();
-    Ok(StepRecord { psnr: recorder::psnr(&predicted, &ground_truth), decode_time, predicted, ground_truth, codes, changed, gt_waypoint, l2, attention_groups, out })
+    Ok(StepRecord { psnr: uniworld_model::metrics::video::psnr(&predicted, &ground_truth), decode_time, predicted, ground_truth, codes, changed, gt_waypoint, l2, attention_groups, out })
 }
 
 fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &mut Pace, progress: bool, send: &dyn Fn(RecordMsg) -> Result<()>) -> Result<(usize, bool)> {
@@ -329,6 +329,7 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
     bar.set_message("prefill");
     let mut rolls: Vec<Rollout> = branches.iter().map(|b| pipeline::start_rollout(&b.model, &b.prepared, b.depth, opts)).collect::<Result<_>>()?;
     let mut prev: Vec<Vec<u32>> = branches.iter().map(|b| b.prepared.history.current_dynamic.clone()).collect();
+    let mut waypoints: Vec<Vec<[f64; 3]>> = vec![Vec::new(); branches.len()];
     let mut steps = 0;
     while !rolls[0].is_done() {
         if STOP.load(Ordering::SeqCst) {
@@ -340,6 +341,8 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
             bar.set_message(format!("pair {}", steps + 1));
             let r = next_record(roll, b, scene, codec, &prev[i])?;
             prev[i] = r.codes.clone();
+            let w = r.out.waypoints[0];
+            waypoints[i].push([w[0] as f64, w[1] as f64, w[2] as f64]);
             bar.inc(1);
             records.push(r);
         }
@@ -358,6 +361,12 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
             bar.abandon_with_message("stopped");
             return Ok((steps, steps < actions));
         }
+    }
+    // The whole trajectory is known: its PDM score (NAVSIM v1.1) per branch.
+    bar.set_message("PDM score");
+    for (i, w) in waypoints.iter().enumerate() {
+        let score = uniworld_model::metrics::pdm::score_scene(&scene.meta, w);
+        send(RecordMsg::Pdm { branch: i, score: Box::new(score) })?;
     }
     bar.finish_with_message("done");
     Ok((steps, false))

@@ -74,6 +74,10 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
         "/metrics/waypoint_l2",
         "/metrics/frame_psnr",
         "/timing/frame_pass_ms",
+        "/metrics/pdm/pdms",
+        "/metrics/pdm/nc",
+        "/bev/pdm/simulated_model",
+        "/bev/pdm/pdm_closed",
         "/log",
     ] {
         assert!(e.contains_key(path), "missing entity {path}; have {:?}", e.keys().collect::<Vec<_>>());

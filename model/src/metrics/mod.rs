@@ -2,3 +2,4 @@
 
 pub mod pdm;
 pub mod savgol;
+pub mod video;

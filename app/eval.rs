@@ -1,0 +1,264 @@
+//! `uniworld score` and `uniworld eval`: the PDM score of one trajectory, and the ablation
+//! table over a scene set (PDMS and sub-scores, L2 at 1/2/3/4 s, PSNR/SSIM per horizon, a
+//! Fréchet distance on the shipped extractor), sharded and mergeable.
+
+use crate::codec::{DecodeContext, FrameCodec, TokenizerChoice};
+use crate::pipeline;
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use uniworld_model::depth::DepthMode;
+use uniworld_model::metrics::pdm::{self, scorer::PdmResult};
+use uniworld_model::metrics::video;
+use uniworld_model::vla::rollout::RolloutOptions;
+use uniworld_model::vla::{Config, UniWorldVla};
+use uniworld_model::world::scene::{Scene, SceneMeta};
+
+/// Reads a trajectory file: `{"waypoints": [[x, y, heading] × 8]}` or the bare list, in the
+/// ego rear-axle frame at t (x forward, y left, heading CCW, rad), at t+0.5 … t+4.0 s.
+pub fn read_trajectory(path: &Path) -> Result<Vec<[f64; 3]>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the trajectory", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let list = v.get("waypoints").unwrap_or(&v).as_array().with_context(|| format!("{}: expected {{\"waypoints\": [[x, y, heading], ...]}} or a list of 8 [x, y, heading]", path.display()))?;
+    if list.len() != 8 {
+        bail!("{}: {} waypoints, expected 8 (t+0.5 … t+4.0 s at 2 Hz)", path.display(), list.len());
+    }
+    list.iter()
+        .enumerate()
+        .map(|(i, w)| {
+            let xs: Vec<f64> = w.as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
+            match xs.as_slice() {
+                [x, y, h] if xs.iter().all(|v| v.is_finite()) => Ok([*x, *y, *h]),
+                _ => bail!("{}: waypoints[{i}] = {w}, expected [x, y, heading] of 3 finite numbers", path.display()),
+            }
+        })
+        .collect()
+}
+
+/// The scene's own expert waypoints.
+pub fn expert_waypoints(meta: &SceneMeta) -> Vec<[f64; 3]> {
+    meta.waypoints.iter().map(|w| [w.x, w.y, w.heading]).collect()
+}
+
+/// Constant velocity along the current heading, from the ego speed at t.
+pub fn constant_velocity_waypoints(meta: &SceneMeta) -> Vec<[f64; 3]> {
+    let e = meta.current_ego();
+    let v = e.vx.hypot(e.vy);
+    (1..=8).map(|k| [v * 0.5 * k as f64, 0.0, 0.0]).collect()
+}
+
+/// The sub-scores by their NAVSIM names.
+pub fn result_json(r: &PdmResult) -> serde_json::Value {
+    serde_json::json!({ "pdms": r.score, "nc": r.nc, "dac": r.dac, "ttc": r.ttc, "ep": r.ep, "comfort": r.comfort, "ddc": r.ddc })
+}
+
+pub fn score_report(meta: &SceneMeta, waypoints: &[[f64; 3]], json: bool) -> String {
+    let s = pdm::score_scene(meta, waypoints);
+    let r = s.model();
+    if json {
+        return result_json(r).to_string() + "\n";
+    }
+    let m = &s.metrics[1];
+    let step = |v: Option<usize>| v.map(|t| format!("step {t} (t+{:.1} s)", t as f64 * 0.1)).unwrap_or_else(|| "none".into());
+    format!(
+        "scene {}\n  PDMS {:.4}  = NC {} x DAC {} x (5 EP {:.4} + 5 TTC {} + 2 C {}) / 12\n  NC  (no at-fault collision)      {}  first at-fault collision: {}\n  DAC (drivable area compliance)   {}\n  EP  (ego progress)               {:.4}  raw {:.2} m vs PDM-Closed {:.2} m\n  TTC (time to collision in bound) {}  first violation: {}\n  C   (comfort)                    {}\n  DDC (driving direction, weight 0) {}\n",
+        meta.name, r.score, r.nc, r.dac, r.ep, r.ttc, r.comfort, r.nc, step(m.first_at_fault_collision_step), r.dac, r.ep, m.raw_progress_m, s.metrics[0].raw_progress_m, r.ttc, step(m.first_ttc_violation_step), r.comfort, r.ddc
+    )
+}
+
+/// One evaluated method on one scene.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SceneRow {
+    pub scene: String,
+    pub pdm: Option<PdmResult>,
+    /// L2 (m) at 1, 2, 3, 4 s (waypoints 2, 4, 6, 8).
+    pub l2: [f64; 4],
+    /// Per horizon k = 1..8 (t+0.5k); empty where the method predicts no frames.
+    pub psnr: Vec<f64>,
+    pub ssim: Vec<f64>,
+    /// Extractor features of the generated (index 0) and real (index 1) clips.
+    pub features: Option<[Vec<f64>; 2]>,
+}
+
+/// All scenes of one method (a table row).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MethodResults {
+    pub name: String,
+    pub description: String,
+    pub scenes: Vec<SceneRow>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalResults {
+    pub shard: String,
+    pub extractor: String,
+    pub methods: Vec<MethodResults>,
+}
+
+/// What to evaluate.
+pub struct EvalSpec {
+    pub config: Config,
+    /// (label, checkpoint) per model; `None` = random weights.
+    pub checkpoints: Vec<(String, Option<PathBuf>)>,
+    pub tokenizer: TokenizerChoice,
+    pub decode: DecodeContext,
+    pub seed: u64,
+}
+
+fn l2_at(pred: &[[f64; 3]], meta: &SceneMeta) -> [f64; 4] {
+    std::array::from_fn(|i| {
+        let k = 2 * i + 1;
+        (pred[k][0] - meta.waypoints[k].x).hypot(pred[k][1] - meta.waypoints[k].y)
+    })
+}
+
+fn frame_metrics(pred: &[image::RgbImage], gt: &[image::RgbImage], fd: &video::Rand3d) -> (Vec<f64>, Vec<f64>, [Vec<f64>; 2]) {
+    let psnr = pred.iter().zip(gt).map(|(p, g)| video::psnr(p, g)).collect();
+    let ssim = pred.iter().zip(gt).map(|(p, g)| video::ssim(p, g)).collect();
+    let (real, generated) = video::fvd_clips(gt, pred);
+    (psnr, ssim, [fd.features(&generated).iter().copied().collect(), fd.features(&real).iter().copied().collect()])
+}
+
+/// Rolls `model` out on `scene`: 8 waypoints and the 8 decoded frames.
+fn rollout(model: &UniWorldVla, scene: &Scene, codec: &mut FrameCodec, depth: DepthMode) -> Result<(Vec<[f64; 3]>, Vec<image::RgbImage>, Vec<image::RgbImage>)> {
+    let cfg = &model.config;
+    let prep = pipeline::prepare(scene, cfg, codec, depth)?;
+    let mut roll = pipeline::start_rollout(model, &prep, depth, RolloutOptions::default())?;
+    let t = cfg.tokens();
+    let (mut wps, mut frames) = (Vec::new(), Vec::new());
+    while !roll.is_done() {
+        let out = roll.step()?;
+        let ids = &out.frame_ids[0];
+        let codes: Vec<u32> = ids[1..ids.len() - 1].iter().map(|&id| t.dynamic_code(id)).collect();
+        frames.push(codec.decode(scene, out.step, &codes, cfg)?);
+        let w = out.waypoints[0];
+        wps.push([w[0] as f64, w[1] as f64, w[2] as f64]);
+    }
+    let now = scene.meta.current_frame;
+    let gt = (1..=8).map(|k| prep.dynamic_frames[now + 5 * k].rgb.clone()).collect();
+    Ok((wps, frames, gt))
+}
+
+/// Evaluates every method on `scenes` (yielded lazily, e.g. rendered on demand).
+pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, shard: &str, progress: &indicatif::ProgressBar) -> Result<EvalResults> {
+    let fd = video::Rand3d::new(10);
+    let mut models = Vec::new();
+    for (label, ckpt) in &spec.checkpoints {
+        let (m, _) = pipeline::load(&spec.config, ckpt.as_deref(), spec.seed, candle_core::DType::F32)?;
+        models.push((label.clone(), m));
+    }
+    let mut codec = FrameCodec::load(&spec.tokenizer, &spec.config, spec.seed, spec.decode)?;
+    let (codec_name, _) = codec.describe();
+    let mut methods: Vec<MethodResults> = Vec::new();
+    let mut add = |name: String, description: String, row: SceneRow| match methods.iter_mut().find(|m| m.name == name) {
+        Some(m) => m.scenes.push(row),
+        None => methods.push(MethodResults { name, description, scenes: vec![row] }),
+    };
+    for scene in scenes {
+        let scene = scene?;
+        let meta = &scene.meta;
+        for (label, model) in &models {
+            let modes: Vec<DepthMode> = if model.depth_encoder.is_some() { vec![DepthMode::Paper, DepthMode::Off] } else { vec![DepthMode::Off] };
+            for mode in modes {
+                let (wps, frames, gt) = rollout(model, &scene, &mut codec, mode)?;
+                let (psnr, ssim, feats) = frame_metrics(&frames, &gt, &fd);
+                let name = format!("{label} depth {}", mode.name());
+                let description = format!("scheme E, depth {}, tokenizer {codec_name}", mode.name());
+                add(name, description, SceneRow { scene: meta.name.clone(), pdm: Some(*pdm::score_scene(meta, &wps).model()), l2: l2_at(&wps, meta), psnr, ssim, features: Some(feats) });
+            }
+        }
+        // Baselines: constant velocity (frames: copy the last history frame), and the expert.
+        let now = meta.current_frame;
+        let last = scene.dynamic_frame(now).rgb;
+        let gt: Vec<image::RgbImage> = (1..=8).map(|k| scene.dynamic_frame(now + 5 * k).rgb).collect();
+        let copies = vec![last; 8];
+        let (psnr, ssim, feats) = frame_metrics(&copies, &gt, &fd);
+        let cv = constant_velocity_waypoints(meta);
+        add("constant velocity + copy last frame".into(), "baseline: current speed along the current heading; frames: the last history frame repeated".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*pdm::score_scene(meta, &cv).model()), l2: l2_at(&cv, meta), psnr, ssim, features: Some(feats) });
+        let ex = expert_waypoints(meta);
+        add("expert".into(), "the scene's own expert waypoints (upper bound)".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*pdm::score_scene(meta, &ex).model()), l2: [0.0; 4], psnr: vec![], ssim: vec![], features: None });
+        progress.inc(1);
+    }
+    Ok(EvalResults { shard: shard.into(), extractor: video::RAND3D_NAME.into(), methods })
+}
+
+/// Joins shards: methods by name, scenes appended (a scene evaluated twice is an error).
+pub fn merge(parts: Vec<EvalResults>) -> Result<EvalResults> {
+    let mut out = EvalResults { shard: "merged".into(), extractor: String::new(), methods: Vec::new() };
+    for p in parts {
+        if !out.extractor.is_empty() && out.extractor != p.extractor {
+            bail!("shard {} used extractor `{}`, others `{}`", p.shard, p.extractor, out.extractor);
+        }
+        out.extractor = p.extractor;
+        for m in p.methods {
+            match out.methods.iter_mut().find(|x| x.name == m.name) {
+                Some(x) => {
+                    if let Some(dup) = m.scenes.iter().find(|s| x.scenes.iter().any(|y| y.scene == s.scene)) {
+                        bail!("scene {} appears in two shards (method {})", dup.scene, m.name);
+                    }
+                    x.scenes.extend(m.scenes);
+                }
+                None => out.methods.push(m),
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// One table row's aggregates.
+pub struct Summary {
+    pub name: String,
+    pub scenes: usize,
+    pub pdm: Option<PdmResult>,
+    pub l2: [f64; 4],
+    pub psnr: Vec<f64>,
+    pub ssim: Vec<f64>,
+    pub fd: Option<f64>,
+}
+
+pub fn summarize(m: &MethodResults) -> Summary {
+    let n = m.scenes.len().max(1) as f64;
+    let pdm = pdm::scorer::dataset_mean(&m.scenes.iter().map(|s| s.pdm).collect::<Vec<_>>());
+    let l2 = std::array::from_fn(|i| m.scenes.iter().map(|s| s.l2[i]).sum::<f64>() / n);
+    let horizons = m.scenes.iter().map(|s| s.psnr.len()).min().unwrap_or(0);
+    let mean_at = |f: &dyn Fn(&SceneRow) -> &Vec<f64>, k: usize| m.scenes.iter().map(|s| f(s)[k]).sum::<f64>() / n;
+    let psnr = (0..horizons).map(|k| mean_at(&|s| &s.psnr, k)).collect();
+    let ssim = (0..horizons).map(|k| mean_at(&|s| &s.ssim, k)).collect();
+    let feats: Vec<&[Vec<f64>; 2]> = m.scenes.iter().filter_map(|s| s.features.as_ref()).collect();
+    let fd = (feats.len() >= 2).then(|| {
+        let vecs = |i: usize| feats.iter().map(|f| nalgebra::DVector::from_column_slice(&f[i])).collect::<Vec<_>>();
+        video::frechet_distance(&vecs(0), &vecs(1))
+    });
+    Summary { name: m.name.clone(), scenes: m.scenes.len(), pdm, l2, psnr, ssim, fd }
+}
+
+fn horizons(v: &[f64], picks: &[usize]) -> String {
+    picks.iter().map(|&k| v.get(k - 1).map(|x| format!("{x:.2}")).unwrap_or_else(|| "–".into())).collect::<Vec<_>>().join(" / ")
+}
+
+/// The table as Markdown (also printed to the console).
+pub fn markdown(r: &EvalResults) -> String {
+    let mut out = String::from("| method | scenes | PDMS | NC | DAC | EP | TTC | C | L2 1s / 2s / 3s / 4s (m) | PSNR t+1/2/3/4 s (dB) | SSIM t+1/2/3/4 s | FD |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for m in &r.methods {
+        let s = summarize(m);
+        let p = s.pdm.map(|p| format!("{:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3}", p.score, p.nc, p.dac, p.ep, p.ttc, p.comfort)).unwrap_or_else(|| "– | – | – | – | – | –".into());
+        let picks = [2, 4, 6, 8];
+        let fd = s.fd.map(|v| format!("{v:.3}")).unwrap_or_else(|| "–".into());
+        out.push_str(&format!("| {} | {} | {p} | {} | {} | {} | {fd} |\n", s.name, s.scenes, s.l2.map(|v| format!("{v:.2}")).join(" / "), horizons(&s.psnr, &picks), horizons(&s.ssim, &picks)));
+    }
+    out.push_str(&format!(
+        "\nPDMS: NAVSIM v1.1 definition, mean of per-scene scores; EP against uniworld's PDM-Closed re-implementation. L2 is project-defined (not a NAVSIM metric). FD: {}. Schemes A–D are not implemented (only E), so they have no rows.\n",
+        r.extractor
+    ));
+    out
+}
+
+/// `i/n` -> (i, n), 0-based i < n.
+pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let (i, n) = s.split_once('/').with_context(|| format!("--shard {s}: expected I/N, e.g. 0/4"))?;
+    let (i, n): (usize, usize) = (i.parse().with_context(|| format!("--shard {s}: bad index"))?, n.parse().with_context(|| format!("--shard {s}: bad count"))?);
+    if n == 0 || i >= n {
+        bail!("--shard {s}: need 0 <= I < N");
+    }
+    Ok((i, n))
+}

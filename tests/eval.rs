@@ -1,0 +1,71 @@
+//! `uniworld score` and `uniworld eval` end to end: sub-scores by NAVSIM name, clear errors on
+//! bad trajectories, and sharded evaluation merging into the same table as one run.
+
+use std::process::Command;
+
+fn uniworld() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_uniworld"))
+}
+
+fn stdout_of(args: &[&str]) -> String {
+    let o = uniworld().args(args).output().unwrap();
+    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout).unwrap()
+}
+
+#[test]
+fn score_prints_every_subscore_and_rejects_bad_trajectories() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    assert!(uniworld().args(["synth", "--seed", "1003", "--out"]).arg(d).status().unwrap().success());
+    let scene = d.join("synth_001003");
+    let s = scene.to_str().unwrap();
+    let v: serde_json::Value = serde_json::from_str(&stdout_of(&["score", "--scene", s, "--expert", "--json"])).unwrap();
+    for k in ["pdms", "nc", "dac", "ttc", "ep", "comfort"] {
+        assert!(v[k].as_f64().is_some_and(|x| (0.0..=1.0).contains(&x)), "{k} in {v}");
+    }
+    assert_eq!((v["nc"].as_f64(), v["dac"].as_f64()), (Some(1.0), Some(1.0)), "the expert is safe and on the road");
+    // Told to stand still: the tracker brakes hard from the current speed (less progress, and
+    // uncomfortable).
+    let still = d.join("still.json");
+    std::fs::write(&still, serde_json::json!({ "waypoints": vec![[0.0, 0.0, 0.0]; 8] }).to_string()).unwrap();
+    let w: serde_json::Value = serde_json::from_str(&stdout_of(&["score", "--scene", s, "--trajectory", still.to_str().unwrap(), "--json"])).unwrap();
+    let g = |j: &serde_json::Value, k: &str| j[k].as_f64().unwrap();
+    assert!(g(&w, "ep") < g(&v, "ep") && g(&w, "pdms") < g(&v, "pdms") && g(&w, "comfort") == 0.0, "{w} vs expert {v}");
+    let text = stdout_of(&["score", "--scene", s, "--expert"]);
+    for label in ["PDMS", "NC", "DAC", "EP", "TTC", "C ", "DDC"] {
+        assert!(text.contains(label), "{label} missing in\n{text}");
+    }
+    for (content, expect) in [
+        (serde_json::json!({ "waypoints": vec![[1.0, 0.0, 0.0]; 7] }).to_string(), "7 waypoints, expected 8"),
+        ("{\"waypoints\": [[1, 0, 0], [1, 0, 0], [1, 0], [1,0,0], [1,0,0], [1,0,0], [1,0,0], [1,0,0]]}".to_string(), "waypoints[2]"),
+        ("{\"waypoints\": [[1, 0, null], [1, 0, 0], [1, 0, 0], [1,0,0], [1,0,0], [1,0,0], [1,0,0], [1,0,0]]}".to_string(), "waypoints[0]"),
+        ("not json".to_string(), "not JSON"),
+    ] {
+        let f = d.join("bad.json");
+        std::fs::write(&f, content).unwrap();
+        let o = uniworld().args(["score", "--scene", s, "--trajectory", f.to_str().unwrap()]).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("bad.json") && err.contains(expect), "{expect}: {err}");
+    }
+}
+
+#[test]
+fn sharded_eval_merges_into_the_unsharded_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let p = |n: &str| d.join(n).to_str().unwrap().to_string();
+    stdout_of(&["eval", "--seeds", "1000..1002", "--json", &p("all.json"), "--markdown", &p("all.md")]);
+    stdout_of(&["eval", "--seeds", "1000..1002", "--shard", "0/2", "--json", &p("s0.json")]);
+    stdout_of(&["eval", "--seeds", "1000..1002", "--shard", "1/2", "--json", &p("s1.json")]);
+    stdout_of(&["eval", "merge", &p("s0.json"), &p("s1.json"), "--markdown", &p("merged.md")]);
+    let all = std::fs::read_to_string(p("all.md")).unwrap();
+    let merged = std::fs::read_to_string(p("merged.md")).unwrap();
+    // Timing-free and deterministic: the same numbers either way.
+    assert_eq!(all, merged);
+    for row in ["depth paper", "depth off", "constant velocity", "expert"] {
+        assert!(all.contains(row), "row {row} missing:\n{all}");
+    }
+    let o = uniworld().args(["eval", "merge", &p("s0.json"), &p("s0.json")]).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("appears in two shards"));
+}
