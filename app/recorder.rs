@@ -11,6 +11,7 @@
 //! attention/mask            the whole sequence's attention mask, segments labelled (static)
 //! attention/action_query/*  share of the action query's attention per segment group
 //! bev/map/*, bev/agents, bev/ego, bev/waypoints/{ground_truth,predicted}
+//! timing/phase              phase lanes on the wall_time timeline (prefill, frame/action passes, decode)
 //! metrics/*, timing/*       per-step scalars; metrics/pdm/* the rollout's PDM sub-scores
 //! bev/pdm/*                 the tracked (LQR + bicycle) model trajectory and PDM-Closed
 //! log                       one text line per step
@@ -93,6 +94,8 @@ impl Divergence {
 
 pub enum RecordMsg {
     Setup(Box<Setup>),
+    /// Wall-clock phase changes of a branch: (state, seconds since the rollout started).
+    Phases { branch: usize, phases: Vec<(String, f64)> },
     /// The PDM score of a branch's whole trajectory (after the last pair).
     Pdm { branch: usize, score: Box<uniworld_model::metrics::pdm::SceneScore> },
     Divergence(Divergence),
@@ -381,6 +384,14 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
                 steps += 1;
             }
             RecordMsg::Divergence(d) => log_divergence(rec, &d)?,
+            RecordMsg::Phases { branch, phases } => {
+                let st = branches.get(branch).ok_or_else(|| anyhow::anyhow!("phases for branch {branch} before its setup"))?;
+                for (state, t) in phases {
+                    rec.set_duration_secs("wall_time", t);
+                    rec.log(at(&st.setup.root, "timing/phase"), &rerun::StateChange::single(state))?;
+                }
+                rec.disable_timeline("wall_time");
+            }
             RecordMsg::Pdm { branch, score } => {
                 let st = branches.get(branch).ok_or_else(|| anyhow::anyhow!("PDM score for branch {branch} before its setup"))?;
                 log_pdm(rec, &st.setup.root, &score)?;
@@ -415,6 +426,7 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
                 TimeSeriesView::new(name("metrics")).with_origin(at(root, "metrics")).into(),
                 TimeSeriesView::new(name("action-query attention")).with_origin(at(root, "attention/action_query")).into(),
                 TimeSeriesView::new(name("timing")).with_origin(at(root, "timing")).into(),
+                rerun::blueprint::StateTimelineView::new(name("phases (wall_time)")).with_origin(at(root, "timing/phase")).into(),
                 TextLogView::new(name("log")).with_origin(at(root, "log")).into(),
             ])),
         ])),

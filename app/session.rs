@@ -327,7 +327,14 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
     let bar = if progress { indicatif::ProgressBar::new((actions * branches.len()) as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} passes  {elapsed_precise}").expect("valid template").progress_chars("=> "));
     bar.set_message("prefill");
-    let mut rolls: Vec<Rollout> = branches.iter().map(|b| pipeline::start_rollout(&b.model, &b.prepared, b.depth, opts)).collect::<Result<_>>()?;
+    // Wall-clock phase lanes (prefill / frame pass / action pass / decode) per branch.
+    let clock = std::time::Instant::now();
+    let mut rolls: Vec<Rollout> = Vec::with_capacity(branches.len());
+    for (i, b) in branches.iter().enumerate() {
+        let start = clock.elapsed().as_secs_f64();
+        rolls.push(pipeline::start_rollout(&b.model, &b.prepared, b.depth, opts)?);
+        send(RecordMsg::Phases { branch: i, phases: vec![("prefill + frame pass 1".into(), start), ("idle".into(), clock.elapsed().as_secs_f64())] })?;
+    }
     let mut prev: Vec<Vec<u32>> = branches.iter().map(|b| b.prepared.history.current_dynamic.clone()).collect();
     let mut waypoints: Vec<Vec<[f64; 3]>> = vec![Vec::new(); branches.len()];
     let mut steps = 0;
@@ -339,7 +346,19 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
         let mut records = Vec::with_capacity(branches.len());
         for (i, (roll, b)) in rolls.iter_mut().zip(branches).enumerate() {
             bar.set_message(format!("pair {}", steps + 1));
+            let start = clock.elapsed().as_secs_f64();
             let r = next_record(roll, b, scene, codec, &prev[i])?;
+            let end = clock.elapsed().as_secs_f64();
+            // step() runs action pass k, then the frame pass of k+1; then frame k is decoded.
+            let k = r.out.step;
+            let (action, decode) = (r.out.action_pass.as_secs_f64(), r.decode_time.as_secs_f64());
+            let mut phases = vec![(format!("action pass {k}"), start)];
+            if k < actions {
+                phases.push((format!("frame pass {}", k + 1), start + action));
+            }
+            phases.push((format!("decode frame {k}"), end - decode));
+            phases.push(("idle".into(), end));
+            send(RecordMsg::Phases { branch: i, phases })?;
             prev[i] = r.codes.clone();
             let w = r.out.waypoints[0];
             waypoints[i].push([w[0] as f64, w[1] as f64, w[2] as f64]);

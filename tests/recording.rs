@@ -75,6 +75,7 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
         "/metrics/frame_psnr",
         "/timing/frame_pass_ms",
         "/metrics/pdm/pdms",
+        "/timing/phase",
         "/metrics/pdm/nc",
         "/bev/pdm/simulated_model",
         "/bev/pdm/pdm_closed",
