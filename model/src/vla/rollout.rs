@@ -176,12 +176,12 @@ impl<'m> Rollout<'m> {
     pub fn step(&mut self) -> Result<StepOutput> {
         let model = self.model;
         let k = self.steps_done;
-        assert!(k < model.config.layout.actions, "rollout already finished");
-        // Frame t+0.5(k+1) from the pending frame-pass logits.
-        let logits = match self.pending.take() {
-            Some(l) => l,
-            None => unreachable!("a frame pass precedes every action pass"),
-        };
+        if k >= model.config.layout.actions {
+            candle_core::bail!("rollout already finished after {k} frame-action pairs");
+        }
+        // Frame t+0.5(k+1) from the pending frame-pass logits (the prefill or the last step's
+        // frame pass always leaves one while pairs remain).
+        let Some(logits) = self.pending.take() else { candle_core::bail!("no frame pass pending before pair {}", k + 1) };
         let frame_pass = self.pending_duration;
         let frame_ids = model.greedy_frame(&logits)?;
         let summary = summarize(&logits, model, self.opts.top_k)?;
