@@ -147,6 +147,25 @@ impl FrameCodec {
         }
     }
 
+    /// Codes of the ground-truth future frames t+0.5k, k = 1..=`n` (training targets; frame k is
+    /// conditioned on the context pair that decodes it, as the history frames are).
+    pub fn future_codes(&mut self, scene: &Scene, dynamic: &[RgbImage], cfg: &Config, n: usize) -> Result<Vec<Vec<u32>>> {
+        let now = scene.meta.current_frame;
+        match self {
+            FrameCodec::Placeholder { dynamic: dq, .. } => Ok((1..=n).map(|k| dq.encode(&dynamic[now + 5 * k], cfg.layout.dynamic_grid.0, cfg.layout.dynamic_grid.1).codes).collect()),
+            FrameCodec::Magvit { model, .. } => {
+                let mut out = Vec::with_capacity(n);
+                for k in 1..=n {
+                    let pair = context_pair(now, decode_pair_second(k));
+                    let ctx = model.encode_context(&images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?)?;
+                    let px = images_to_tensor(&[&dynamic[now + 5 * k]], model.config.dynamic_hw, &Device::Cpu)?;
+                    out.push(model.encode_dynamic(&px, &ctx.cond_features)?.codes.remove(0));
+                }
+                Ok(out)
+            }
+        }
+    }
+
     /// Decodes the codes of predicted frame `step` (1-based) to an RGB image at the dynamic size.
     pub fn decode(&mut self, scene: &Scene, step: usize, codes: &[u32], cfg: &Config) -> Result<RgbImage> {
         let (w, h) = DYNAMIC_SIZE;

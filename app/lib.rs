@@ -10,3 +10,4 @@ pub mod eval;
 pub mod pipeline;
 pub mod recorder;
 pub mod session;
+pub mod train;

@@ -240,6 +240,42 @@ enum Command {
         #[command(flatten)]
         args: EvalArgs,
     },
+    /// Train a preset on synthetic scenes (teacher-forced scheme E, AdamW, warm-up + cosine,
+    /// clipping); writes FILE.safetensors (loader key names), FILE.optim.safetensors and
+    /// FILE.card.json; --resume continues from them.
+    Train {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Training scenes: synthetic seeds START..END.
+        #[arg(long, default_value = "0..200")]
+        train_seeds: String,
+        /// Held-out scenes for the validation loss.
+        #[arg(long, default_value = "1000..1010")]
+        val_seeds: String,
+        #[arg(long, default_value_t = 500)]
+        steps: usize,
+        #[arg(long, default_value_t = 2)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 50)]
+        warmup: usize,
+        #[arg(long, default_value_t = 10086)]
+        seed: u64,
+        #[arg(long, default_value = "placeholder")]
+        tokenizer: uniworld::codec::TokenizerChoice,
+        /// Train with depth: context depth fused into the embeddings (paper mode), depth encoder
+        /// trained jointly.
+        #[arg(long)]
+        depth: bool,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        resume: bool,
+        /// Keep a loss point every N steps in the card's curve.
+        #[arg(long, default_value_t = 10)]
+        log_every: usize,
+    },
     /// Checkpoint tools.
     Checkpoint {
         #[command(subcommand)]
@@ -555,6 +591,26 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, seed, tokenizer, depth, out, resume, log_every } => {
+            let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
+            let range = |s: &str, what: &str| -> Result<(u64, u64)> {
+                let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
+                let r = (a.parse().with_context(|| format!("--{what} start"))?, b.parse().with_context(|| format!("--{what} end"))?);
+                if r.0 >= r.1 {
+                    bail!("--{what} {s}: empty range");
+                }
+                Ok(r)
+            };
+            if out.extension().is_none_or(|e| e != "safetensors") {
+                bail!("{}: the checkpoint must end in .safetensors", out.display());
+            }
+            let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, ..Default::default() };
+            let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every };
+            let card = uniworld::train::run(&spec)?;
+            let (f, l) = (card.first_loss.map(|s| s.loss).unwrap_or(f64::NAN), card.final_loss.map(|s| s.loss).unwrap_or(f64::NAN));
+            println!("wrote {} ({} steps, {} parameters, loss {f:.4} -> {l:.4}, val loss {:.4}, {:.0} s)", out.display(), card.steps_done, card.parameters_trained, card.val_loss.unwrap_or(f64::NAN), card.seconds);
+            Ok(())
+        }
         Command::Checkpoint { action: CheckpointCmd::Inspect { file } } => {
             print!("{}", uniworld_model::vla::checkpoint::inspect(&file)?);
             Ok(())

@@ -3,8 +3,10 @@
 
 pub mod depth;
 pub mod metrics;
+pub mod nn;
 pub mod parity;
 pub mod weights;
 pub mod tokenizer;
+pub mod train;
 pub mod vla;
 pub mod world;

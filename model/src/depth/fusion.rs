@@ -3,7 +3,8 @@
 
 use super::encoder::{DepthConfig, GeluMlp};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{layer_norm, linear, linear_no_bias, LayerNorm, Linear, VarBuilder};
+use crate::nn::{layer_norm, LayerNorm};
+use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use std::ops::Range;
 
 pub const LN_EPS: f64 = 1e-5;
@@ -59,7 +60,7 @@ impl DepthImageCrossAttention {
         let kh = self.split_heads(&self.k_proj.forward(&self.norm_k.forward(d)?)?)?;
         let vh = self.split_heads(&self.v_proj.forward(&self.norm_v.forward(d)?)?)?;
         let scores = (qh.matmul(&kh.t()?)? / (hd as f64).sqrt())?;
-        let att = candle_nn::ops::softmax_last_dim(&scores)?.matmul(&vh)?;
+        let att = crate::nn::softmax_last_dim(&scores)?.matmul(&vh)?;
         let att = att.transpose(1, 2)?.reshape((g, n, w))?;
         let x1 = (q + self.out_proj.forward(&att)?)?;
         let ffn = self.ffn3.forward(&self.ffn0.forward(&self.norm1.forward(&x1)?)?.gelu_erf()?)?;

@@ -5,7 +5,8 @@
 use super::encoder::GeluMlp;
 use super::fusion::{gather_rows, scatter_rows, LN_EPS};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+use crate::nn::{layer_norm, LayerNorm};
+use candle_nn::VarBuilder;
 use std::ops::Range;
 
 #[derive(Debug)]

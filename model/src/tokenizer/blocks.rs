@@ -93,7 +93,7 @@ fn single_head_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let b = q.dim(0)?;
     let (k, v) = if k.dim(0)? != b { (k.broadcast_as((b, k.dim(1)?, c))?, v.broadcast_as((b, v.dim(1)?, c))?) } else { (k.clone(), v.clone()) };
     let scores = (q.matmul(&k.t()?)? * (c as f64).powf(-0.5))?;
-    candle_nn::ops::softmax_last_dim(&scores)?.matmul(&v.contiguous()?)
+    crate::nn::softmax_last_dim(&scores)?.matmul(&v.contiguous()?)
 }
 
 /// (B, c, h, w) -> token-major (B, h*w, c), token = y*w + x.

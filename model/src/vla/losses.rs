@@ -35,23 +35,36 @@ pub fn frame_positions(ids: &[i64], sot: i64, sod: i64, eod: i64) -> Vec<usize> 
     out
 }
 
+/// Differentiable weighted CE of `frame_logits` (B, P, V) against `labels` (B×P): Σ w·CE /
+/// (B·P); a label of -100 contributes 0 but is counted (upstream's divisor).
+pub fn weighted_frame_ce(frame_logits: &Tensor, labels: &[Vec<i64>], weights: &[Vec<f32>]) -> Result<Tensor> {
+    let (b, p, v) = frame_logits.dims3()?;
+    let dev = frame_logits.device();
+    let lsm = candle_nn::ops::log_softmax(&frame_logits.to_dtype(DType::F32)?.reshape((b * p, v))?, D::Minus1)?;
+    let flat: Vec<i64> = labels.iter().flatten().copied().collect();
+    let idx = Tensor::from_vec(flat.iter().map(|&l| l.max(0) as u32).collect::<Vec<_>>(), (b * p, 1), dev)?;
+    let w: Vec<f32> = flat.iter().zip(weights.iter().flatten()).map(|(&l, &w)| if l < 0 { 0.0 } else { w }).collect();
+    let w = Tensor::from_vec(w, b * p, dev)?;
+    (lsm.gather(&idx, 1)?.squeeze(1)?.neg()? * w)?.sum_all()? / (b * p) as f64
+}
+
 /// Dynamic-weighted CE: Σ w·CE / (B × positions), w = beta where label == input id, else
-/// alpha; positions taken from row 0 and used for every row; sequential f32 sum.
+/// alpha; positions taken from row 0 and used for every row.
 pub fn dynamic_weighted_loss(logits: &Tensor, labels: &[Vec<i64>], ids: &[Vec<i64>], positions: &[usize], alpha: f32, beta: f32) -> Result<f32> {
-    let mut total = 0f32;
-    let mut count = 0usize;
-    for (b, (lab, inp)) in labels.iter().zip(ids).enumerate() {
-        let rows = Tensor::from_vec(positions.iter().map(|&p| p as u32).collect::<Vec<_>>(), positions.len(), logits.device())?;
-        let l = logits.i(b)?.index_select(&rows, 0)?;
-        let pl: Vec<i64> = positions.iter().map(|&p| lab[p]).collect();
-        let ce = cross_entropy_per_position(&l, &pl)?;
-        for (j, &p) in positions.iter().enumerate() {
-            let w = if lab[p] == inp[p] { beta } else { alpha };
-            total += w * ce[j];
-            count += 1;
-        }
-    }
-    Ok(total / count as f32)
+    let rows = Tensor::from_vec(positions.iter().map(|&p| p as u32).collect::<Vec<_>>(), positions.len(), logits.device())?;
+    let frame_logits = logits.index_select(&rows, 1)?;
+    let (lab, w) = frame_labels(labels, ids, positions, alpha, beta);
+    weighted_frame_ce(&frame_logits, &lab, &w)?.to_scalar::<f32>()
+}
+
+/// Labels and dynamic weights at `positions`: beta where the label equals the input id
+/// (an unchanged token), alpha elsewhere.
+pub fn frame_labels(labels: &[Vec<i64>], ids: &[Vec<i64>], positions: &[usize], alpha: f32, beta: f32) -> (Vec<Vec<i64>>, Vec<Vec<f32>>) {
+    labels
+        .iter()
+        .zip(ids)
+        .map(|(lab, inp)| (positions.iter().map(|&p| lab[p]).collect(), positions.iter().map(|&p| if lab[p] == inp[p] { beta } else { alpha }).collect()))
+        .unzip()
 }
 
 /// Plain mean CE over the frame positions whose label is not -100.

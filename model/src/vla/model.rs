@@ -73,7 +73,7 @@ impl UniWorldVla {
         Ok(Self {
             phi: PhiModel::load(&cfg.phi, rows, showo.pp("model"))?,
             lm_head: linear(h, rows, showo.pp("lm_head"))?,
-            action_queries: vb.pp("action_queries").get((cfg.action_queries, h), "weight")?,
+            action_queries: vb.pp("action_queries").get_with_hints((cfg.action_queries, h), "weight", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?,
             ego_mlp: EgoMlp::load(cfg, vb.pp("ego_mlps"))?,
             action_head: ActionHead::load(cfg, vb.clone())?,
             depth_encoder: match &cfg.depth {

@@ -5,7 +5,8 @@
 
 use super::config::PhiConfig;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{kv_cache::KvCache, layer_norm, linear, Embedding, LayerNorm, Linear, VarBuilder};
+use crate::nn::{layer_norm, LayerNorm};
+use candle_nn::{kv_cache::KvCache, linear, Embedding, Linear, VarBuilder};
 
 /// cos/sin tables for the rotary channels of every position.
 #[derive(Debug, Clone)]
@@ -31,7 +32,7 @@ impl Rotary {
         let cos = self.cos.narrow(0, pos, t)?;
         let sin = self.sin.narrow(0, pos, t)?;
         let rot = x.narrow(D::Minus1, 0, self.dim)?.contiguous()?;
-        let rot = candle_nn::rotary_emb::rope(&rot, &cos, &sin)?;
+        let rot = crate::nn::rope(&rot, &cos, &sin)?;
         if self.dim == hd {
             return Ok(rot);
         }
@@ -105,7 +106,7 @@ impl Attention {
             Some(m) => scores.broadcast_add(m)?,
             None => scores,
         };
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let probs = crate::nn::softmax_last_dim(&scores)?;
         let captured = match capture {
             Capture::None => None,
             Capture::Rows(rows) => {
