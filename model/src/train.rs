@@ -140,7 +140,7 @@ impl AdamW {
 }
 
 /// What one step measured.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StepLog {
     pub step: usize,
     pub lr: f64,

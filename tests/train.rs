@@ -1,0 +1,39 @@
+//! Training on the tiny preset: the loss drops by a clear margin in a few dozen steps, the
+//! checkpoint loads with the strict loader under the upstream key names, and a resumed run
+//! continues from the saved optimizer state.
+
+use uniworld::codec::TokenizerChoice;
+use uniworld::train::{run, TrainSpec};
+use uniworld_model::train::TrainConfig;
+use uniworld_model::vla::Config;
+
+fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
+    TrainSpec {
+        config: Config::tiny(),
+        train: TrainConfig { steps, batch: 2, lr: 3e-3, warmup: 5, ..Default::default() },
+        train_seeds: (0, 2),
+        val_seeds: (1000, 1001),
+        tokenizer: TokenizerChoice::Placeholder,
+        depth: false,
+        out: out.to_path_buf(),
+        resume,
+        log_every: 5,
+    }
+}
+
+#[test]
+fn tiny_training_lowers_the_loss_saves_a_loadable_checkpoint_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("tiny.safetensors");
+    let card = run(&spec(&out, 30, false)).unwrap();
+    let (first, last) = (card.first_loss.unwrap().loss, card.final_loss.unwrap().loss);
+    assert!(last < 0.6 * first, "loss {first} -> {last}");
+    assert!(card.curve.windows(2).filter(|w| w[1].loss < w[0].loss).count() >= card.curve.len() / 2, "mostly decreasing: {:?}", card.curve);
+    // The strict loader (key names and shapes of the preset) reads it back.
+    let model = uniworld_model::vla::checkpoint::load_model(&out, &Config::tiny(), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
+    assert!(model.depth_encoder.is_none());
+    let resumed = run(&spec(&out, 40, true)).unwrap();
+    assert_eq!(resumed.steps_done, 40);
+    assert!(resumed.curve.len() > card.curve.len() && resumed.curve[..card.curve.len()] == card.curve[..], "the curve continues");
+    assert!(resumed.final_loss.unwrap().loss < last, "training went on from where it stopped");
+}
