@@ -108,9 +108,9 @@ fn untokens(t: &Tensor, h: usize, w: usize) -> Result<Tensor> {
     t.transpose(1, 2)?.reshape((b, c, h, w))
 }
 
-/// `AttnBlock`: single-head self-attention over the HW positions with a residual.
+/// GroupNorm and the 1x1 q/k/v/proj_out convolutions both attention blocks carry.
 #[derive(Debug)]
-pub struct AttnBlock {
+struct Projections {
     norm: GroupNorm,
     q: Conv2d,
     k: Conv2d,
@@ -118,27 +118,34 @@ pub struct AttnBlock {
     proj_out: Conv2d,
 }
 
+impl Projections {
+    fn load(c: usize, vb: &VarBuilder) -> Result<Self> {
+        Ok(Self { norm: norm(c, vb.pp("norm"))?, q: conv1x1(c, c, vb.pp("q"))?, k: conv1x1(c, c, vb.pp("k"))?, v: conv1x1(c, c, vb.pp("v"))?, proj_out: conv1x1(c, c, vb.pp("proj_out"))? })
+    }
+}
+
+/// `AttnBlock`: single-head self-attention over the HW positions with a residual.
+#[derive(Debug)]
+pub struct AttnBlock {
+    p: Projections,
+}
+
 impl AttnBlock {
     pub fn load(c: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            norm: norm(c, vb.pp("norm"))?,
-            q: conv1x1(c, c, vb.pp("q"))?,
-            k: conv1x1(c, c, vb.pp("k"))?,
-            v: conv1x1(c, c, vb.pp("v"))?,
-            proj_out: conv1x1(c, c, vb.pp("proj_out"))?,
-        })
+        Ok(Self { p: Projections::load(c, &vb)? })
     }
 }
 
 impl Module for AttnBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
-        let n = self.norm.forward(x)?;
-        let q = tokens(&self.q.forward(&n)?)?;
-        let k = tokens(&self.k.forward(&n)?)?;
-        let v = tokens(&self.v.forward(&n)?)?;
+        let p = &self.p;
+        let n = p.norm.forward(x)?;
+        let q = tokens(&p.q.forward(&n)?)?;
+        let k = tokens(&p.k.forward(&n)?)?;
+        let v = tokens(&p.v.forward(&n)?)?;
         let out = untokens(&single_head_attention(&q, &k, &v)?, h, w)?;
-        x + self.proj_out.forward(&out)?
+        x + p.proj_out.forward(&out)?
     }
 }
 
@@ -148,11 +155,7 @@ impl Module for AttnBlock {
 /// runs over all of their positions (spec §7.1, verified order).
 #[derive(Debug)]
 pub struct CrossAttnBlock {
-    norm: GroupNorm,
-    q: Conv2d,
-    k: Conv2d,
-    v: Conv2d,
-    proj_out: Conv2d,
+    p: Projections,
     q_pos_emb: Tensor,
     kv_pos_emb: Tensor,
 }
@@ -161,11 +164,7 @@ impl CrossAttnBlock {
     /// `q_tokens` = h*w of the query map; `kv_tokens` = frames * h2 * w2.
     pub fn load(c: usize, q_tokens: usize, kv_tokens: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            norm: norm(c, vb.pp("norm"))?,
-            q: conv1x1(c, c, vb.pp("q"))?,
-            k: conv1x1(c, c, vb.pp("k"))?,
-            v: conv1x1(c, c, vb.pp("v"))?,
-            proj_out: conv1x1(c, c, vb.pp("proj_out"))?,
+            p: Projections::load(c, &vb)?,
             q_pos_emb: vb.get((q_tokens, c), "q_pos_emb")?,
             kv_pos_emb: vb.get((kv_tokens, c), "kv_pos_emb")?,
         })
@@ -175,14 +174,15 @@ impl CrossAttnBlock {
     pub fn forward(&self, x: &Tensor, frames: &Tensor) -> Result<Tensor> {
         let (_, c, h, w) = x.dims4()?;
         let (f, _, h2, w2) = frames.dims4()?;
-        let n = self.norm.forward(x)?;
+        let p = &self.p;
+        let n = p.norm.forward(x)?;
         // GN over the frame batch = statistics per frame; then stack along height.
-        let kv = self.norm.forward(frames)?.transpose(0, 1)?.reshape((1, c, f * h2, w2))?;
-        let q = tokens(&self.q.forward(&n)?)?.broadcast_add(&self.q_pos_emb)?;
-        let k = tokens(&self.k.forward(&kv)?)?.broadcast_add(&self.kv_pos_emb)?;
-        let v = tokens(&self.v.forward(&kv)?)?;
+        let kv = p.norm.forward(frames)?.transpose(0, 1)?.reshape((1, c, f * h2, w2))?;
+        let q = tokens(&p.q.forward(&n)?)?.broadcast_add(&self.q_pos_emb)?;
+        let k = tokens(&p.k.forward(&kv)?)?.broadcast_add(&self.kv_pos_emb)?;
+        let v = tokens(&p.v.forward(&kv)?)?;
         let out = untokens(&single_head_attention(&q, &k, &v)?, h, w)?;
-        x + self.proj_out.forward(&out)?
+        x + p.proj_out.forward(&out)?
     }
 }
 
