@@ -147,19 +147,24 @@ impl FrameCodec {
         }
     }
 
-    /// Codes of the ground-truth future frames t+0.5k, k = 1..=`n` (training targets; frame k is
-    /// conditioned on the context pair that decodes it, as the history frames are).
-    pub fn future_codes(&mut self, scene: &Scene, dynamic: &[RgbImage], cfg: &Config, n: usize) -> Result<Vec<Vec<u32>>> {
+    /// Codes of ground-truth future frames: for each (k, s), frame t+0.5k tokenised with the
+    /// context pair of second s (spec §3.1: slot k and its label use pair floor(k/2)). The
+    /// placeholder tokenizer ignores the pair.
+    pub fn future_codes(&mut self, scene: &Scene, dynamic: &[RgbImage], cfg: &Config, frames: &[(usize, usize)]) -> Result<Vec<Vec<u32>>> {
         let now = scene.meta.current_frame;
         match self {
-            FrameCodec::Placeholder { dynamic: dq, .. } => Ok((1..=n).map(|k| dq.encode(&dynamic[now + 5 * k], cfg.layout.dynamic_grid.0, cfg.layout.dynamic_grid.1).codes).collect()),
+            FrameCodec::Placeholder { dynamic: dq, .. } => Ok(frames.iter().map(|&(k, _)| dq.encode(&dynamic[now + 5 * k], cfg.layout.dynamic_grid.0, cfg.layout.dynamic_grid.1).codes).collect()),
             FrameCodec::Magvit { model, .. } => {
-                let mut out = Vec::with_capacity(n);
-                for k in 1..=n {
-                    let pair = context_pair(now, decode_pair_second(k));
-                    let ctx = model.encode_context(&images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?)?;
+                let mut pairs: HashMap<usize, Vec<Tensor>> = HashMap::new();
+                let mut out = Vec::with_capacity(frames.len());
+                for &(k, s) in frames {
+                    if !pairs.contains_key(&s) {
+                        let pair = context_pair(now, s);
+                        let px = images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?;
+                        pairs.insert(s, model.encode_context(&px)?.cond_features);
+                    }
                     let px = images_to_tensor(&[&dynamic[now + 5 * k]], model.config.dynamic_hw, &Device::Cpu)?;
-                    out.push(model.encode_dynamic(&px, &ctx.cond_features)?.codes.remove(0));
+                    out.push(model.encode_dynamic(&px, &pairs[&s])?.codes.remove(0));
                 }
                 Ok(out)
             }

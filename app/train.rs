@@ -21,10 +21,12 @@ pub fn build_example(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth:
     let mode = if depth { DepthMode::Paper } else { DepthMode::Off };
     let prep = pipeline::prepare(scene, cfg, codec, mode)?;
     let rgb: Vec<image::RgbImage> = prep.dynamic_frames.iter().map(|f| f.rgb.clone()).collect();
-    // Slot k holds frame t+0.5k (slot 0 = t) and is labelled with frame t+0.5(k+1).
-    let future = codec.future_codes(scene, &rgb, cfg, l.actions)?;
+    // Slot k holds frame t+0.5k (slot 0 = t) and is labelled with frame t+0.5(k+1); both are
+    // tokenised with context pair floor(k/2) (spec §3.1).
+    let n = l.actions;
+    let future = codec.future_codes(scene, &rgb, cfg, &(0..n).map(|k| (k + 1, k / 2)).collect::<Vec<_>>())?;
     let mut slots = vec![prep.history.current_dynamic.clone()];
-    slots.extend(future[..l.actions - 1].iter().cloned());
+    slots.extend(codec.future_codes(scene, &rgb, cfg, &(1..n).map(|k| (k, k / 2)).collect::<Vec<_>>())?);
     let (sys, usr) = placeholder_prompts(cfg);
     let h = &prep.history;
     let seq = SequenceBuilder::new(cfg.tokens(), l)
