@@ -275,6 +275,10 @@ enum Command {
         /// Keep a loss point every N steps in the card's curve.
         #[arg(long, default_value_t = 10)]
         log_every: usize,
+        /// Train the MagVIT-v2 tokenizer of this preset (small, released) instead of the VLA;
+        /// the card's val_loss is then the held-out round-trip PSNR (dB).
+        #[arg(long)]
+        tokenizer_stage: Option<String>,
     },
     /// Checkpoint tools.
     Checkpoint {
@@ -591,7 +595,7 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
-        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, seed, tokenizer, depth, out, resume, log_every } => {
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage } => {
             let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
             let range = |s: &str, what: &str| -> Result<(u64, u64)> {
                 let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
@@ -606,7 +610,10 @@ fn main() -> Result<()> {
             }
             let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, ..Default::default() };
             let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every };
-            let card = uniworld::train::run(&spec)?;
+            let card = match &tokenizer_stage {
+                Some(t) => uniworld::train::run_tokenizer(&spec, t)?,
+                None => uniworld::train::run(&spec)?,
+            };
             let (f, l) = (card.first_loss.map(|s| s.loss).unwrap_or(f64::NAN), card.final_loss.map(|s| s.loss).unwrap_or(f64::NAN));
             println!("wrote {} ({} steps, {} parameters, loss {f:.4} -> {l:.4}, val loss {:.4}, {:.0} s)", out.display(), card.steps_done, card.parameters_trained, card.val_loss.unwrap_or(f64::NAN), card.seconds);
             Ok(())

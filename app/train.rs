@@ -201,3 +201,102 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
 pub fn card_path(ckpt: &Path) -> PathBuf {
     ckpt.with_extension("card.json")
 }
+
+/// Tokenizer-stage samples of synthetic scenes: for several times i in each scene, the pair
+/// (i-1, i) at the context size and frames i+1, i+3 at the dynamic size.
+fn tokenizer_samples(cfg: &uniworld_model::tokenizer::MagvitConfig, (a, b): (u64, u64), bar: &indicatif::ProgressBar) -> Result<Vec<uniworld_model::train::TokenizerSample>> {
+    use uniworld_model::tokenizer::resize::images_to_tensor;
+    let mut out = Vec::new();
+    for seed in a..b {
+        let scene = uniworld_model::world::generate(seed);
+        for i in [1usize, 15, 30, 45] {
+            let ctx: Vec<&image::RgbImage> = vec![&scene.frames[i - 1].rgb, &scene.frames[i].rgb];
+            let dy: Vec<image::RgbImage> = [i + 1, i + 3].iter().map(|&j| scene.dynamic_frame(j).rgb).collect();
+            out.push(uniworld_model::train::TokenizerSample {
+                context: images_to_tensor(&ctx, cfg.context_hw, &Device::Cpu)?,
+                dynamic: images_to_tensor(&dy.iter().collect::<Vec<_>>(), cfg.dynamic_hw, &Device::Cpu)?,
+            });
+        }
+        bar.inc(1);
+    }
+    Ok(out)
+}
+
+/// Trains the MagVIT-v2 tokenizer of `preset` (stage 0) and writes it with its card; the
+/// card's `val_loss` holds the held-out reconstruction PSNR (dB) of the round trip.
+pub fn run_tokenizer(spec: &TrainSpec, preset: &str) -> Result<Card> {
+    use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
+    let t0 = std::time::Instant::now();
+    let tc = MagvitConfig::preset(preset).with_context(|| format!("unknown tokenizer preset `{preset}` (known: {:?})", MagvitConfig::PRESETS))?;
+    let bar = indicatif::ProgressBar::new((spec.train_seeds.1 - spec.train_seeds.0) + (spec.val_seeds.1 - spec.val_seeds.0));
+    let train_set = tokenizer_samples(&tc, spec.train_seeds, &bar)?;
+    let val_set = tokenizer_samples(&tc, spec.val_seeds, &bar)?;
+    bar.finish_and_clear();
+    let mut varmap = VarMap::new();
+    let tok = CompressiveMagvit::load(&tc, Parts::Full, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    // The LFQ buffers are constants, not parameters.
+    let mut opt = AdamW::new(&varmap, |n| !n.contains("quantize."))?;
+    let mut curve = Vec::new();
+    if spec.resume {
+        varmap.load(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;
+        let card: Card = serde_json::from_str(&std::fs::read_to_string(card_path(&spec.out))?).context("reading the card to resume")?;
+        opt.load_state(&candle_core::safetensors::load(train::optim_path(&spec.out), &Device::Cpu)?, card.steps_done)?;
+        curve = card.curve;
+    } else {
+        // Fixed LFQ buffers: the codebook (±1 bits) and the powers of two.
+        let data = varmap.data().lock().expect("varmap lock");
+        for (k, v) in data.iter().filter(|(k, _)| k.contains("quantize.")) {
+            let fixed = uniworld_model::weights::random_tensors(&[uniworld_model::weights::Expected { key: k.clone(), shape: v.dims().to_vec(), dtype: v.dtype() }], 0)?;
+            v.set(&fixed[k].to_dtype(v.dtype())?)?;
+        }
+    }
+    use rand::{seq::SliceRandom, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.train.seed ^ opt.step as u64);
+    let mut order: Vec<usize> = (0..train_set.len()).collect();
+    let pbar = indicatif::ProgressBar::new(spec.train.steps as u64);
+    pbar.set_position(opt.step as u64);
+    while opt.step < spec.train.steps {
+        order.shuffle(&mut rng);
+        for &i in &order {
+            if opt.step >= spec.train.steps {
+                break;
+            }
+            let log = uniworld_model::train::tokenizer_step(&tok, &mut opt, &train_set[i], &spec.train)?;
+            pbar.set_message(format!("loss {:.4} (context L1 {:.4}, dynamic L1 {:.4})", log.loss, log.frame_loss, log.traj_loss));
+            pbar.inc(1);
+            if log.step % spec.log_every.max(1) == 0 || log.step == 1 {
+                curve.push(log);
+                tracing::info!(step = log.step, loss = log.loss, "tokenizer");
+            }
+        }
+    }
+    pbar.finish_and_clear();
+    // Held-out round trip through the real (hard) quantiser: mean PSNR of the dynamic frames.
+    let mut psnr = Vec::new();
+    for s in &val_set {
+        let ctx = tok.encode_context(&s.context)?;
+        let dy = tok.encode_dynamic(&s.dynamic, &ctx.cond_features)?;
+        let dec = tok.decode_context(&ctx.codes)?;
+        let rec = tok.decode_dynamic(&dy.codes, &dec.cond_features)?;
+        let (a, b) = (uniworld_model::tokenizer::resize::tensor_to_images(&rec)?, uniworld_model::tokenizer::resize::tensor_to_images(&s.dynamic)?);
+        psnr.extend(a.iter().zip(&b).map(|(x, y)| uniworld_model::metrics::video::psnr(x, y)));
+    }
+    train::save(&varmap, &opt, &spec.out)?;
+    let card = Card {
+        preset: format!("tokenizer {preset}"),
+        tokenizer: format!("MagVIT-v2 `{preset}` (this checkpoint)"),
+        depth: false,
+        train_seeds: seeds_str(spec.train_seeds),
+        val_seeds: seeds_str(spec.val_seeds),
+        config: spec.train.clone(),
+        steps_done: opt.step,
+        parameters_trained: opt.parameters(),
+        first_loss: curve.first().copied(),
+        final_loss: curve.last().copied(),
+        val_loss: (!psnr.is_empty()).then(|| psnr.iter().sum::<f64>() / psnr.len() as f64),
+        seconds: t0.elapsed().as_secs_f64(),
+        curve,
+    };
+    std::fs::write(card_path(&spec.out), serde_json::to_string_pretty(&card)?).with_context(|| format!("writing the card of {}", spec.out.display()))?;
+    Ok(card)
+}

@@ -225,3 +225,22 @@ pub fn save(varmap: &VarMap, opt: &AdamW, path: &Path) -> Result<()> {
 pub fn optim_path(path: &Path) -> std::path::PathBuf {
     path.with_extension("optim.safetensors")
 }
+
+/// One tokenizer training sample: a context pair and dynamic frames conditioned on it, in [-1, 1].
+pub struct TokenizerSample {
+    pub context: Tensor,
+    pub dynamic: Tensor,
+}
+
+/// Tokenizer stage (the VQ autoencoder with LFQ): L1 reconstruction of both branches plus
+/// 0.25 × commitment, through the straight-through quantiser.
+pub fn tokenizer_step(tok: &crate::tokenizer::CompressiveMagvit, opt: &mut AdamW, s: &TokenizerSample, cfg: &TrainConfig) -> Result<StepLog> {
+    let lr = cfg.lr_at(opt.step);
+    let (rc, rd, commit) = tok.autoencode(&s.context, &s.dynamic)?;
+    let lc = (rc - &s.context)?.abs()?.mean_all()?;
+    let ld = (rd - &s.dynamic)?.abs()?.mean_all()?;
+    let total = ((&lc + &ld)? + (&commit * 0.25)?)?;
+    let grads = total.backward()?;
+    let grad_norm = opt.update(&grads, lr, cfg)?;
+    Ok(StepLog { step: opt.step, lr, loss: total.to_scalar::<f32>()? as f64, frame_loss: lc.to_scalar::<f32>()? as f64, traj_loss: ld.to_scalar::<f32>()? as f64, grad_norm })
+}

@@ -114,17 +114,33 @@ impl CompressiveMagvit {
         self.dynamic_vq_model.encoder.forward(pixels, Some(context_cond))
     }
 
+    /// Patch compression of a dynamic latent (N, z, h, w) -> (N, z, h/p, w/p): 2x2 patches
+    /// flattened (row in patch, col in patch, channel), `dy_quant_l_in`, `quant_conv`.
+    fn compress(&self, latent: &Tensor) -> Result<Tensor> {
+        let l_in = self.dy_quant_l_in.as_ref().ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_in (encoders only)".into()))?;
+        let p = self.config.patch_size;
+        let (n, z, h, w) = latent.dims4()?;
+        let (gh, gw) = (h / p, w / p);
+        let patches = latent.reshape((n, z, gh, p, gw, p))?.permute((0, 2, 4, 3, 5, 1))?.reshape((n, gh, gw, p * p * z))?;
+        let compressed = l_in.forward(&patches)?.permute((0, 3, 1, 2))?.contiguous()?;
+        self.dynamic_vq_model.encoder.quant_conv.forward(&compressed)
+    }
+
+    /// The inverse on quantised latents (N, z, h/p, w/p): `post_quant_conv`, `dy_quant_l_out`,
+    /// value [r, c, ch] of cell (i, j) -> pixel (p*i + r, p*j + c).
+    fn decompress(&self, dec: &Decoder, zq: &Tensor) -> Result<Tensor> {
+        let l_out = self.dy_quant_l_out.as_ref().ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_out".into()))?;
+        let p = self.config.patch_size;
+        let zc = self.config.z_channels;
+        let (n, _, gh, gw) = zq.dims4()?;
+        let z = dec.post_quant_conv.forward(zq)?.permute((0, 2, 3, 1))?.contiguous()?;
+        l_out.forward(&z)?.reshape((n, gh, gw, p, p, zc))?.permute((0, 5, 1, 3, 2, 4))?.reshape((n, zc, gh * p, gw * p))
+    }
+
     /// Dynamic frames (N, 3, Hd, Wd) -> codes, each conditioned on the same two context frames.
     pub fn encode_dynamic(&self, pixels: &Tensor, context_cond: &[Tensor]) -> Result<DynamicEncoding> {
-        let l_in = self.dy_quant_l_in.as_ref().ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_in (encoders only)".into()))?;
         let out = self.dynamic_features(pixels, context_cond)?;
-        let p = self.config.patch_size;
-        let (n, z, h, w) = out.latent.dims4()?;
-        let (gh, gw) = (h / p, w / p);
-        // 2x2 patch -> 52 values ordered (row in patch, col in patch, channel).
-        let patches = out.latent.reshape((n, z, gh, p, gw, p))?.permute((0, 2, 4, 3, 5, 1))?.reshape((n, gh, gw, p * p * z))?;
-        let compressed = l_in.forward(&patches)?.permute((0, 3, 1, 2))?.contiguous()?;
-        let latent = self.dynamic_vq_model.encoder.quant_conv.forward(&compressed)?;
+        let latent = self.compress(&out.latent)?;
         Ok(DynamicEncoding { codes: self.dynamic_vq_model.quantize.codes(&latent)?, latent, feature: out.feature })
     }
 
@@ -146,18 +162,31 @@ impl CompressiveMagvit {
     /// cond features of two context frames.
     pub fn decode_dynamic(&self, codes: &[Vec<u32>], context_cond: &[Tensor]) -> Result<Tensor> {
         let dec = self.decoder(&self.dynamic_vq_model)?;
-        let l_out = self.dy_quant_l_out.as_ref().ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_out".into()))?;
         let dev = self.context_vq_model.encoder.quant_conv.weight().device();
         let dtype = self.context_vq_model.encoder.quant_conv.weight().dtype();
-        let (gh, gw) = self.config.dynamic_grid();
-        let p = self.config.patch_size;
-        let zc = self.config.z_channels;
-        let z = self.dynamic_vq_model.quantize.latents(codes, (gh, gw), dtype, dev)?;
-        let n = codes.len();
-        let z = dec.post_quant_conv.forward(&z)?.permute((0, 2, 3, 1))?.contiguous()?;
-        // Inverse patchify: value [r, c, ch] of cell (i, j) -> pixel (p*i + r, p*j + c).
-        let z = l_out.forward(&z)?.reshape((n, gh, gw, p, p, zc))?.permute((0, 5, 1, 3, 2, 4))?.reshape((n, zc, gh * p, gw * p))?;
-        Ok(dec.forward(&z, Some(context_cond))?.image)
+        let z = self.dynamic_vq_model.quantize.latents(codes, self.config.dynamic_grid(), dtype, dev)?;
+        Ok(dec.forward(&self.decompress(dec, &z)?, Some(context_cond))?.image)
+    }
+
+    /// Differentiable round trip for training: both branches encoded, quantised with a
+    /// straight-through LFQ (sign forward, identity gradient) and decoded. Returns the context
+    /// and dynamic reconstructions and the commitment loss mean((z - sign(z))²).
+    pub fn autoencode(&self, context: &Tensor, dynamic: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let enc = self.context_features(context)?;
+        let zc = self.context_vq_model.encoder.quant_conv.forward(&enc.latent)?;
+        let dyn_enc = self.dynamic_features(dynamic, &enc.cond_features)?;
+        let zd = self.compress(&dyn_enc.latent)?;
+        let st = |z: &Tensor| -> Result<(Tensor, Tensor)> {
+            let sign = ((z.gt(&z.zeros_like()?)?.to_dtype(z.dtype())? * 2.0)? - 1.0)?;
+            let commit = (z - &sign)?.sqr()?.mean_all()?;
+            Ok(((z + (sign - z)?.detach())?, commit))
+        };
+        let (qc, cc) = st(&zc)?;
+        let (qd, cd) = st(&zd)?;
+        let ctx_dec = self.decoder(&self.context_vq_model)?.forward(&qc, None)?;
+        let dyn_dec = self.decoder(&self.dynamic_vq_model)?;
+        let rec_d = dyn_dec.forward(&self.decompress(dyn_dec, &qd)?, Some(&ctx_dec.cond_features))?.image;
+        Ok((ctx_dec.image, rec_d, (cc + cd)?))
     }
 
     /// `detokenize`: the two context frames resized to the dynamic size (bilinear), then the
