@@ -42,18 +42,29 @@ enum Ground {
 /// Ground lookup over the map's road strips with warm-started nearest-segment search.
 pub struct GroundShader<'a> {
     map: &'a RoadMap,
+    /// Bounding boxes (min x, min y, max x, max y) of the junction box and fillet polygons:
+    /// most ground points are far from the junction and skip the polygon tests.
+    junction_bounds: Option<[f64; 4]>,
+}
+
+fn bounds<'p>(polys: impl Iterator<Item = &'p Vec<(f64, f64)>>) -> Option<[f64; 4]> {
+    polys.flatten().fold(None, |b: Option<[f64; 4]>, &(x, y)| Some(b.map_or([x, y, x, y], |b| [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)])))
 }
 
 impl<'a> GroundShader<'a> {
     pub fn new(map: &'a RoadMap) -> Self {
-        Self { map }
+        let junction_bounds = bounds(map.junction_box.iter().chain(map.junction_polygons.iter().skip(1)));
+        Self { map, junction_bounds }
     }
 
     fn classify(&self, x: f64, y: f64, hints: &mut [usize]) -> Ground {
         let mut best = Ground::Grass;
-        let in_junction = self.map.junction_box.as_ref().is_some_and(|b| point_in_polygon(x, y, b));
-        if in_junction || self.map.junction_polygons.iter().skip(1).any(|p| point_in_polygon(x, y, p)) {
-            return Ground::Asphalt;
+        let near_junction = self.junction_bounds.is_some_and(|b| x >= b[0] && y >= b[1] && x <= b[2] && y <= b[3]);
+        if near_junction {
+            let in_junction = self.map.junction_box.as_ref().is_some_and(|b| point_in_polygon(x, y, b));
+            if in_junction || self.map.junction_polygons.iter().skip(1).any(|p| point_in_polygon(x, y, p)) {
+                return Ground::Asphalt;
+            }
         }
         for (i, strip) in self.map.strips.iter().enumerate() {
             let (s, lat) = local_projection(&strip.centerline, x, y, &mut hints[i]);
