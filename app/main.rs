@@ -493,7 +493,9 @@ fn compare_branches(model: &ModelArgs, b_checkpoint: Option<PathBuf>, b_depth: O
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    // Default: our own info lines (training progress in logs without a terminal); RUST_LOG overrides.
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("uniworld=info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     ctrlc::set_handler(|| session::STOP.store(true, std::sync::atomic::Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
     let cli = Cli::parse();
     match cli.command {

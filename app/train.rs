@@ -161,6 +161,11 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
                 curve.push(log);
                 tracing::info!(step = log.step, loss = log.loss, frame = log.frame_loss, traj = log.traj_loss, "train");
             }
+            // A resumable checkpoint every 100 steps, so a long run survives an interruption.
+            if log.step % 100 == 0 && log.step < spec.train.steps {
+                train::save(&varmap, &opt, &spec.out)?;
+                write_card(&spec.out, &partial_card(spec, &codec, &opt, &curve, t0))?;
+            }
         }
     }
     pbar.finish_and_clear();
@@ -178,10 +183,15 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     }
     let val_loss = (!val_set.is_empty()).then(|| val / val_set.len() as f64);
     train::save(&varmap, &opt, &spec.out)?;
-    let (tokenizer, _) = codec.describe();
-    let card = Card {
+    let card = Card { val_loss, ..partial_card(spec, &codec, &opt, &curve, t0) };
+    write_card(&spec.out, &card)?;
+    Ok(card)
+}
+
+fn partial_card(spec: &TrainSpec, codec: &FrameCodec, opt: &AdamW, curve: &[StepLog], t0: std::time::Instant) -> Card {
+    Card {
         preset: spec.config.name.clone(),
-        tokenizer,
+        tokenizer: codec.describe().0,
         depth: spec.depth,
         train_seeds: seeds_str(spec.train_seeds),
         val_seeds: seeds_str(spec.val_seeds),
@@ -190,12 +200,14 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         parameters_trained: opt.parameters(),
         first_loss: curve.first().copied(),
         final_loss: curve.last().copied(),
-        val_loss,
+        val_loss: None,
         seconds: t0.elapsed().as_secs_f64(),
-        curve,
-    };
-    std::fs::write(card_path(&spec.out), serde_json::to_string_pretty(&card)?).with_context(|| format!("writing the card of {}", spec.out.display()))?;
-    Ok(card)
+        curve: curve.to_vec(),
+    }
+}
+
+fn write_card(ckpt: &Path, card: &Card) -> Result<()> {
+    std::fs::write(card_path(ckpt), serde_json::to_string_pretty(card)?).with_context(|| format!("writing the card of {}", ckpt.display()))
 }
 
 pub fn card_path(ckpt: &Path) -> PathBuf {
@@ -297,6 +309,6 @@ pub fn run_tokenizer(spec: &TrainSpec, preset: &str) -> Result<Card> {
         seconds: t0.elapsed().as_secs_f64(),
         curve,
     };
-    std::fs::write(card_path(&spec.out), serde_json::to_string_pretty(&card)?).with_context(|| format!("writing the card of {}", spec.out.display()))?;
+    write_card(&spec.out, &card)?;
     Ok(card)
 }
