@@ -275,6 +275,13 @@ enum Command {
         /// Keep a loss point every N steps in the card's curve.
         #[arg(long, default_value_t = 10)]
         log_every: usize,
+        /// Initialise from the matching tensors of this checkpoint (e.g. a trained no-depth model
+        /// before depth stage 1).
+        #[arg(long, conflicts_with = "resume")]
+        init: Option<PathBuf>,
+        /// Stage 1 (paper): with --depth, train only the depth encoder, backbone frozen.
+        #[arg(long, requires = "depth")]
+        freeze_backbone: bool,
         /// Train the MagVIT-v2 tokenizer of this preset (small, released) instead of the VLA;
         /// the card's val_loss is then the held-out round-trip PSNR (dB).
         #[arg(long)]
@@ -597,7 +604,7 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
-        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage } => {
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, init } => {
             let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
             let range = |s: &str, what: &str| -> Result<(u64, u64)> {
                 let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
@@ -611,7 +618,7 @@ fn main() -> Result<()> {
                 bail!("{}: the checkpoint must end in .safetensors", out.display());
             }
             let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, ..Default::default() };
-            let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every };
+            let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every, freeze_backbone, init };
             let card = match &tokenizer_stage {
                 Some(t) => uniworld::train::run_tokenizer(&spec, t)?,
                 None => uniworld::train::run(&spec)?,

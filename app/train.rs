@@ -78,6 +78,11 @@ pub struct TrainSpec {
     pub out: PathBuf,
     pub resume: bool,
     pub log_every: usize,
+    /// Stage 1 of the paper: train only `depth_encoder.*` (the backbone and heads frozen).
+    pub freeze_backbone: bool,
+    /// Start from the tensors of this checkpoint that exist in it (e.g. a trained no-depth
+    /// model under a depth model); the others keep their fresh initialisation.
+    pub init: Option<PathBuf>,
 }
 
 fn seeds_str((a, b): (u64, u64)) -> String {
@@ -124,7 +129,28 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         let d = cfg.depth.clone().context("this preset has no depth config")?;
         model.depth_encoder = Some(uniworld_model::depth::DepthEncoder::load(&d, VarBuilder::from_varmap(&varmap, DType::F32, &dev).pp("depth_encoder"))?);
     }
-    let mut opt = AdamW::new(&varmap, |_| true)?;
+    if let Some(init) = &spec.init {
+        let tensors = uniworld_model::vla::checkpoint::read_tensors(init)?;
+        let data = varmap.data().lock().expect("varmap lock");
+        let mut loaded = 0;
+        for (name, var) in data.iter() {
+            if let Some(t) = tensors.get(name) {
+                if t.dims() != var.dims() {
+                    bail!("{}: `{name}` is {:?}, the model expects {:?}", init.display(), t.dims(), var.dims());
+                }
+                var.set(&t.to_dtype(var.dtype())?)?;
+                loaded += 1;
+            }
+        }
+        if loaded == 0 {
+            bail!("{}: none of its tensors belong to preset `{}`", init.display(), spec.config.name);
+        }
+        tracing::info!(loaded, of = data.len(), "initialised from {}", init.display());
+    }
+    if spec.freeze_backbone && !spec.depth {
+        bail!("--freeze-backbone trains only the depth encoder: it needs --depth");
+    }
+    let mut opt = AdamW::new(&varmap, |name| !spec.freeze_backbone || name.starts_with("depth_encoder."))?;
     let mut curve: Vec<StepLog> = Vec::new();
     if spec.resume {
         varmap.load(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;

@@ -18,6 +18,8 @@ fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
         out: out.to_path_buf(),
         resume,
         log_every: 5,
+        freeze_backbone: false,
+        init: None,
     }
 }
 
@@ -36,4 +38,20 @@ fn tiny_training_lowers_the_loss_saves_a_loadable_checkpoint_and_resumes() {
     assert_eq!(resumed.steps_done, 40);
     assert!(resumed.curve.len() > card.curve.len() && resumed.curve[..card.curve.len()] == card.curve[..], "the curve continues");
     assert!(resumed.final_loss.unwrap().loss < last, "training went on from where it stopped");
+}
+
+#[test]
+fn init_starts_from_a_trained_checkpoint_and_freezing_needs_depth() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = dir.path().join("a.safetensors");
+    let a = run(&spec(&first, 30, false)).unwrap();
+    let mut s = spec(&dir.path().join("b.safetensors"), 2, false);
+    s.init = Some(first.clone());
+    let b = run(&s).unwrap();
+    let (fresh, trained, warm) = (a.first_loss.unwrap().loss, a.final_loss.unwrap().loss, b.first_loss.unwrap().loss);
+    assert!(warm < 0.5 * (fresh + trained), "initialised run starts near the trained loss: fresh {fresh}, trained {trained}, init {warm}");
+    let mut s = spec(&dir.path().join("c.safetensors"), 2, false);
+    s.freeze_backbone = true;
+    let err = run(&s).err().expect("stage 1 without depth is refused").to_string();
+    assert!(err.contains("--depth"), "{err}");
 }
