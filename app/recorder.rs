@@ -350,7 +350,7 @@ fn log_pdm(rec: &RecordingStream, root: &str, s: &uniworld_model::metrics::pdm::
     let step = |v: Option<usize>| v.map(|t| format!("t+{:.1} s", t as f64 * 0.1)).unwrap_or_else(|| "never".into());
     let line = format!(
         "PDM score (NAVSIM v1.1) {:.3} = NC {} x DAC {} x (5 EP {:.3} + 5 TTC {} + 2 C {}) / 12; first at-fault collision {}, first TTC violation {}; progress {:.1} m vs PDM-Closed {:.1} m",
-        r.score, r.nc, r.dac, r.ep, r.ttc, r.comfort, step(m.first_at_fault_collision_step), step(m.first_ttc_violation_step), m.raw_progress_m, s.metrics[0].raw_progress_m
+        r.score, r.nc, r.dac, r.ep, r.ttc, r.comfort, step(m.first_at_fault_collision_step), step(m.first_ttc_violation_step), m.scores.raw_progress_m, s.metrics[0].scores.raw_progress_m
     );
     rec.log(at(root, "log"), &rerun::TextLog::new(line).with_level(rerun::TextLogLevel::INFO))?;
     Ok(())

@@ -190,7 +190,7 @@ fn full_pdm_score_matches_navsim_on_crafted_scenes() {
             close(&tag, "oncoming", &flags(&m.oncoming_traffic), &vecf(&p["ego_area_oncoming_traffic"][i]), 0.0);
             let r = &s.results[i];
             close(&tag, "nc dac ep ttc comfort ddc", &[r.nc, r.dac, r.ep, r.ttc, r.comfort, r.ddc], &[&p["nc"][i], &p["dac"][i], &p["ep"][i], &p["ttc"][i], &p["comfort"][i], &p["ddc"][i]].map(f), 1e-9);
-            close(&tag, "raw progress", &[m.raw_progress_m], &[f(&p["raw_progress_m"][i])], 1e-9);
+            close(&tag, "raw progress", &[m.scores.raw_progress_m], &[f(&p["raw_progress_m"][i])], 1e-9);
             assert_eq!(m.first_at_fault_collision_step.map(|v| v as i64), p["first_at_fault_collision_step"][i].as_i64(), "{tag}: first at-fault step");
             assert_eq!(m.first_ttc_violation_step.map(|v| v as i64), p["first_ttc_violation_step"][i].as_i64(), "{tag}: first TTC step");
         }

@@ -114,7 +114,7 @@ pub fn reference(scene: &ScoringScene, initial: &EgoState, speed_limit: f64) -> 
             proposals.push(idm_rollout(&path, initial, frac * speed_limit, &observation, max_speed));
         }
     }
-    let scored: Vec<SubScores> = proposals.iter().map(|p| SubScores::from(&planner_scene.evaluate(&tracker::simulate(initial, p).0))).collect();
+    let scored: Vec<SubScores> = proposals.iter().map(|p| planner_scene.evaluate(&tracker::simulate(initial, p).0).scores).collect();
     let results = aggregate(&scored);
     let best = results.iter().enumerate().fold(0, |b, (i, r)| if r.score > results[b].score { i } else { b });
     proposals.swap_remove(best)

@@ -9,7 +9,7 @@ pub mod state;
 pub mod synthetic;
 pub mod tracker;
 
-use scorer::{aggregate, PdmResult, ProposalMetrics, ScoringScene, SubScores};
+use scorer::{aggregate, PdmResult, ProposalMetrics, ScoringScene};
 use state::EgoState;
 
 /// Everything `pdm_score` computes for one scene: index 0 = the reference proposal
@@ -34,7 +34,7 @@ pub fn score_references(scene: &ScoringScene, initial: &EgoState, reference: &[E
     let sim = |r: &[EgoState]| tracker::simulate(initial, r).0;
     let simulated = [sim(reference), sim(model)];
     let metrics = [scene.evaluate(&simulated[0]), scene.evaluate(&simulated[1])];
-    let r = aggregate(&[SubScores::from(&metrics[0]), SubScores::from(&metrics[1])]);
+    let r = aggregate(&[metrics[0].scores, metrics[1].scores]);
     SceneScore { simulated, metrics, results: [r[0], r[1]] }
 }
 

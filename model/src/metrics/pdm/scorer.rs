@@ -111,12 +111,7 @@ pub const WEIGHT_DDC: f64 = 0.0;
 /// Per-proposal sub-scores before EP normalisation, with what explains them.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ProposalMetrics {
-    pub nc: f64,
-    pub dac: f64,
-    pub ddc: f64,
-    pub ttc: f64,
-    pub comfort: f64,
-    pub raw_progress_m: f64,
+    pub scores: SubScores,
     pub first_at_fault_collision_step: Option<usize>,
     pub first_ttc_violation_step: Option<usize>,
     pub multiple_lanes: Vec<bool>,
@@ -253,12 +248,7 @@ impl ScoringScene {
         let progress = |i: usize| self.centerline.project(pts[i][4][0], pts[i][4][1]).s;
         let raw_progress_m = (progress(states.len() - 1) - progress(0)).max(0.0);
         ProposalMetrics {
-            nc,
-            dac: if non_drivable.iter().any(|&b| b) { 0.0 } else { 1.0 },
-            ddc,
-            ttc,
-            comfort: comfort::comfort(states).1,
-            raw_progress_m,
+            scores: SubScores { nc, dac: if non_drivable.iter().any(|&b| b) { 0.0 } else { 1.0 }, ddc, ttc, comfort: comfort::comfort(states).1, raw_progress_m },
             first_at_fault_collision_step: first_fault,
             first_ttc_violation_step: first_ttc,
             multiple_lanes,
@@ -270,7 +260,7 @@ impl ScoringScene {
 }
 
 /// The sub-scores the aggregation reads.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SubScores {
     pub nc: f64,
     pub dac: f64,
@@ -278,12 +268,6 @@ pub struct SubScores {
     pub ttc: f64,
     pub comfort: f64,
     pub raw_progress_m: f64,
-}
-
-impl From<&ProposalMetrics> for SubScores {
-    fn from(m: &ProposalMetrics) -> Self {
-        SubScores { nc: m.nc, dac: m.dac, ddc: m.ddc, ttc: m.ttc, comfort: m.comfort, raw_progress_m: m.raw_progress_m }
-    }
 }
 
 /// `_aggregate_scores`: EP normalised over all proposals, then each proposal's score.
