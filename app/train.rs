@@ -215,10 +215,15 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
 }
 
 fn partial_card(spec: &TrainSpec, codec: &FrameCodec, opt: &AdamW, curve: &[StepLog], t0: std::time::Instant) -> Card {
+    card(spec, spec.config.name.clone(), codec.describe().0, spec.depth, opt, curve, t0)
+}
+
+/// A card of the run so far (`val_loss` filled in by the caller at the end).
+fn card(spec: &TrainSpec, preset: String, tokenizer: String, depth: bool, opt: &AdamW, curve: &[StepLog], t0: std::time::Instant) -> Card {
     Card {
-        preset: spec.config.name.clone(),
-        tokenizer: codec.describe().0,
-        depth: spec.depth,
+        preset,
+        tokenizer,
+        depth,
         train_seeds: seeds_str(spec.train_seeds),
         val_seeds: seeds_str(spec.val_seeds),
         config: spec.train.clone(),
@@ -321,19 +326,8 @@ pub fn run_tokenizer(spec: &TrainSpec, preset: &str) -> Result<Card> {
     }
     train::save(&varmap, &opt, &spec.out)?;
     let card = Card {
-        preset: format!("tokenizer {preset}"),
-        tokenizer: format!("MagVIT-v2 `{preset}` (this checkpoint)"),
-        depth: false,
-        train_seeds: seeds_str(spec.train_seeds),
-        val_seeds: seeds_str(spec.val_seeds),
-        config: spec.train.clone(),
-        steps_done: opt.step,
-        parameters_trained: opt.parameters(),
-        first_loss: curve.first().copied(),
-        final_loss: curve.last().copied(),
         val_loss: (!psnr.is_empty()).then(|| psnr.iter().sum::<f64>() / psnr.len() as f64),
-        seconds: t0.elapsed().as_secs_f64(),
-        curve,
+        ..card(spec, format!("tokenizer {preset}"), format!("MagVIT-v2 `{preset}` (this checkpoint)"), false, &opt, &curve, t0)
     };
     write_card(&spec.out, &card)?;
     Ok(card)
