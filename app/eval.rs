@@ -119,11 +119,10 @@ fn frame_metrics(pred: &[image::RgbImage], gt: &[image::RgbImage], fd: &video::R
     (psnr, ssim, [fd.features(&generated).iter().copied().collect(), fd.features(&real).iter().copied().collect()])
 }
 
-/// Rolls `model` out on `scene`: 8 waypoints and the 8 decoded frames.
-fn rollout(model: &UniWorldVla, scene: &Scene, codec: &mut FrameCodec, depth: DepthMode) -> Result<(Vec<[f64; 3]>, Vec<image::RgbImage>, Vec<image::RgbImage>)> {
+/// Rolls `model` out on prepared inputs in `depth` mode: 8 waypoints and the 8 decoded frames.
+fn rollout(model: &UniWorldVla, scene: &Scene, prep: &pipeline::Prepared, codec: &mut FrameCodec, depth: DepthMode) -> Result<(Vec<[f64; 3]>, Vec<image::RgbImage>)> {
     let cfg = &model.config;
-    let prep = pipeline::prepare(scene, cfg, codec, depth)?;
-    let mut roll = pipeline::start_rollout(model, &prep, depth, RolloutOptions::default())?;
+    let mut roll = pipeline::start_rollout(model, prep, depth, RolloutOptions::default())?;
     let t = cfg.tokens();
     let (mut wps, mut frames) = (Vec::new(), Vec::new());
     while !roll.is_done() {
@@ -134,9 +133,7 @@ fn rollout(model: &UniWorldVla, scene: &Scene, codec: &mut FrameCodec, depth: De
         let w = out.waypoints[0];
         wps.push([w[0] as f64, w[1] as f64, w[2] as f64]);
     }
-    let now = scene.meta.current_frame;
-    let gt = (1..=8).map(|k| prep.dynamic_frames[now + 5 * k].rgb.clone()).collect();
-    Ok((wps, frames, gt))
+    Ok((wps, frames))
 }
 
 /// Evaluates every method on `scenes` (yielded lazily, e.g. rendered on demand).
@@ -157,26 +154,29 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
     for scene in scenes {
         let scene = scene?;
         let meta = &scene.meta;
+        let now = meta.current_frame;
+        // Once per scene: the GT frames every row compares with, and the PDM-Closed reference.
+        let gt: Vec<image::RgbImage> = (1..=8).map(|k| scene.dynamic_frame(now + 5 * k).rgb).collect();
+        let scorer = pdm::ScenePdm::new(meta);
         for (label, model) in &models {
             let modes: Vec<DepthMode> = if model.depth_encoder.is_some() { vec![DepthMode::Paper, DepthMode::Off] } else { vec![DepthMode::Off] };
+            // One tokenisation serves every mode (the depth maps are ignored with depth off).
+            let prep = pipeline::prepare(&scene, &model.config, &mut codec, modes[0])?;
             for mode in modes {
-                let (wps, frames, gt) = rollout(model, &scene, &mut codec, mode)?;
+                let (wps, frames) = rollout(model, &scene, &prep, &mut codec, mode)?;
                 let (psnr, ssim, feats) = frame_metrics(&frames, &gt, &fd);
                 let name = format!("{label} depth {}", mode.name());
                 let description = format!("scheme E, depth {}, tokenizer {codec_name}", mode.name());
-                add(name, description, SceneRow { scene: meta.name.clone(), pdm: Some(*pdm::score_scene(meta, &wps).model()), l2: l2_at(&wps, meta), psnr, ssim, features: Some(feats) });
+                add(name, description, SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&wps).model()), l2: l2_at(&wps, meta), psnr, ssim, features: Some(feats) });
             }
         }
         // Baselines: constant velocity (frames: copy the last history frame), and the expert.
-        let now = meta.current_frame;
-        let last = scene.dynamic_frame(now).rgb;
-        let gt: Vec<image::RgbImage> = (1..=8).map(|k| scene.dynamic_frame(now + 5 * k).rgb).collect();
-        let copies = vec![last; 8];
+        let copies = vec![scene.dynamic_frame(now).rgb; 8];
         let (psnr, ssim, feats) = frame_metrics(&copies, &gt, &fd);
         let cv = constant_velocity_waypoints(meta);
-        add("constant velocity + copy last frame".into(), "baseline: current speed along the current heading; frames: the last history frame repeated".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*pdm::score_scene(meta, &cv).model()), l2: l2_at(&cv, meta), psnr, ssim, features: Some(feats) });
+        add("constant velocity + copy last frame".into(), "baseline: current speed along the current heading; frames: the last history frame repeated".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&cv).model()), l2: l2_at(&cv, meta), psnr, ssim, features: Some(feats) });
         let ex = expert_waypoints(meta);
-        add("expert".into(), "the scene's own expert waypoints (upper bound)".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*pdm::score_scene(meta, &ex).model()), l2: [0.0; 4], psnr: vec![], ssim: vec![], features: None });
+        add("expert".into(), "the scene's own expert waypoints (upper bound)".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&ex).model()), l2: [0.0; 4], psnr: vec![], ssim: vec![], features: None });
         progress.inc(1);
     }
     Ok(EvalResults { shard: shard.into(), extractor: video::RAND3D_NAME.into(), methods })

@@ -46,11 +46,30 @@ pub fn score_waypoints(scene: &ScoringScene, initial: &EgoState, t0_us: i64, ref
     score_references(scene, initial, &reference, &model)
 }
 
+/// A synthetic scene ready for scoring: its scorer inputs and PDM-Closed reference, computed
+/// once for every trajectory scored on it.
+pub struct ScenePdm {
+    scene: ScoringScene,
+    initial: EgoState,
+    reference: Vec<EgoState>,
+}
+
+impl ScenePdm {
+    pub fn new(meta: &crate::world::scene::SceneMeta) -> Self {
+        let scene = synthetic::scoring_scene(meta);
+        let initial = synthetic::initial_state(meta);
+        let reference = closed::reference(&scene, &initial, meta.map.speed_limit);
+        Self { scene, initial, reference }
+    }
+
+    /// Scores 8 ego-frame waypoints against the PDM-Closed reference.
+    pub fn score(&self, waypoints: &[[f64; 3]]) -> SceneScore {
+        let model = interpolate::reference_states(&self.initial, synthetic::T0_US, waypoints);
+        score_references(&self.scene, &self.initial, &self.reference, &model)
+    }
+}
+
 /// Scores 8 ego-frame waypoints on a synthetic scene against its PDM-Closed reference.
 pub fn score_scene(meta: &crate::world::scene::SceneMeta, waypoints: &[[f64; 3]]) -> SceneScore {
-    let scene = synthetic::scoring_scene(meta);
-    let initial = synthetic::initial_state(meta);
-    let reference = closed::reference(&scene, &initial, meta.map.speed_limit);
-    let model = interpolate::reference_states(&initial, synthetic::T0_US, waypoints);
-    score_references(&scene, &initial, &reference, &model)
+    ScenePdm::new(meta).score(waypoints)
 }
