@@ -383,9 +383,9 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
     }
     // The whole trajectory is known: its PDM score (NAVSIM v1.1) per branch.
     bar.set_message("PDM score");
+    let scorer = uniworld_model::metrics::pdm::ScenePdm::new(&scene.meta);
     for (i, w) in waypoints.iter().enumerate() {
-        let score = uniworld_model::metrics::pdm::score_scene(&scene.meta, w);
-        send(RecordMsg::Pdm { branch: i, score: Box::new(score) })?;
+        send(RecordMsg::Pdm { branch: i, score: Box::new(scorer.score(w)) })?;
     }
     bar.finish_with_message("done");
     Ok((steps, false))
