@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use uniworld_model::tokenizer::history::{context_pair, decode_pair_second, tokenize_history, HistoryCodes};
 use uniworld_model::tokenizer::resize::{images_to_tensor, tensor_to_images};
 use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
-use uniworld_model::vla::patch_codes::{CodeColors, PatchCodes};
+use uniworld_model::vla::patch_codes::{CodeColors, EncodedFrame, PatchCodes};
 use uniworld_model::vla::Config;
 use uniworld_model::weights;
 use uniworld_model::world::scene::{Scene, DYNAMIC_SIZE};
@@ -57,9 +57,54 @@ impl DecodeContext {
     }
 }
 
+impl DecodeContext {
+    /// The second whose context pair decodes predicted frame `step` (1-based).
+    fn pair_second(self, step: usize) -> usize {
+        match self {
+            DecodeContext::UpstreamEval => decode_pair_second(step),
+            DecodeContext::Causal => 0,
+        }
+    }
+}
+
+/// The context pair of second `s`, which must lie inside the scene.
+fn checked_pair(scene: &Scene, step: usize, s: usize) -> Result<[usize; 2]> {
+    let pair = context_pair(scene.meta.current_frame, s);
+    if pair[1] >= scene.frames.len() {
+        bail!("decoding frame {step} needs context frame {} but the scene has {} frames", pair[1], scene.frames.len());
+    }
+    Ok(pair)
+}
+
+/// What decoding derives from a scene's context pair of second s, kept for that scene only.
+pub struct PairCache<T> {
+    scene: String,
+    by_second: HashMap<usize, T>,
+}
+
+impl<T> Default for PairCache<T> {
+    fn default() -> Self {
+        Self { scene: String::new(), by_second: HashMap::new() }
+    }
+}
+
+impl<T> PairCache<T> {
+    fn get_or_try_insert(&mut self, scene: &Scene, s: usize, make: impl FnOnce() -> Result<T>) -> Result<&T> {
+        if self.scene != scene.meta.name {
+            self.scene = scene.meta.name.clone();
+            self.by_second.clear();
+        }
+        if !self.by_second.contains_key(&s) {
+            let v = make()?;
+            self.by_second.insert(s, v);
+        }
+        Ok(&self.by_second[&s])
+    }
+}
+
 pub enum FrameCodec {
-    Placeholder { dynamic: PatchCodes, context: PatchCodes, colors: CodeColors },
-    Magvit { model: Box<CompressiveMagvit>, source: String, decode: DecodeContext, pair_cache: HashMap<usize, Vec<Tensor>> },
+    Placeholder { dynamic: PatchCodes, context: PatchCodes, colors: CodeColors, decode: DecodeContext, bases: PairCache<(RgbImage, EncodedFrame)> },
+    Magvit { model: Box<CompressiveMagvit>, source: String, decode: DecodeContext, pair_cache: PairCache<Vec<Tensor>> },
 }
 
 fn check_fits(tok: &MagvitConfig, cfg: &Config, source: &str) -> Result<()> {
@@ -98,7 +143,7 @@ impl FrameCodec {
     pub fn load(choice: &TokenizerChoice, cfg: &Config, seed: u64, decode: DecodeContext) -> Result<Self> {
         let (model, source) = match choice {
             TokenizerChoice::Placeholder => {
-                return Ok(FrameCodec::Placeholder { dynamic: PatchCodes::new(cfg.vocab.dynamic_size), context: PatchCodes::new(cfg.vocab.codebook_size), colors: CodeColors::default() })
+                return Ok(FrameCodec::Placeholder { dynamic: PatchCodes::new(cfg.vocab.dynamic_size), context: PatchCodes::new(cfg.vocab.codebook_size), colors: CodeColors::default(), decode, bases: PairCache::default() })
             }
             TokenizerChoice::Random(preset) => {
                 let tc = MagvitConfig::preset(preset).with_context(|| format!("--tokenizer random:{preset}: unknown preset (known: {:?})", MagvitConfig::PRESETS))?;
@@ -109,13 +154,13 @@ impl FrameCodec {
             TokenizerChoice::File(p) => (load_file(p)?, p.display().to_string()),
         };
         check_fits(&model.config, cfg, &source)?;
-        Ok(FrameCodec::Magvit { model: Box::new(model), source, decode, pair_cache: HashMap::new() })
+        Ok(FrameCodec::Magvit { model: Box::new(model), source, decode, pair_cache: PairCache::default() })
     }
 
     /// What the recording says about the tokenizer and frame decoding.
     pub fn describe(&self) -> (String, String) {
         match self {
-            FrameCodec::Placeholder { .. } => (uniworld_model::vla::patch_codes::NAME.into(), "predicted codes painted with the mean colour of history patches with that code".into()),
+            FrameCodec::Placeholder { decode, .. } => (uniworld_model::vla::patch_codes::NAME.into(), format!("a changed code shifts its cell of the context frame by the mean colour of history patches with that code; {}", decode.describe())),
             FrameCodec::Magvit { model, source, decode, .. } => (format!("MagVIT-v2 dual-branch `{}` from {source}", model.config.name), decode.describe().into()),
         }
     }
@@ -125,7 +170,7 @@ impl FrameCodec {
         let l = &cfg.layout;
         let now = scene.meta.current_frame;
         match self {
-            FrameCodec::Placeholder { dynamic: dq, context: cq, colors } => {
+            FrameCodec::Placeholder { dynamic: dq, context: cq, colors, .. } => {
                 let enc = |i: usize| dq.encode(&dynamic[i], l.dynamic_grid.0, l.dynamic_grid.1);
                 let frames: Vec<_> = (0..=now).map(enc).collect();
                 frames.iter().for_each(|f| colors.add(f));
@@ -175,23 +220,26 @@ impl FrameCodec {
     pub fn decode(&mut self, scene: &Scene, step: usize, codes: &[u32], cfg: &Config) -> Result<RgbImage> {
         let (w, h) = DYNAMIC_SIZE;
         match self {
-            FrameCodec::Placeholder { colors, .. } => Ok(colors.decode(codes, cfg.layout.dynamic_grid.0, cfg.layout.dynamic_grid.1, w, h)),
+            FrameCodec::Placeholder { dynamic, colors, decode, bases, .. } => {
+                let s = decode.pair_second(step);
+                let pair = checked_pair(scene, step, s)?;
+                let (rows, cols) = cfg.layout.dynamic_grid;
+                let (base, enc) = bases.get_or_try_insert(scene, s, || {
+                    let rgb = image::imageops::resize(&scene.frames[pair[1]].rgb, w, h, image::imageops::FilterType::CatmullRom);
+                    let enc = dynamic.encode(&rgb, rows, cols);
+                    Ok((rgb, enc))
+                })?;
+                Ok(colors.decode_over(codes, base, enc, rows, cols))
+            }
             FrameCodec::Magvit { model, decode, pair_cache, .. } => {
-                let s = match decode {
-                    DecodeContext::UpstreamEval => decode_pair_second(step),
-                    DecodeContext::Causal => 0,
-                };
-                let now = scene.meta.current_frame;
-                let pair = context_pair(now, s);
-                if pair[1] >= scene.frames.len() {
-                    bail!("decoding frame {step} needs context frame {} but the scene has {} frames", pair[1], scene.frames.len());
-                }
-                if !pair_cache.contains_key(&s) {
+                let s = decode.pair_second(step);
+                let pair = checked_pair(scene, step, s)?;
+                let cond = pair_cache.get_or_try_insert(scene, s, || {
                     let px = images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?;
                     let codes = model.encode_context(&px)?.codes;
-                    pair_cache.insert(s, model.decode_context(&codes)?.cond_features);
-                }
-                let img = model.decode_dynamic(&[codes.to_vec()], &pair_cache[&s])?;
+                    Ok(model.decode_context(&codes)?.cond_features)
+                })?;
+                let img = model.decode_dynamic(&[codes.to_vec()], cond)?;
                 Ok(tensor_to_images(&img)?.remove(0))
             }
         }

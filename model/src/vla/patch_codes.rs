@@ -1,7 +1,8 @@
 //! A stand-in frame tokenizer for running without a trained MagVIT-v2: each latent-grid cell
 //! of a frame is summarised (2x2 mean colours) and quantised LFQ-style by the signs of a fixed
 //! random projection. It is deterministic and image-dependent, and "decodes" a code to the mean
-//! colour of the patches that produced it. Recordings name it; it is not the paper's tokenizer.
+//! colour of the patches that produced it, painted over a context frame. Recordings name it; it
+//! is not the paper's tokenizer.
 
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
@@ -88,12 +89,24 @@ impl CodeColors {
         }
     }
 
-    /// Paints a `rows x cols` code grid at `w x h` (unknown codes: mid grey).
-    pub fn decode(&self, codes: &[u32], rows: usize, cols: usize, w: u32, h: u32) -> RgbImage {
+    /// Decodes a code grid conditioned on a context frame (the role MagVIT-v2's context branch
+    /// plays for its dynamic tokens): a cell whose code is the context's keeps the context's
+    /// pixels; another code shifts the cell by (mean colour of that code − the context cell's
+    /// mean colour); an unknown code leaves the cell as it was.
+    pub fn decode_over(&self, codes: &[u32], base: &RgbImage, base_enc: &EncodedFrame, rows: usize, cols: usize) -> RgbImage {
+        let (w, h) = base.dimensions();
+        let shift: Vec<[f32; 3]> = codes
+            .iter()
+            .zip(base_enc.codes.iter().zip(&base_enc.colors))
+            .map(|(c, (bc, bcol))| match self.sums.get(c) {
+                Some((s, n)) if c != bc => std::array::from_fn(|k| s[k] / n - bcol[k]),
+                _ => [0.0; 3],
+            })
+            .collect();
         RgbImage::from_fn(w, h, |x, y| {
-            let (r, c) = ((y as usize * rows) / h as usize, (x as usize * cols) / w as usize);
-            let color = self.sums.get(&codes[r * cols + c]).map(|(s, n)| s.map(|v| v / n)).unwrap_or([128.0; 3]);
-            image::Rgb(color.map(|v| v.clamp(0.0, 255.0) as u8))
+            let cell = ((y as usize * rows) / h as usize) * cols + (x as usize * cols) / w as usize;
+            let p = base.get_pixel(x, y).0;
+            image::Rgb(std::array::from_fn(|k| (p[k] as f32 + shift[cell][k]).round().clamp(0.0, 255.0) as u8))
         })
     }
 }
