@@ -1,5 +1,6 @@
 //! `uniworld bench`: prefill / frame-pass / action-pass times of a random-weight model on a
-//! synthetic scene, with the KV cache and without it (full recompute) in the same run.
+//! synthetic scene per dtype, with the references it is divided by measured in the same run:
+//! no KV cache (full recompute), the memory-read floor and the matmul compute floor.
 
 use crate::pipeline;
 use anyhow::Result;
@@ -8,45 +9,149 @@ use std::time::Instant;
 use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
 use uniworld_model::vla::Config;
 
-pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize) -> Result<String> {
-    let t0 = Instant::now();
-    let (model, _) = pipeline::load(cfg, None, 0, DType::F32)?;
-    let build = t0.elapsed().as_secs_f64();
+/// Per dtype: model build, prefill, every step's frame and action pass, peak RSS; then, measured
+/// in the same run, the references each is divided by: a full recompute without the KV cache,
+/// a memory-read floor (weights streamed twice per step at the measured read bandwidth) and a
+/// compute floor (prefill FLOPs at the measured matmul rate of that dtype).
+pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType]) -> Result<String> {
+    let threads = rayon_threads();
     let scene = uniworld_model::world::generate(0);
     let mut codec = crate::codec::FrameCodec::load(&crate::codec::TokenizerChoice::Placeholder, cfg, 0, crate::codec::DecodeContext::Causal)?;
     let prep = pipeline::prepare(&scene, cfg, &mut codec, uniworld_model::depth::DepthMode::Off)?;
-    let mut out = format!("preset {} (hidden {}, {} layers), f32, {} threads; model built in {build:.1} s\n", cfg.name, cfg.phi.hidden_size, cfg.phi.num_hidden_layers, rayon_threads());
-    let measure = |no_cache: bool, n: usize| -> Result<(f64, Vec<(f64, f64)>, usize)> {
-        let t = Instant::now();
-        let mut r = Rollout::prefill(&model, &prep.sequence, &prep.ids, &prep.ego, RolloutOptions { no_cache, ..Default::default() })?;
-        let prefill = t.elapsed().as_secs_f64();
-        let mut s = Vec::new();
-        for _ in 0..n.min(cfg.layout.actions) {
-            let o = r.step()?;
-            s.push((o.frame_pass.as_secs_f64(), o.action_pass.as_secs_f64()));
-        }
-        Ok((prefill, s, r.kv_len()))
-    };
-    let (prefill, cached, kv) = measure(false, steps)?;
     let prefix = prep.sequence.prefix_len();
-    out.push_str(&format!("KV cache: prefill {prefix} tokens {prefill:.3} s ({:.0} tok/s)\n", prefix as f64 / prefill));
-    // Step k's frame pass is the pass that produced frame k (step 1: the prefill).
-    let later: Vec<&(f64, f64)> = cached.iter().skip(1).collect();
-    let fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
-    let ap = cached.iter().map(|s| s.1).sum::<f64>() / cached.len().max(1) as f64;
-    out.push_str(&format!("KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s), final KV {kv}\n", fp + ap, 33.0 / (fp + ap)));
-    if no_cache_steps > 0 {
-        let (_, full, _) = measure(true, no_cache_steps + 1)?;
-        let later: Vec<&(f64, f64)> = full.iter().skip(1).collect();
-        let f_fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
-        let f_ap = full.iter().map(|s| s.1).sum::<f64>() / full.len().max(1) as f64;
-        out.push_str(&format!("no cache: frame pass {f_fp:.4} s, action pass {f_ap:.4} s, step {:.4} s  -> KV cache speed-up x{:.1} per step\n", f_fp + f_ap, (f_fp + f_ap) / (fp + ap)));
+    let weights = WeightCount::of(cfg)?;
+    let bandwidth = read_bandwidth_gbs(threads);
+    let mut out = format!(
+        "preset {} (hidden {}, {} layers, {:.1} M streamed parameters), {threads} threads; memory read {bandwidth:.1} GB/s (measured)\n",
+        cfg.name,
+        cfg.phi.hidden_size,
+        cfg.phi.num_hidden_layers,
+        weights.streamed as f64 / 1e6
+    );
+    for &dtype in dtypes {
+        reset_peak_rss();
+        let t0 = Instant::now();
+        let (model, _) = pipeline::load(cfg, None, 0, dtype)?;
+        let build = t0.elapsed().as_secs_f64();
+        let measure = |no_cache: bool, n: usize| -> Result<(f64, Vec<(f64, f64)>, usize)> {
+            let t = Instant::now();
+            let mut r = Rollout::prefill(&model, &prep.sequence, &prep.ids, &prep.ego, RolloutOptions { no_cache, ..Default::default() })?;
+            let prefill = t.elapsed().as_secs_f64();
+            let mut s = Vec::new();
+            for _ in 0..n.min(cfg.layout.actions) {
+                let o = r.step()?;
+                s.push((o.frame_pass.as_secs_f64(), o.action_pass.as_secs_f64()));
+            }
+            Ok((prefill, s, r.kv_len()))
+        };
+        let (prefill, cached, kv) = measure(false, steps)?;
+        let peak = peak_rss_mib();
+        let name = format!("{dtype:?}").to_lowercase();
+        let gflops = matmul_gflops(prefix, cfg.phi.hidden_size, cfg.phi.intermediate_size, dtype)?;
+        let prefill_floor = weights.prefill_flops(cfg, prefix) / (gflops * 1e9);
+        out.push_str(&format!("[{name}] model built in {build:.1} s; peak RSS {peak:.0} MiB; matmul {prefix}x{}x{} {gflops:.1} GFLOP/s (measured)\n", cfg.phi.hidden_size, cfg.phi.intermediate_size));
+        out.push_str(&format!(
+            "[{name}] prefill {prefix} tokens {prefill:.3} s ({:.0} tok/s) = x{:.2} the compute floor {prefill_floor:.3} s\n",
+            prefix as f64 / prefill,
+            prefill / prefill_floor
+        ));
+        // Step k's frame pass is the pass that produced frame k (step 1: the prefill).
+        let steps_line: Vec<String> = cached.iter().enumerate().map(|(i, (f, a))| if i == 0 { format!("{}: -/{a:.4}", i + 1) } else { format!("{}: {f:.4}/{a:.4}", i + 1) }).collect();
+        out.push_str(&format!("[{name}] per step frame/action pass (s): {}\n", steps_line.join("  ")));
+        let later: Vec<&(f64, f64)> = cached.iter().skip(1).collect();
+        let fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
+        let ap = cached.iter().map(|s| s.1).sum::<f64>() / cached.len().max(1) as f64;
+        let step_floor = 2.0 * weights.streamed as f64 * dtype.size_in_bytes() as f64 / (bandwidth * 1e9);
+        out.push_str(&format!(
+            "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the memory floor {step_floor:.4} s; final KV {kv}\n",
+            fp + ap,
+            33.0 / (fp + ap),
+            (fp + ap) / step_floor
+        ));
+        if no_cache_steps > 0 {
+            let (_, full, _) = measure(true, no_cache_steps + 1)?;
+            let later: Vec<&(f64, f64)> = full.iter().skip(1).collect();
+            let f_fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
+            let f_ap = full.iter().map(|s| s.1).sum::<f64>() / full.len().max(1) as f64;
+            out.push_str(&format!("[{name}] no cache: frame pass {f_fp:.4} s, action pass {f_ap:.4} s, step {:.4} s -> KV cache speed-up x{:.1} per step\n", f_fp + f_ap, (f_fp + f_ap) / (fp + ap)));
+        }
     }
     Ok(out)
 }
 
-fn rayon_threads() -> String {
-    std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| std::thread::available_parallelism().map(|n| n.to_string()).unwrap_or_else(|_| "?".into()))
+/// Parameters by role: `streamed` are read in full by every pass (all but the token embedding,
+/// of which a pass gathers only its rows); `linear` multiply every prefill token.
+struct WeightCount {
+    streamed: usize,
+    linear: usize,
+}
+
+impl WeightCount {
+    fn of(cfg: &Config) -> Result<Self> {
+        let mut no_depth = cfg.clone();
+        no_depth.depth = None;
+        let shapes = uniworld_model::vla::checkpoint::expected_tensors(&no_depth);
+        let count = |keep: &dyn Fn(&str, &[usize]) -> bool| shapes.iter().filter(|(k, s)| keep(k, s)).map(|(_, s)| s.iter().product::<usize>()).sum::<usize>();
+        Ok(Self {
+            streamed: count(&|k, _| !k.contains("embed_tokens")),
+            linear: count(&|k, s| k.starts_with("showo.model.layers.") && k.ends_with(".weight") && s.len() == 2),
+        })
+    }
+
+    /// 2 FLOPs per multiply-add: every layer's linear weights on every token, plus QK^T and PV
+    /// over the full square (the mask does not skip work).
+    fn prefill_flops(&self, cfg: &Config, tokens: usize) -> f64 {
+        let (t, h, l) = (tokens as f64, cfg.phi.hidden_size as f64, cfg.phi.num_hidden_layers as f64);
+        2.0 * t * self.linear as f64 + l * 4.0 * t * t * h
+    }
+}
+
+/// Best of 3 multi-threaded sums over a 512 MiB buffer, in GB/s.
+fn read_bandwidth_gbs(threads: usize) -> f64 {
+    let buf = vec![1.0f32; 128 << 20];
+    let chunk = buf.len().div_ceil(threads.max(1));
+    (0..3)
+        .map(|_| {
+            let t = Instant::now();
+            let total: f32 = std::thread::scope(|s| {
+                let parts: Vec<_> = buf.chunks(chunk).map(|c| s.spawn(move || c.iter().fold(0.0f32, |a, &x| a + x))).collect();
+                parts.into_iter().map(|p| p.join().expect("sum thread")).sum()
+            });
+            std::hint::black_box(total);
+            (buf.len() * 4) as f64 / t.elapsed().as_secs_f64() / 1e9
+        })
+        .fold(0.0, f64::max)
+}
+
+/// Best of 3 (m x k) @ (k x n) candle matmuls in `dtype`, in GFLOP/s.
+fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
+    let dev = candle_core::Device::Cpu;
+    let a = candle_core::Tensor::randn(0f32, 1.0, (m, k), &dev)?.to_dtype(dtype)?;
+    let b = candle_core::Tensor::randn(0f32, 1.0, (k, n), &dev)?.to_dtype(dtype)?;
+    let mut best = 0f64;
+    for _ in 0..3 {
+        let t = Instant::now();
+        std::hint::black_box(a.matmul(&b)?);
+        best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    Ok(best)
+}
+
+/// Resets the kernel's peak-RSS mark of this process (Linux; elsewhere a no-op).
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// VmHWM of this process in MiB (NaN where /proc is unavailable).
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn rayon_threads() -> usize {
+    candle_core::utils::get_num_threads()
 }
 
 /// Recorder overhead: the same demo rollout with and without recording, alternated `reps`

@@ -26,9 +26,11 @@ struct ModelArgs {
     /// Model config JSON (overrides --preset).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Checkpoint (.safetensors or PyTorch .bin, upstream key names). Without it: random weights.
+    /// Checkpoint (.safetensors or PyTorch .bin, upstream key names), or `random` for random
+    /// weights. Default: the shipped trained model of preset `small` (with depth), random
+    /// weights for the other presets.
     #[arg(long)]
-    checkpoint: Option<PathBuf>,
+    checkpoint: Option<CheckpointArg>,
     /// Seed for random weights and the synthetic scene.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -150,8 +152,10 @@ enum Command {
         live: LiveArgs,
     },
     /// Two rollouts of one scene side by side in one recording (sibling entity roots), with
-    /// per-step divergence: depth vs no-depth by default, or two checkpoints or commands.
-    /// Branch A takes the model options; branch B copies A except where --b-* says otherwise.
+    /// per-step divergence. Default: the shipped depth model (depth paper) vs the shipped no-depth
+    /// model (depth off), trained alike except for depth; or two checkpoints, depth modes or
+    /// commands. Branch A takes the model options; branch B copies A except where --b-* says
+    /// otherwise.
     Compare {
         /// Scene folder; without it, the synthetic scene of --seed.
         #[arg(long)]
@@ -160,7 +164,7 @@ enum Command {
         model: ModelArgs,
         /// Branch B's checkpoint.
         #[arg(long)]
-        b_checkpoint: Option<PathBuf>,
+        b_checkpoint: Option<CheckpointArg>,
         /// Branch B's depth mode.
         #[arg(long, value_enum)]
         b_depth: Option<DepthArg>,
@@ -206,6 +210,10 @@ enum Command {
         /// Pairs to time by full recompute (0 = skip).
         #[arg(long, default_value_t = 2)]
         no_cache_steps: usize,
+        /// Weight dtypes to time, one after the other in this run (bf16: bf16 weights and
+        /// activations, attention scores and softmax in f32).
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "f32,bf16")]
+        dtype: Vec<DTypeArg>,
         /// Time the MagVIT-v2 tokenizer of this preset (small, released) instead of the backbone.
         #[arg(long)]
         tokenizer: Option<String>,
@@ -260,6 +268,13 @@ enum Command {
         lr: f64,
         #[arg(long, default_value_t = 50)]
         warmup: usize,
+        /// Learning-rate multiplier of the ego MLP, action queries and action head (1 = one
+        /// group, as upstream's fine-tuning).
+        #[arg(long, default_value_t = 10.0)]
+        head_lr_mult: f64,
+        /// Keep `pred_trajectory.bias` at 0 instead of the mean training waypoint.
+        #[arg(long)]
+        zero_head_bias: bool,
         #[arg(long, default_value_t = 10086)]
         seed: u64,
         #[arg(long, default_value = "placeholder")]
@@ -282,6 +297,10 @@ enum Command {
         /// Stage 1 (paper): with --depth, train only the depth encoder, backbone frozen.
         #[arg(long, requires = "depth")]
         freeze_backbone: bool,
+        /// With --depth, also train the depth MagVIT (CDE/DDE); by default it stays frozen at
+        /// its initialisation and its features are computed once per scene.
+        #[arg(long, requires = "depth")]
+        train_depth_tokenizer: bool,
         /// Train the MagVIT-v2 tokenizer of this preset (small, released) instead of the VLA;
         /// the card's val_loss is then the held-out round-trip PSNR (dB).
         #[arg(long)]
@@ -314,9 +333,10 @@ struct EvalArgs {
     /// Synthetic seeds START..END (held out from training: >= 1000).
     #[arg(long, default_value = "1000..1010")]
     seeds: String,
-    /// Model checkpoints, one row (per depth mode) each. None: the preset with random weights.
+    /// Model checkpoints (or `random`), one row (per depth mode) each. Default: the shipped depth
+    /// and no-depth models of preset `small`; random weights for the other presets.
     #[arg(long)]
-    checkpoint: Vec<PathBuf>,
+    checkpoint: Vec<CheckpointArg>,
     #[arg(long, default_value = "small")]
     preset: String,
     #[arg(long, default_value = "placeholder")]
@@ -354,10 +374,18 @@ fn run_eval(a: EvalArgs) -> Result<()> {
         Some(s) => uniworld::eval::parse_shard(s)?,
         None => (0, 1),
     };
+    let random = || (format!("{} (random weights)", config.name), None);
+    let named = |p: PathBuf| (p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(), Some(p));
     let checkpoints: Vec<(String, Option<PathBuf>)> = if a.checkpoint.is_empty() {
-        vec![(format!("{} (random weights)", config.name), None)]
+        match (uniworld::pipeline::shipped_checkpoint(&a.preset, true)?, uniworld::pipeline::shipped_checkpoint(&a.preset, false)?) {
+            (Some(d), Some(n)) => vec![named(d), named(n)],
+            _ => vec![random()],
+        }
     } else {
-        a.checkpoint.iter().map(|p| (p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(), Some(p.clone()))).collect()
+        a.checkpoint.iter().map(|c| match c {
+            CheckpointArg::Random => random(),
+            CheckpointArg::File(p) => named(p.clone()),
+        }).collect()
     };
     let sources: Vec<Result<PathBuf, u64>> = match &a.scenes {
         Some(dir) if dir.join("scene.json").exists() => vec![Ok(dir.clone())],
@@ -394,6 +422,48 @@ enum CheckpointCmd {
     Inspect { file: PathBuf },
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum DTypeArg {
+    F32,
+    Bf16,
+}
+
+impl DTypeArg {
+    fn dtype(self) -> candle_core::DType {
+        match self {
+            DTypeArg::F32 => candle_core::DType::F32,
+            DTypeArg::Bf16 => candle_core::DType::BF16,
+        }
+    }
+}
+
+/// `--checkpoint FILE | random`.
+#[derive(Debug, Clone, PartialEq)]
+enum CheckpointArg {
+    Random,
+    File(PathBuf),
+}
+
+impl std::str::FromStr for CheckpointArg {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(if s == "random" { CheckpointArg::Random } else { CheckpointArg::File(s.into()) })
+    }
+}
+
+impl ModelArgs {
+    /// The checkpoint to load (None: random weights); without `--checkpoint`, the shipped model
+    /// of the preset (`depth`: the depth model, else the no-depth one).
+    fn checkpoint(&self, depth: bool) -> Result<Option<PathBuf>> {
+        match &self.checkpoint {
+            Some(CheckpointArg::Random) => Ok(None),
+            Some(CheckpointArg::File(p)) => Ok(Some(p.clone())),
+            None if self.config.is_some() => Ok(None),
+            None => uniworld::pipeline::shipped_checkpoint(&self.preset, depth),
+        }
+    }
+}
+
 fn config_of(m: &ModelArgs) -> Result<Config> {
     match &m.config {
         Some(p) => {
@@ -426,8 +496,8 @@ struct Run {
     live: session::Live,
 }
 
-fn single_branch(model: &ModelArgs) -> Vec<session::BranchSpec> {
-    vec![session::BranchSpec { root: String::new(), checkpoint: model.checkpoint.clone(), depth: model.depth.mode(), command: None }]
+fn single_branch(model: &ModelArgs) -> Result<Vec<session::BranchSpec>> {
+    Ok(vec![session::BranchSpec { root: String::new(), checkpoint: model.checkpoint(model.depth != DepthArg::Off)?, depth: model.depth.mode(), command: None }])
 }
 
 fn run_session(model: &ModelArgs, r: Run) -> Result<()> {
@@ -465,20 +535,29 @@ fn scene_or_synthetic(scene: &Option<PathBuf>, seed: u64) -> Result<(world::Scen
 }
 
 /// Branch roots named for what differs, e.g. `depth_paper` / `depth_off`.
-fn compare_branches(model: &ModelArgs, b_checkpoint: Option<PathBuf>, b_depth: Option<DepthArg>, a_command: Option<CommandArg>, b_command: Option<CommandArg>) -> Result<Vec<session::BranchSpec>> {
+fn compare_branches(model: &ModelArgs, b_checkpoint: Option<CheckpointArg>, b_depth: Option<DepthArg>, a_command: Option<CommandArg>, b_command: Option<CommandArg>) -> Result<Vec<session::BranchSpec>> {
     let untouched = b_checkpoint.is_none() && b_depth.is_none() && a_command.is_none() && b_command.is_none();
     // Default comparison: depth (paper) vs no depth.
     let (a_depth, b_depth) = if untouched { (DepthArg::Paper, DepthArg::Off) } else { (model.depth, b_depth.unwrap_or(model.depth)) };
-    let b_ckpt = b_checkpoint.or_else(|| model.checkpoint.clone());
+    let a_ckpt = model.checkpoint(a_depth != DepthArg::Off)?;
+    // Branch B: its own checkpoint, else (by default) the shipped model matching its depth
+    // setting (the no-depth model for depth off), else A's.
+    let b_ckpt = match (&b_checkpoint, &model.checkpoint) {
+        (Some(CheckpointArg::Random), _) => None,
+        (Some(CheckpointArg::File(p)), _) => Some(p.clone()),
+        // Default: the shipped model matching B's depth setting (no-depth model for depth off).
+        (None, None) => model.checkpoint(b_depth != DepthArg::Off)?,
+        (None, Some(_)) => a_ckpt.clone(),
+    };
     let mut names = (Vec::new(), Vec::new());
     if a_depth != b_depth {
         let n = |d: DepthArg| format!("depth_{}", d.to_possible_value().map(|v| v.get_name().replace('-', "_")).unwrap_or_default());
         names.0.push(n(a_depth));
         names.1.push(n(b_depth));
     }
-    if model.checkpoint != b_ckpt {
+    if a_ckpt != b_ckpt {
         let n = |c: &Option<PathBuf>| c.as_ref().and_then(|p| p.file_stem()).map(|s| s.to_string_lossy().replace(|c: char| !c.is_ascii_alphanumeric(), "_")).unwrap_or_else(|| "random".into());
-        names.0.push(format!("ckpt_{}", n(&model.checkpoint)));
+        names.0.push(format!("ckpt_{}", n(&a_ckpt)));
         names.1.push(format!("ckpt_{}", n(&b_ckpt)));
     }
     if a_command != b_command {
@@ -494,7 +573,7 @@ fn compare_branches(model: &ModelArgs, b_checkpoint: Option<PathBuf>, b_depth: O
         (a, b) = (format!("a_{a}"), format!("b_{b}"));
     }
     Ok(vec![
-        session::BranchSpec { root: a, checkpoint: model.checkpoint.clone(), depth: a_depth.mode(), command: a_command.map(CommandArg::command) },
+        session::BranchSpec { root: a, checkpoint: a_ckpt, depth: a_depth.mode(), command: a_command.map(CommandArg::command) },
         session::BranchSpec { root: b, checkpoint: b_ckpt, depth: b_depth.mode(), command: b_command.map(CommandArg::command) },
     ])
 }
@@ -508,11 +587,11 @@ fn main() -> Result<()> {
     match cli.command {
         Command::Demo { model, out, force, live } => {
             let (scene, source) = scene_or_synthetic(&None, model.seed)?;
-            run_session(&model, Run { scene, source, out, force, pace: Pace::Run, branches: single_branch(&model), live: live.live() })
+            run_session(&model, Run { scene, source, out, force, pace: Pace::Run, branches: single_branch(&model)?, live: live.live() })
         }
         Command::Record { scene, model, out, force, live } => {
             let (scene, source) = scene_or_synthetic(&Some(scene), model.seed)?;
-            run_session(&model, Run { scene, source, out, force, pace: Pace::Run, branches: single_branch(&model), live: live.live() })
+            run_session(&model, Run { scene, source, out, force, pace: Pace::Run, branches: single_branch(&model)?, live: live.live() })
         }
         Command::Compare { scene, model, b_checkpoint, b_depth, a_command, b_command, out, force, live } => {
             let branches = compare_branches(&model, b_checkpoint, b_depth, a_command, b_command)?;
@@ -544,7 +623,7 @@ fn main() -> Result<()> {
                     },
                 }
             }));
-            run_session(&model, Run { scene: s, source, out, force, pace, branches: single_branch(&model), live: live.live() })
+            run_session(&model, Run { scene: s, source, out, force, pace, branches: single_branch(&model)?, live: live.live() })
         }
         Command::Synth { seed, count, out, sheet } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -579,9 +658,10 @@ fn main() -> Result<()> {
             print!("{}", uniworld::bench_tokenizer::run(&t, reps)?);
             Ok(())
         }
-        Command::Bench { preset, steps, no_cache_steps, tokenizer: None, .. } => {
+        Command::Bench { preset, steps, no_cache_steps, dtype, tokenizer: None, .. } => {
             let cfg = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
-            print!("{}", uniworld::bench::run(&cfg, steps, no_cache_steps)?);
+            let dtypes: Vec<candle_core::DType> = dtype.iter().map(|d| d.dtype()).collect();
+            print!("{}", uniworld::bench::run(&cfg, steps, no_cache_steps, &dtypes)?);
             Ok(())
         }
         Command::Score { scene, trajectory, expert, json } => {
@@ -604,7 +684,7 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
-        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, init } => {
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, zero_head_bias, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init } => {
             let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
             let range = |s: &str, what: &str| -> Result<(u64, u64)> {
                 let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
@@ -617,8 +697,8 @@ fn main() -> Result<()> {
             if out.extension().is_none_or(|e| e != "safetensors") {
                 bail!("{}: the checkpoint must end in .safetensors", out.display());
             }
-            let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, ..Default::default() };
-            let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every, freeze_backbone, init };
+            let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, head_lr_mult, init_head_bias: !zero_head_bias, ..Default::default() };
+            let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every, freeze_backbone, init, train_depth_tokenizer };
             let card = match &tokenizer_stage {
                 Some(t) => uniworld::train::run_tokenizer(&spec, t)?,
                 None => uniworld::train::run(&spec)?,

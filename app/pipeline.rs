@@ -161,5 +161,21 @@ pub fn start_rollout<'m>(model: &'m UniWorldVla, prep: &Prepared, depth: DepthMo
             if mode == DepthMode::Paper { fused } else { embeds }
         }
     };
-    Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, opts)?)
+    Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, &prep.ego, opts)?)
 }
+
+/// The trained checkpoints in the repository's `checkpoints/` (preset `small` only): the depth
+/// model and the no-depth model trained with the same data, steps and seed.
+pub fn shipped_checkpoint(preset: &str, depth: bool) -> Result<Option<PathBuf>> {
+    if preset != "small" {
+        return Ok(None);
+    }
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints").join(if depth { SHIPPED_DEPTH } else { SHIPPED_NO_DEPTH });
+    if !p.exists() {
+        anyhow::bail!("{}: the shipped checkpoint is not there (this binary was built from that checkout); give --checkpoint FILE, or --checkpoint random for random weights", p.display());
+    }
+    Ok(Some(p))
+}
+
+pub const SHIPPED_DEPTH: &str = "small-depth.safetensors";
+pub const SHIPPED_NO_DEPTH: &str = "small-nodepth.safetensors";

@@ -5,7 +5,7 @@ use crate::codec::{DecodeContext, FrameCodec, TokenizerChoice};
 use crate::pipeline::{self, placeholder_prompts};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use uniworld_model::depth::DepthMode;
@@ -65,6 +65,12 @@ pub struct Card {
     pub final_loss: Option<StepLog>,
     pub val_loss: Option<f64>,
     pub seconds: f64,
+    /// What did not train: parameter-name prefixes (or "all but …").
+    #[serde(default)]
+    pub frozen: Vec<String>,
+    /// The checkpoint the run started from (`--init`).
+    #[serde(default)]
+    pub init: Option<String>,
     pub curve: Vec<StepLog>,
 }
 
@@ -83,7 +89,13 @@ pub struct TrainSpec {
     /// Start from the tensors of this checkpoint that exist in it (e.g. a trained no-depth
     /// model under a depth model); the others keep their fresh initialisation.
     pub init: Option<PathBuf>,
+    /// Also train the depth MagVIT (CDE/DDE). Off: it stays frozen, as in upstream's released
+    /// stage (everything but `depth_encoder.magvit_dual_encoder`) and the paper's stage 2.
+    pub train_depth_tokenizer: bool,
 }
+
+/// The depth MagVIT's parameters (frozen unless `train_depth_tokenizer`).
+pub const DEPTH_TOKENIZER: &str = "depth_encoder.magvit_dual_encoder.";
 
 fn seeds_str((a, b): (u64, u64)) -> String {
     format!("{a}..{b}")
@@ -123,11 +135,12 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     if !spec.depth {
         cfg.depth = None;
     }
-    let mut model = UniWorldVla::load(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+    let vb = train::seeded_var_builder(&varmap, spec.train.seed, DType::F32, &dev);
+    let mut model = UniWorldVla::load(&cfg, vb.clone())?;
     if spec.depth && model.depth_encoder.is_none() {
         // The varmap backend has no tensors to probe: build the depth encoder explicitly.
         let d = cfg.depth.clone().context("this preset has no depth config")?;
-        model.depth_encoder = Some(uniworld_model::depth::DepthEncoder::load(&d, VarBuilder::from_varmap(&varmap, DType::F32, &dev).pp("depth_encoder"))?);
+        model.depth_encoder = Some(uniworld_model::depth::DepthEncoder::load(&d, vb.pp("depth_encoder"))?);
     }
     if let Some(init) = &spec.init {
         let tensors = uniworld_model::vla::checkpoint::read_tensors(init)?;
@@ -147,10 +160,14 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         }
         tracing::info!(loaded, of = data.len(), "initialised from {}", init.display());
     }
+    if spec.train.init_head_bias && spec.init.is_none() {
+        set_mean_waypoint_bias(&varmap, &model, &train_set)?;
+    }
     if spec.freeze_backbone && !spec.depth {
         bail!("--freeze-backbone trains only the depth encoder: it needs --depth");
     }
-    let mut opt = AdamW::new(&varmap, |name| !spec.freeze_backbone || name.starts_with("depth_encoder."))?;
+    let depth_tokenizer_trains = spec.train_depth_tokenizer;
+    let mut opt = AdamW::new(&varmap, |name| (!spec.freeze_backbone || name.starts_with("depth_encoder.")) && (depth_tokenizer_trains || !name.starts_with(DEPTH_TOKENIZER)))?;
     let mut curve: Vec<StepLog> = Vec::new();
     if spec.resume {
         varmap.load(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;
@@ -159,8 +176,26 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         opt.load_state(&state, card.steps_done)?;
         curve = card.curve;
     }
+    // A frozen depth MagVIT gives the same CDE feature at every step: compute it once.
+    let cde_once = |maps: &[Option<Tensor>]| -> Result<Vec<Option<Tensor>>> {
+        if depth_tokenizer_trains {
+            return Ok(maps.to_vec());
+        }
+        maps.iter().map(|m| m.as_ref().map(|m| Ok(model.context_depth_cde(m)?.detach())).transpose()).collect()
+    };
+    let (train_depth, val_depth) = if spec.depth { (cde_once(&train_depth)?, cde_once(&val_depth)?) } else { (train_depth, val_depth) };
     let depth_maps = |maps: &[Option<Tensor>], idx: &[usize]| -> candle_core::Result<Tensor> {
-        let t: Vec<Tensor> = idx.iter().map(|&i| model.context_depth_tokens(maps[i].as_ref().ok_or_else(|| candle_core::Error::Msg("no depth maps (built without --depth)".into()))?)).collect::<candle_core::Result<_>>()?;
+        let t: Vec<Tensor> = idx
+            .iter()
+            .map(|&i| {
+                let m = maps[i].as_ref().ok_or_else(|| candle_core::Error::Msg("no depth maps (built without --depth)".into()))?;
+                if depth_tokenizer_trains {
+                    model.context_depth_tokens(m)
+                } else {
+                    model.context_depth_tokens_from_cde(m)
+                }
+            })
+            .collect::<candle_core::Result<_>>()?;
         Tensor::cat(&t, 0)
     };
     let mut trainer = Trainer::new(&model, seq, &dev)?;
@@ -214,6 +249,32 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     Ok(card)
 }
 
+/// `pred_trajectory.bias` = the mean (x, y, heading) of what the head must output over every
+/// training waypoint (the waypoint minus the model's prior), and a zero `pred_trajectory.weight`,
+/// so the head starts at that average.
+fn set_mean_waypoint_bias(varmap: &VarMap, model: &UniWorldVla, set: &[Example]) -> Result<()> {
+    let mut sum = [0f64; 3];
+    for e in set {
+        let ego = Tensor::new(&e.ego, model.device())?.unsqueeze(0)?;
+        let prior = match model.waypoint_prior(&ego, 8)? {
+            Some(p) => p.squeeze(0)?.to_vec2::<f32>()?,
+            None => vec![vec![0.0; 3]; 8],
+        };
+        for (w, p) in e.waypoints.iter().zip(&prior) {
+            (0..3).for_each(|c| sum[c] += (w[c] - p[c]) as f64);
+        }
+    }
+    let n = (set.len() * 8).max(1) as f64;
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let data = varmap.data().lock().expect("varmap lock");
+    let bias = data.get("pred_trajectory.bias").context("the model has no `pred_trajectory.bias`")?;
+    bias.set(&Tensor::new(mean.as_slice(), bias.device())?.to_dtype(bias.dtype())?)?;
+    // A zero output layer: the first prediction is exactly prior + mean, not prior + noise.
+    let weight = data.get("pred_trajectory.weight").context("the model has no `pred_trajectory.weight`")?;
+    weight.set(&weight.zeros_like()?)?;
+    Ok(())
+}
+
 fn partial_card(spec: &TrainSpec, codec: &FrameCodec, opt: &AdamW, curve: &[StepLog], t0: std::time::Instant) -> Card {
     card(spec, spec.config.name.clone(), codec.describe().0, spec.depth, opt, curve, t0)
 }
@@ -233,8 +294,21 @@ fn card(spec: &TrainSpec, preset: String, tokenizer: String, depth: bool, opt: &
         final_loss: curve.last().copied(),
         val_loss: None,
         seconds: t0.elapsed().as_secs_f64(),
+        frozen: frozen_parts(spec),
+        init: spec.init.as_ref().map(|p| p.display().to_string()),
         curve: curve.to_vec(),
     }
+}
+
+fn frozen_parts(spec: &TrainSpec) -> Vec<String> {
+    let mut v = Vec::new();
+    if spec.freeze_backbone {
+        v.push("all but depth_encoder.".to_string());
+    }
+    if spec.depth && !spec.train_depth_tokenizer {
+        v.push(DEPTH_TOKENIZER.to_string());
+    }
+    v
 }
 
 fn write_card(ckpt: &Path, card: &Card) -> Result<()> {
@@ -276,7 +350,7 @@ pub fn run_tokenizer(spec: &TrainSpec, preset: &str) -> Result<Card> {
     let val_set = tokenizer_samples(&tc, spec.val_seeds, &bar)?;
     bar.finish_and_clear();
     let mut varmap = VarMap::new();
-    let tok = CompressiveMagvit::load(&tc, Parts::Full, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+    let tok = CompressiveMagvit::load(&tc, Parts::Full, train::seeded_var_builder(&varmap, spec.train.seed, DType::F32, &Device::Cpu))?;
     // The LFQ buffers are constants, not parameters.
     let mut opt = AdamW::new(&varmap, |n| !n.contains("quantize."))?;
     let mut curve = Vec::new();

@@ -20,6 +20,7 @@ fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
         log_every: 5,
         freeze_backbone: false,
         init: None,
+        train_depth_tokenizer: false,
     }
 }
 
@@ -54,4 +55,17 @@ fn init_starts_from_a_trained_checkpoint_and_freezing_needs_depth() {
     s.freeze_backbone = true;
     let err = run(&s).err().expect("stage 1 without depth is refused").to_string();
     assert!(err.contains("--depth"), "{err}");
+}
+
+#[test]
+fn the_same_seed_gives_the_same_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.safetensors"), dir.path().join("b.safetensors"));
+    run(&spec(&a, 3, false)).unwrap();
+    run(&spec(&b, 3, false)).unwrap();
+    assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "two runs from seed 10086 differ");
+    let mut other = spec(&dir.path().join("c.safetensors"), 3, false);
+    other.train.seed = 7;
+    run(&other).unwrap();
+    assert!(std::fs::read(&a).unwrap() != std::fs::read(dir.path().join("c.safetensors")).unwrap(), "another seed gives another model");
 }

@@ -44,11 +44,32 @@ pub struct TrainConfig {
     pub alpha: f32,
     pub beta: f32,
     pub seed: u64,
+    /// Learning-rate multiplier for the ego MLP, action queries and action head
+    /// (`HEAD_PREFIXES`). Waypoints are regressed in metres (tens of them) and Adam moves each
+    /// weight by about `lr` per step, so from scratch the head needs larger steps to reach the
+    /// output scale; upstream fine-tunes a pre-trained head and has no such group (1.0).
+    #[serde(default = "one")]
+    pub head_lr_mult: f64,
+    /// Start the action head's output layer at the mean training residual (bias) with zero
+    /// weights, instead of candle's random init.
+    #[serde(default)]
+    pub init_head_bias: bool,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// Parameters in the learning-rate group of `TrainConfig::head_lr_mult`.
+pub const HEAD_PREFIXES: [&str; 4] = ["ego_mlps.", "action_queries", "pred_act_mlps.", "pred_trajectory."];
+
+fn in_head_group(name: &str) -> bool {
+    HEAD_PREFIXES.iter().any(|p| name.starts_with(p))
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { steps: 1000, batch: 2, lr: 1e-3, warmup: 50, min_lr_ratio: 0.1, weight_decay: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip: 2.0, video_coeff: 0.3, traj_coeff: 1.0, alpha: 1.0, beta: 0.4, seed: 10086 }
+        Self { steps: 1000, batch: 2, lr: 1e-3, warmup: 50, min_lr_ratio: 0.1, weight_decay: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip: 2.0, video_coeff: 0.3, traj_coeff: 1.0, alpha: 1.0, beta: 0.4, seed: 10086, head_lr_mult: 10.0, init_head_bias: true }
     }
 }
 
@@ -110,6 +131,7 @@ impl AdamW {
             let v_hat = (&self.v[i] / bc2)?;
             // No decay for biases and norms (upstream's no-decay group, generalised).
             let decay = if name.ends_with(".bias") || name.contains("norm") { 0.0 } else { cfg.weight_decay };
+            let lr = if in_head_group(name) { lr * cfg.head_lr_mult } else { lr };
             let w = var.as_tensor().detach();
             let step_dir = (m_hat / (v_hat.sqrt()? + cfg.eps)?)?;
             let next = ((&w * (1.0 - lr * decay))? - (step_dir * lr)?)?;
@@ -176,8 +198,8 @@ impl<'m> Trainer<'m> {
         Ok(Self { model, sequence, mask, frame_positions, frame_index, action_index, context_depth: None })
     }
 
-    /// Loss of a batch: (total, frame, trajectory), differentiable.
-    pub fn loss(&self, batch: &[&Example], indices: &[usize], cfg: &TrainConfig) -> Result<(Tensor, Tensor, Tensor)> {
+    /// Final hidden states of a teacher-forced batch (B, L, H).
+    fn hidden(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
         let dev = self.model.device();
         let b = batch.len();
         let l = self.sequence.len();
@@ -187,13 +209,35 @@ impl<'m> Trainer<'m> {
         if let Some(depth) = &self.context_depth {
             embeds = self.model.fuse_context_depth(&embeds, &self.sequence, &depth(indices)?)?;
         }
-        let hidden = self.model.forward(&embeds, Some(&self.mask), None, Capture::None)?.hidden;
+        Ok(self.model.forward(&embeds, Some(&self.mask), None, Capture::None)?.hidden)
+    }
+
+    /// Teacher-forced waypoints (B, 8, 3): every frame slot holds the ground-truth frame.
+    pub fn teacher_forced_waypoints(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
+        self.waypoints(&self.hidden(batch, indices)?, batch)
+    }
+
+    /// The action head at the query rows of `hidden`, plus the model's waypoint prior.
+    fn waypoints(&self, hidden: &Tensor, batch: &[&Example]) -> Result<Tensor> {
+        let wp = self.model.action_head.forward(&hidden.index_select(&self.action_index, 1)?)?;
+        let ego = Tensor::from_vec(batch.iter().flat_map(|e| e.ego).collect::<Vec<_>>(), (batch.len(), 8), self.model.device())?;
+        match self.model.waypoint_prior(&ego, wp.dim(1)?)? {
+            Some(p) => wp + p,
+            None => Ok(wp),
+        }
+    }
+
+    /// Loss of a batch: (total, frame, trajectory), differentiable.
+    pub fn loss(&self, batch: &[&Example], indices: &[usize], cfg: &TrainConfig) -> Result<(Tensor, Tensor, Tensor)> {
+        let dev = self.model.device();
+        let b = batch.len();
+        let hidden = self.hidden(batch, indices)?;
         let frame_logits = self.model.logits(&hidden.index_select(&self.frame_index, 1)?)?;
         let labels: Vec<Vec<i64>> = batch.iter().map(|e| e.labels.clone()).collect();
         let inputs: Vec<Vec<i64>> = batch.iter().map(|e| e.ids.iter().map(|&v| v as i64).collect()).collect();
         let (lab, w) = frame_labels(&labels, &inputs, &self.frame_positions, cfg.alpha, cfg.beta);
         let frame = weighted_frame_ce(&frame_logits, &lab, &w)?;
-        let wp = self.model.action_head.forward(&hidden.index_select(&self.action_index, 1)?)?;
+        let wp = self.waypoints(&hidden, batch)?;
         let gt = Tensor::from_vec(batch.iter().flat_map(|e| e.waypoints.iter().flatten().copied()).collect::<Vec<_>>(), (b, 8, 3), dev)?;
         let traj = trajectory_l1(&wp, &gt)?;
         let total = ((&frame * cfg.video_coeff)? + (&traj * cfg.traj_coeff)?)?;
@@ -243,4 +287,69 @@ pub fn tokenizer_step(tok: &crate::tokenizer::CompressiveMagvit, opt: &mut AdamW
     let grads = total.backward()?;
     let grad_norm = opt.update(&grads, lr, cfg)?;
     Ok(StepLog { step: opt.step, lr, loss: total.to_scalar::<f32>()? as f64, frame_loss: lc.to_scalar::<f32>()? as f64, traj_loss: ld.to_scalar::<f32>()? as f64, grad_norm })
+}
+
+/// A `VarBuilder` over `varmap` whose fresh variables are drawn from an RNG seeded by `seed` and
+/// the variable's name (candle's CPU RNG cannot be seeded). A run is therefore reproducible, and
+/// a variable starts the same in two models that share it (a depth and a no-depth model).
+pub fn seeded_var_builder(varmap: &VarMap, seed: u64, dtype: DType, device: &Device) -> candle_nn::VarBuilder<'static> {
+    candle_nn::VarBuilder::from_backend(Box::new(SeededVars { map: varmap.clone(), seed }), dtype, device.clone())
+}
+
+struct SeededVars {
+    map: VarMap,
+    seed: u64,
+}
+
+impl candle_nn::var_builder::SimpleBackend for SeededVars {
+    fn get(&self, s: candle_core::Shape, name: &str, h: candle_nn::Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        if !self.map.data().lock().expect("varmap lock").contains_key(name) {
+            let t = seeded_init(&s, h, self.seed, name)?.to_dtype(dtype)?.to_device(dev)?;
+            self.map.data().lock().expect("varmap lock").insert(name.to_string(), Var::from_tensor(&t)?);
+        }
+        self.map.get(s, name, h, dtype, dev)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> Result<Tensor> {
+        candle_core::bail!("`{name}`: a fresh model has no tensor without a shape")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.map.data().lock().expect("varmap lock").contains_key(name)
+    }
+}
+
+/// `init` sampled with a ChaCha RNG seeded by (seed, FNV-1a of `name`), the same distributions
+/// as candle's `Init::var`.
+fn seeded_init(shape: &candle_core::Shape, init: candle_nn::Init, seed: u64, name: &str) -> Result<Tensor> {
+    use candle_nn::init::{Init, NormalOrUniform};
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+    let name_hash = name.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100000001b3));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ name_hash);
+    let n = shape.elem_count();
+    let normal = |rng: &mut rand_chacha::ChaCha8Rng, mean: f64, std: f64| -> Vec<f32> {
+        let d = rand_distr::Normal::new(mean, std.max(0.0)).expect("finite std");
+        (0..n).map(|_| d.sample(rng) as f32).collect()
+    };
+    let uniform = |rng: &mut rand_chacha::ChaCha8Rng, lo: f64, up: f64| -> Vec<f32> {
+        let d = rand_distr::Uniform::new(lo, up.max(lo + f64::EPSILON)).expect("lo < up");
+        (0..n).map(|_| d.sample(rng) as f32).collect()
+    };
+    let values = match init {
+        Init::Const(v) => vec![v as f32; n],
+        Init::Randn { mean, stdev } => normal(&mut rng, mean, stdev),
+        Init::Uniform { lo, up } => uniform(&mut rng, lo, up),
+        Init::Kaiming { dist, fan, non_linearity } => {
+            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+            match dist {
+                NormalOrUniform::Normal => normal(&mut rng, 0.0, std),
+                NormalOrUniform::Uniform => {
+                    let bound = 3f64.sqrt() * std;
+                    uniform(&mut rng, -bound, bound)
+                }
+            }
+        }
+    };
+    Tensor::from_vec(values, shape.clone(), &Device::Cpu)
 }

@@ -73,6 +73,21 @@ pub struct Config {
     /// The depth encoder under `depth_encoder.*` (spec §8); `None` = a depth-free model.
     #[serde(default)]
     pub depth: Option<crate::depth::DepthConfig>,
+    /// What the action head's output is added to (upstream: nothing).
+    #[serde(default)]
+    pub waypoint_prior: WaypointPrior,
+}
+
+/// A fixed trajectory the action head predicts the residual to. Upstream regresses absolute
+/// waypoints (`None`); a model trained from scratch on a CPU budget learns far faster as a
+/// correction to constant velocity, so the small presets use `ConstantVelocity`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WaypointPrior {
+    #[default]
+    None,
+    /// Waypoint k at (|v| · 0.5(k+1), 0, 0): the ego speed held along the current heading.
+    ConstantVelocity,
 }
 
 fn default_action_queries() -> usize {
@@ -111,6 +126,7 @@ impl Config {
             waypoint_dim: 3,
             action_queries: 8,
             depth: Some(crate::depth::DepthConfig::released()),
+            waypoint_prior: WaypointPrior::None,
         }
     }
 
@@ -122,6 +138,7 @@ impl Config {
         c.phi = PhiConfig { hidden_size: 128, intermediate_size: 512, num_hidden_layers: 4, num_attention_heads: 4, ..c.phi };
         c.vocab = VocabConfig { text_vocab: 64, endoftext_id: 63, codebook_size: 512, dynamic_size: 512 };
         c.depth = Some(crate::depth::DepthConfig { width: 128, heads: 8, tokenizer: crate::tokenizer::MagvitConfig::small() });
+        c.waypoint_prior = WaypointPrior::ConstantVelocity;
         c
     }
 

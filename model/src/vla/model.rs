@@ -1,7 +1,7 @@
 //! The Uni-World VLA: Phi backbone, ego MLP, action queries and action head
 //! (upstream models/modeling_showo.py `Showo`: `init_ego`, `init_action`, `action_forward`).
 
-use super::config::Config;
+use super::config::{Config, WaypointPrior};
 use super::phi::{Cache, Capture, PassOutput, PhiModel};
 use super::sequence::Sequence;
 use super::tokens::Special;
@@ -125,9 +125,18 @@ impl UniWorldVla {
     /// Context depth tokens (1, F, n, H) from metric depth maps (F, 1, Hc, Wc) of the
     /// sequence's context frames: CDE, then `context_mlp` (spec §8.2–8.3).
     pub fn context_depth_tokens(&self, depth_m: &Tensor) -> Result<Tensor> {
-        let d = self.depth()?;
-        let cde = d.cde(&depth_m.to_dtype(self.dtype())?)?;
-        d.context_tokens(&cde.feature)?.unsqueeze(0)
+        self.context_depth_tokens_from_cde(&self.context_depth_cde(depth_m)?)
+    }
+
+    /// The CDE feature of context depth maps (the part of `context_depth_tokens` before
+    /// `context_mlp`; constant while the depth MagVIT is frozen, so training computes it once).
+    pub fn context_depth_cde(&self, depth_m: &Tensor) -> Result<Tensor> {
+        Ok(self.depth()?.cde(&depth_m.to_dtype(self.dtype())?)?.feature)
+    }
+
+    /// `context_mlp` over a CDE feature: (1, F, n, H).
+    pub fn context_depth_tokens_from_cde(&self, cde: &Tensor) -> Result<Tensor> {
+        self.depth()?.context_tokens(cde)?.unsqueeze(0)
     }
 
     /// The fused context embeddings of spec §8.4: the rows inside each context interval of
@@ -163,7 +172,23 @@ impl UniWorldVla {
         self.lm_head.forward(hidden)?.to_dtype(DType::F32)
     }
 
-    /// Waypoints (…, 3) from hidden states at action-query positions, f32.
+    /// The trajectory the action head's output is added to (`Config::waypoint_prior`): (B, n, 3)
+    /// f32 for waypoints 0..n from the ego status (B, 8), or None.
+    pub fn waypoint_prior(&self, ego: &Tensor, n: usize) -> Result<Option<Tensor>> {
+        match self.config.waypoint_prior {
+            WaypointPrior::None => Ok(None),
+            WaypointPrior::ConstantVelocity => {
+                let speed = ego.to_dtype(DType::F32)?.narrow(1, 0, 2)?.sqr()?.sum_keepdim(1)?.sqrt()?; // (B, 1)
+                let times = Tensor::from_vec((1..=n).map(|k| 0.5 * k as f32).collect::<Vec<_>>(), (1, n), ego.device())?;
+                let x = speed.broadcast_mul(&times)?;
+                let zero = x.zeros_like()?;
+                Ok(Some(Tensor::stack(&[&x, &zero, &zero], 2)?))
+            }
+        }
+    }
+
+    /// Waypoints (…, 3) from hidden states at action-query positions, f32 (the head alone,
+    /// without `waypoint_prior`).
     pub fn waypoints(&self, hidden: &Tensor) -> Result<Tensor> {
         self.action_head.forward(hidden)?.to_dtype(DType::F32)
     }

@@ -87,17 +87,20 @@ pub struct Rollout<'m> {
     pub traces: Vec<PassTrace>,
     pub prefill_duration: Duration,
     pub prefix_len: usize,
+    /// `waypoint_prior` of the ego status, (B, actions, 3), added to the head's output.
+    prior: Option<Tensor>,
 }
 
 impl<'m> Rollout<'m> {
     /// Runs the prefill over `seq`'s prefix (prompt + the current frame slot).
     /// `ids` is (B, L) (only the prefix is read), `ego` (B, 8).
     pub fn prefill(model: &'m UniWorldVla, seq: &Sequence, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
-        Self::prefill_embeddings(model, seq, model.prefix_embeddings(seq, ids, ego)?, opts)
+        Self::prefill_embeddings(model, seq, model.prefix_embeddings(seq, ids, ego)?, ego, opts)
     }
 
-    /// Runs the prefill over given prefix embeddings (B, prefix, H), e.g. with depth fused in.
-    pub fn prefill_embeddings(model: &'m UniWorldVla, seq: &Sequence, embeds: Tensor, opts: RolloutOptions) -> Result<Self> {
+    /// Runs the prefill over given prefix embeddings (B, prefix, H), e.g. with depth fused in;
+    /// `ego` (B, 8) is what those embeddings were built with (for the waypoint prior).
+    pub fn prefill_embeddings(model: &'m UniWorldVla, seq: &Sequence, embeds: Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
         let prefix_len = seq.prefix_len();
         let batch = embeds.dim(0)?;
         if embeds.dim(1)? != prefix_len {
@@ -129,6 +132,7 @@ impl<'m> Rollout<'m> {
             traces,
             prefill_duration,
             prefix_len,
+            prior: model.waypoint_prior(ego, model.config.layout.actions)?,
         })
     }
 
@@ -192,7 +196,10 @@ impl<'m> Rollout<'m> {
         let rows = [1usize];
         let capture = if self.opts.capture_attention { Capture::Rows(&rows) } else { Capture::None };
         let (hidden, attention) = self.pass(&act, capture)?;
-        let wp = model.waypoints(&hidden.i((.., 1))?)?;
+        let wp = match &self.prior {
+            Some(p) => (model.waypoints(&hidden.i((.., 1))?)? + p.i((.., k))?)?,
+            None => model.waypoints(&hidden.i((.., 1))?)?,
+        };
         let action_pass = start.elapsed();
         let waypoints: Vec<[f32; 3]> = wp.to_vec2::<f32>()?.into_iter().map(|r| [r[0], r[1], r[2]]).collect();
         if self.opts.trace {
