@@ -269,8 +269,8 @@ enum Command {
         #[arg(long, default_value_t = 50)]
         warmup: usize,
         /// Learning-rate multiplier of the ego MLP, action queries and action head (1 = one
-        /// group, as upstream's fine-tuning).
-        #[arg(long, default_value_t = 10.0)]
+        /// group, as upstream; larger helps a head regressing absolute waypoints from scratch).
+        #[arg(long, default_value_t = 1.0)]
         head_lr_mult: f64,
         /// Keep `pred_trajectory.bias` at 0 instead of the mean training waypoint.
         #[arg(long)]
@@ -555,7 +555,9 @@ fn compare_branches(model: &ModelArgs, b_checkpoint: Option<CheckpointArg>, b_de
         names.0.push(n(a_depth));
         names.1.push(n(b_depth));
     }
-    if a_ckpt != b_ckpt {
+    // The default pair differs in checkpoint too, but its roots are named for depth alone (each
+    // branch's checkpoint is in its properties).
+    if a_ckpt != b_ckpt && !untouched {
         let n = |c: &Option<PathBuf>| c.as_ref().and_then(|p| p.file_stem()).map(|s| s.to_string_lossy().replace(|c: char| !c.is_ascii_alphanumeric(), "_")).unwrap_or_else(|| "random".into());
         names.0.push(format!("ckpt_{}", n(&a_ckpt)));
         names.1.push(format!("ckpt_{}", n(&b_ckpt)));

@@ -45,9 +45,9 @@ pub struct TrainConfig {
     pub beta: f32,
     pub seed: u64,
     /// Learning-rate multiplier for the ego MLP, action queries and action head
-    /// (`HEAD_PREFIXES`). Waypoints are regressed in metres (tens of them) and Adam moves each
-    /// weight by about `lr` per step, so from scratch the head needs larger steps to reach the
-    /// output scale; upstream fine-tunes a pre-trained head and has no such group (1.0).
+    /// (`HEAD_PREFIXES`). Adam moves each weight by about `lr` per step, so a head regressing
+    /// absolute waypoints (tens of metres) from scratch needs larger steps to reach the output
+    /// scale; with a waypoint prior the residuals are metres and 1.0 (upstream: one group) is right.
     #[serde(default = "one")]
     pub head_lr_mult: f64,
     /// Start the action head's output layer at the mean training residual (bias) with zero
@@ -69,7 +69,7 @@ fn in_head_group(name: &str) -> bool {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { steps: 1000, batch: 2, lr: 1e-3, warmup: 50, min_lr_ratio: 0.1, weight_decay: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip: 2.0, video_coeff: 0.3, traj_coeff: 1.0, alpha: 1.0, beta: 0.4, seed: 10086, head_lr_mult: 10.0, init_head_bias: true }
+        Self { steps: 1000, batch: 2, lr: 1e-3, warmup: 50, min_lr_ratio: 0.1, weight_decay: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip: 2.0, video_coeff: 0.3, traj_coeff: 1.0, alpha: 1.0, beta: 0.4, seed: 10086, head_lr_mult: 1.0, init_head_bias: true }
     }
 }
 

@@ -105,3 +105,28 @@ fn bad_checkpoints_give_clear_errors() {
     save_safetensors(&good, &g).unwrap();
     assert!(load_model(&g, &cfg, DType::F32, &Device::Cpu).is_ok());
 }
+
+#[test]
+fn the_constant_velocity_prior_is_added_to_the_head_and_absent_upstream() {
+    let mut cfg = Config::tiny();
+    let mut w = random_weights(&cfg);
+    // A head that outputs 0: the waypoints are then the prior itself.
+    for k in ["pred_trajectory.weight", "pred_trajectory.bias"] {
+        w.insert(k.into(), w[k].zeros_like().unwrap());
+    }
+    let (seq, ids, ego) = tiny_inputs(&cfg);
+    let speed = (3.0f32 * 3.0 + 0.1 * 0.1).sqrt();
+    let rollout = |cfg: &Config| {
+        let model = load_model_from(w.clone(), "mem".as_ref(), cfg, DType::F32, &Device::Cpu).unwrap();
+        let mut r = Rollout::prefill(&model, &seq, &ids, &ego, RolloutOptions::default()).unwrap();
+        (0..8).map(|_| r.step().unwrap().waypoints[0]).collect::<Vec<_>>()
+    };
+    assert_eq!(cfg.waypoint_prior, uniworld_model::vla::config::WaypointPrior::ConstantVelocity);
+    for (k, wp) in rollout(&cfg).iter().enumerate() {
+        let want = [speed * 0.5 * (k + 1) as f32, 0.0, 0.0];
+        assert!(wp.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5), "waypoint {k}: {wp:?} vs {want:?}");
+    }
+    cfg.waypoint_prior = uniworld_model::vla::config::WaypointPrior::None;
+    assert!(rollout(&cfg).iter().all(|wp| wp == &[0.0; 3]), "no prior: the head alone");
+    assert_eq!(Config::uniworld_vla().waypoint_prior, uniworld_model::vla::config::WaypointPrior::None, "the released model regresses absolute waypoints");
+}

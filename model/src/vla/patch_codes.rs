@@ -110,3 +110,36 @@ impl CodeColors {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(seed: u8) -> RgbImage {
+        RgbImage::from_fn(224, 128, |x, y| image::Rgb([(x as u8).wrapping_mul(seed), (y as u8).wrapping_add(seed), ((x + y) as u8) ^ seed]))
+    }
+
+    #[test]
+    fn decoding_over_the_context_keeps_unchanged_cells_and_shifts_changed_ones() {
+        let pc = PatchCodes::new(512);
+        let (base, other) = (frame(3), frame(101));
+        let (be, oe) = (pc.encode(&base, 4, 7), pc.encode(&other, 4, 7));
+        let mut colors = CodeColors::default();
+        colors.add(&be);
+        colors.add(&oe);
+        // The context's own codes give back the context frame, pixel for pixel.
+        assert_eq!(colors.decode_over(&be.codes, &base, &be, 4, 7), base);
+        // Cell 0 takes a code the context does not have there: only that cell moves.
+        let mut codes = be.codes.clone();
+        let new = *oe.codes.iter().find(|&&c| c != be.codes[0]).expect("another code");
+        codes[0] = new;
+        let out = colors.decode_over(&codes, &base, &be, 4, 7);
+        let (cw, ch) = (224 / 7, 128 / 4);
+        let changed = |x0: u32, y0: u32| (0..ch).any(|y| (0..cw).any(|x| out.get_pixel(x0 + x, y0 + y) != base.get_pixel(x0 + x, y0 + y)));
+        assert!(changed(0, 0), "cell 0 shifted");
+        assert!(!changed(cw, 0) && !changed(0, ch), "the neighbours are untouched");
+        // An unknown code leaves its cell as the context had it.
+        codes[0] = (0..512).find(|c| !colors.sums.contains_key(c)).expect("at most 56 codes seen");
+        assert_eq!(colors.decode_over(&codes, &base, &be, 4, 7), base);
+    }
+}
