@@ -173,6 +173,8 @@ impl FrameCodec {
             FrameCodec::Placeholder { dynamic: dq, context: cq, colors, .. } => {
                 let enc = |i: usize| dq.encode(&dynamic[i], l.dynamic_grid.0, l.dynamic_grid.1);
                 let frames: Vec<_> = (0..=now).map(enc).collect();
+                // Code colours come from this scene's history only (a fresh table per scene).
+                *colors = CodeColors::default();
                 frames.iter().for_each(|f| colors.add(f));
                 let ctx = |i: usize| cq.encode(&scene.frames[i].rgb, l.context_grid.0, l.context_grid.1).codes;
                 let start_2s = now - 9;
