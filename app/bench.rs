@@ -114,7 +114,15 @@ fn read_bandwidth_gbs(threads: usize) -> f64 {
         .map(|_| {
             let t = Instant::now();
             let total: f32 = std::thread::scope(|s| {
-                let parts: Vec<_> = buf.chunks(chunk).map(|c| s.spawn(move || c.iter().fold(0.0f32, |a, &x| a + x))).collect();
+                // 16 independent lanes, so the loop vectorises and the read, not the add chain, is timed.
+                let sum = |c: &[f32]| -> f32 {
+                    let mut lanes = [0f32; 16];
+                    for block in c.chunks_exact(16) {
+                        lanes.iter_mut().zip(block).for_each(|(l, &x)| *l += x);
+                    }
+                    lanes.iter().sum::<f32>() + c.chunks_exact(16).remainder().iter().sum::<f32>()
+                };
+                let parts: Vec<_> = buf.chunks(chunk).map(|c| s.spawn(move || sum(c))).collect();
                 parts.into_iter().map(|p| p.join().expect("sum thread")).sum()
             });
             std::hint::black_box(total);
