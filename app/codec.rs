@@ -14,7 +14,7 @@ use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
 use uniworld_model::vla::patch_codes::{CodeColors, EncodedFrame, PatchCodes};
 use uniworld_model::vla::Config;
 use uniworld_model::weights;
-use uniworld_model::world::scene::{Scene, DYNAMIC_SIZE};
+use uniworld_model::world::scene::Scene;
 
 /// Which tokenizer to run (CLI `--tokenizer`).
 #[derive(Debug, Clone, PartialEq)]
@@ -55,9 +55,7 @@ impl DecodeContext {
             DecodeContext::Causal => "causal: every frame decoded with the observed context pair (t-0.1, t)",
         }
     }
-}
 
-impl DecodeContext {
     /// The second whose context pair decodes predicted frame `step` (1-based).
     fn pair_second(self, step: usize) -> usize {
         match self {
@@ -220,14 +218,13 @@ impl FrameCodec {
 
     /// Decodes the codes of predicted frame `step` (1-based) to an RGB image at the dynamic size.
     pub fn decode(&mut self, scene: &Scene, step: usize, codes: &[u32], cfg: &Config) -> Result<RgbImage> {
-        let (w, h) = DYNAMIC_SIZE;
         match self {
             FrameCodec::Placeholder { dynamic, colors, decode, bases, .. } => {
                 let s = decode.pair_second(step);
                 let pair = checked_pair(scene, step, s)?;
                 let (rows, cols) = cfg.layout.dynamic_grid;
                 let (base, enc) = bases.get_or_try_insert(scene, s, || {
-                    let rgb = image::imageops::resize(&scene.frames[pair[1]].rgb, w, h, image::imageops::FilterType::CatmullRom);
+                    let rgb = scene.dynamic_frame(pair[1]).rgb;
                     let enc = dynamic.encode(&rgb, rows, cols);
                     Ok((rgb, enc))
                 })?;

@@ -166,8 +166,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     if spec.freeze_backbone && !spec.depth {
         bail!("--freeze-backbone trains only the depth encoder: it needs --depth");
     }
-    let depth_tokenizer_trains = spec.train_depth_tokenizer;
-    let mut opt = AdamW::new(&varmap, |name| (!spec.freeze_backbone || name.starts_with("depth_encoder.")) && (depth_tokenizer_trains || !name.starts_with(DEPTH_TOKENIZER)))?;
+    let mut opt = AdamW::new(&varmap, |name| (!spec.freeze_backbone || name.starts_with("depth_encoder.")) && (spec.train_depth_tokenizer || !name.starts_with(DEPTH_TOKENIZER)))?;
     let mut curve: Vec<StepLog> = Vec::new();
     if spec.resume {
         varmap.load(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;
@@ -178,7 +177,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     }
     // A frozen depth MagVIT gives the same CDE feature at every step: compute it once.
     let cde_once = |maps: &[Option<Tensor>]| -> Result<Vec<Option<Tensor>>> {
-        if depth_tokenizer_trains {
+        if spec.train_depth_tokenizer {
             return Ok(maps.to_vec());
         }
         maps.iter().map(|m| m.as_ref().map(|m| Ok(model.context_depth_cde(m)?.detach())).transpose()).collect()
@@ -189,7 +188,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
             .iter()
             .map(|&i| {
                 let m = maps[i].as_ref().ok_or_else(|| candle_core::Error::Msg("no depth maps (built without --depth)".into()))?;
-                if depth_tokenizer_trains {
+                if spec.train_depth_tokenizer {
                     model.context_depth_tokens(m)
                 } else {
                     model.context_depth_tokens_from_cde(m)
