@@ -223,7 +223,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
             }
             // A resumable checkpoint every 100 steps, so a long run survives an interruption.
             if log.step % 100 == 0 && log.step < spec.train.steps {
-                train::save(&varmap, &opt, &spec.out)?;
+                train::save(&varmap, &opt, Some(&model.config), &spec.out)?;
                 write_card(&spec.out, &partial_card(spec, &codec, &opt, &curve, t0))?;
             }
         }
@@ -242,7 +242,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         val += val_trainer.loss(&[e], &[i], &spec.train)?.0.to_scalar::<f32>()? as f64;
     }
     let val_loss = (!val_set.is_empty()).then(|| val / val_set.len() as f64);
-    train::save(&varmap, &opt, &spec.out)?;
+    train::save(&varmap, &opt, Some(&model.config), &spec.out)?;
     let card = Card { val_loss, ..partial_card(spec, &codec, &opt, &curve, t0) };
     write_card(&spec.out, &card)?;
     Ok(card)
@@ -397,7 +397,7 @@ pub fn run_tokenizer(spec: &TrainSpec, preset: &str) -> Result<Card> {
         let (a, b) = (uniworld_model::tokenizer::resize::tensor_to_images(&rec)?, uniworld_model::tokenizer::resize::tensor_to_images(&s.dynamic)?);
         psnr.extend(a.iter().zip(&b).map(|(x, y)| uniworld_model::metrics::video::psnr(x, y)));
     }
-    train::save(&varmap, &opt, &spec.out)?;
+    train::save(&varmap, &opt, None, &spec.out)?;
     let card = Card {
         val_loss: (!psnr.is_empty()).then(|| psnr.iter().sum::<f64>() / psnr.len() as f64),
         ..card(spec, format!("tokenizer {preset}"), format!("MagVIT-v2 `{preset}` (this checkpoint)"), false, &opt, &curve, t0)

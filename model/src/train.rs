@@ -44,10 +44,10 @@ pub struct TrainConfig {
     pub alpha: f32,
     pub beta: f32,
     pub seed: u64,
-    /// Learning-rate multiplier for the ego MLP, action queries and action head
-    /// (`HEAD_PREFIXES`). Adam moves each weight by about `lr` per step, so a head regressing
-    /// absolute waypoints (tens of metres) from scratch needs larger steps to reach the output
-    /// scale; with a waypoint prior the residuals are metres and 1.0 (upstream: one group) is right.
+    /// Learning-rate multiplier for the action head (`HEAD_PREFIXES`). Adam moves each weight
+    /// by about `lr` per step, and the zero-initialised output layer must grow to metre-scale
+    /// outputs: a linear probe on the head's input after 100 steps reads the waypoints far
+    /// better than the head does (the small presets' recipe uses 10).
     #[serde(default = "one")]
     pub head_lr_mult: f64,
     /// Start the action head's output layer at the mean training residual (bias) with zero
@@ -61,7 +61,7 @@ fn one() -> f64 {
 }
 
 /// Parameters in the learning-rate group of `TrainConfig::head_lr_mult`.
-pub const HEAD_PREFIXES: [&str; 4] = ["ego_mlps.", "action_queries", "pred_act_mlps.", "pred_trajectory."];
+pub const HEAD_PREFIXES: [&str; 2] = ["pred_act_mlps.", "pred_trajectory."];
 
 fn in_head_group(name: &str) -> bool {
     HEAD_PREFIXES.iter().any(|p| name.starts_with(p))
@@ -217,6 +217,11 @@ impl<'m> Trainer<'m> {
         self.waypoints(&self.hidden(batch, indices)?, batch)
     }
 
+    /// Teacher-forced hidden states at the 8 action-query rows, (B, 8, H).
+    pub fn query_hidden(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
+        self.hidden(batch, indices)?.index_select(&self.action_index, 1)
+    }
+
     /// The action head at the query rows of `hidden`, plus the model's waypoint prior.
     fn waypoints(&self, hidden: &Tensor, batch: &[&Example]) -> Result<Tensor> {
         let wp = self.model.action_head.forward(&hidden.index_select(&self.action_index, 1)?)?;
@@ -254,10 +259,12 @@ impl<'m> Trainer<'m> {
     }
 }
 
-/// Writes weights (`path`), optimizer moments (`path` with `.optim.safetensors`) atomically.
-pub fn save(varmap: &VarMap, opt: &AdamW, path: &Path) -> Result<()> {
+/// Writes weights (`path`, with the VLA config it was trained with when given), optimizer
+/// moments (`path` with `.optim.safetensors`) atomically.
+pub fn save(varmap: &VarMap, opt: &AdamW, cfg: Option<&crate::vla::Config>, path: &Path) -> Result<()> {
     let tmp = path.with_extension("safetensors.partial");
-    varmap.save(&tmp)?;
+    let tensors: std::collections::HashMap<String, Tensor> = varmap.data().lock().expect("varmap lock").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    crate::vla::checkpoint::save_safetensors(&tensors, cfg, &tmp)?;
     std::fs::rename(&tmp, path).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))?;
     let opt_path = optim_path(path);
     let tmp = opt_path.with_extension("partial");

@@ -69,7 +69,7 @@ fn bad_checkpoints_give_clear_errors() {
     let good = random_weights(&cfg);
     let check = |name: &str, tensors: &HashMap<String, Tensor>, needles: &[&str]| {
         let p = dir.path().join(name);
-        save_safetensors(tensors, &p).unwrap();
+        save_safetensors(tensors, Some(&cfg), &p).unwrap();
         let e = load_model(&p, &cfg, DType::F32, &Device::Cpu).expect_err("must fail").to_string();
         for n in needles {
             assert!(e.contains(n), "`{e}` lacks `{n}`");
@@ -102,8 +102,43 @@ fn bad_checkpoints_give_clear_errors() {
     assert!(e.contains("notes.bin") && e.contains("neither a safetensors"), "{e}");
     // The good one loads.
     let g = dir.path().join("good.safetensors");
-    save_safetensors(&good, &g).unwrap();
+    save_safetensors(&good, Some(&cfg), &g).unwrap();
     assert!(load_model(&g, &cfg, DType::F32, &Device::Cpu).is_ok());
+    // Same tensors, another model config: refused, naming the field.
+    let mut other = cfg.clone();
+    other.ego_in_action_queries = !cfg.ego_in_action_queries;
+    let e = load_model(&g, &other, DType::F32, &Device::Cpu).expect_err("config differs").to_string();
+    assert!(e.contains("good.safetensors") && e.contains("`ego_in_action_queries`: checkpoint true, preset false"), "{e}");
+    // A file without the config (released checkpoints) loads with the preset's.
+    let bare = dir.path().join("bare.safetensors");
+    save_safetensors(&good, None, &bare).unwrap();
+    assert!(load_model(&bare, &other, DType::F32, &Device::Cpu).is_ok());
+}
+
+#[test]
+fn ego_in_action_queries_adds_the_ego_embedding_to_every_query_only_when_on() {
+    let mut cfg = Config::tiny();
+    assert!(cfg.ego_in_action_queries, "the small presets put the ego status in the queries");
+    assert!(!Config::uniworld_vla().ego_in_action_queries, "upstream does not");
+    let w = random_weights(&cfg);
+    let ego = |v: f32| Tensor::new(&[v, 0.1, 0.2, 0.0, 0.0, 1.0, 0.0, 0.0], &Device::Cpu).unwrap().unsqueeze(0).unwrap();
+    let queries = |cfg: &Config, v: f32| {
+        let model = load_model_from(w.clone(), "mem".as_ref(), cfg, DType::F32, &Device::Cpu).unwrap();
+        let q = model.action_query_embeddings(&ego(v)).unwrap();
+        let shift = model.ego_mlp.forward(&ego(v)).unwrap();
+        (q.squeeze(0).unwrap().to_vec2::<f32>().unwrap(), shift.squeeze(0).unwrap().to_vec1::<f32>().unwrap(), model.action_queries.to_vec2::<f32>().unwrap())
+    };
+    let (q, shift, base) = queries(&cfg, 3.0);
+    for (k, row) in q.iter().enumerate() {
+        for (j, x) in row.iter().enumerate() {
+            assert!((x - (base[k][j] + shift[j])).abs() < 1e-5, "query {k}[{j}] = action_queries + ego_mlp(ego)");
+        }
+    }
+    assert_ne!(q, queries(&cfg, 9.0).0, "another ego status, other queries");
+    cfg.ego_in_action_queries = false;
+    let (q_off, _, base) = queries(&cfg, 3.0);
+    assert_eq!(q_off, base, "off: the queries are the learned rows alone");
+    assert_eq!(q_off, queries(&cfg, 9.0).0);
 }
 
 #[test]

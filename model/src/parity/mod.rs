@@ -151,7 +151,7 @@ pub fn run_dir(dir: &Path, only: Option<&[String]>) -> Result<Vec<FixtureReport>
 
 /// Layout + vocabulary from a fixture's counts.
 fn fixture_config(text_vocab: u32, endoftext: u32, codebook: u32, dynamic: u32, layout: LayoutConfig, phi: PhiConfig) -> Config {
-    Config { name: "fixture".into(), phi, vocab: VocabConfig { text_vocab, endoftext_id: endoftext, codebook_size: codebook, dynamic_size: dynamic }, layout, ego_dim: 8, waypoint_dim: 3, action_queries: 8, depth: None, waypoint_prior: crate::vla::config::WaypointPrior::None }
+    Config { name: "fixture".into(), phi, vocab: VocabConfig { text_vocab, endoftext_id: endoftext, codebook_size: codebook, dynamic_size: dynamic }, layout, ego_dim: 8, waypoint_dim: 3, action_queries: 8, depth: None, waypoint_prior: crate::vla::config::WaypointPrior::None, ego_in_action_queries: false }
 }
 
 /// Reads the codes and prompt ids of a fixture row back out of its ids, using our layout's

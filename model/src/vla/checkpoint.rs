@@ -19,7 +19,14 @@ pub enum CheckpointError {
     Mismatch { path: PathBuf, preset: String, report: String },
     #[error("{path}: {source}")]
     Build { path: PathBuf, source: candle_core::Error },
+    #[error("{path}: was saved with a model config that differs from preset `{preset}` ({differences}); load it with the config it was trained with, or retrain")]
+    ConfigMismatch { path: PathBuf, preset: String, differences: String },
 }
+
+/// The safetensors metadata key under which uniworld's checkpoints record the model `Config`
+/// they were trained with (JSON). Options such as `ego_in_action_queries` change no tensor, so
+/// the key check alone cannot tell a checkpoint from another config apart.
+pub const CONFIG_METADATA_KEY: &str = "uniworld.model_config";
 
 /// Every tensor the backbone and heads need, with its shape (PyTorch order).
 pub fn expected_tensors(cfg: &Config) -> Vec<(String, Vec<usize>)> {
@@ -128,6 +135,12 @@ pub fn check_against(tensors: &HashMap<String, Tensor>, cfg: &Config) -> Option<
 /// Loads the backbone + heads from a checkpoint after validating it against `cfg`.
 pub fn load_model(path: &Path, cfg: &Config, dtype: DType, device: &Device) -> Result<UniWorldVla, CheckpointError> {
     let tensors = read_tensors(path)?;
+    if let Some(saved) = recorded_config(path)? {
+        let differences = config_differences(&saved, cfg);
+        if !differences.is_empty() {
+            return Err(CheckpointError::ConfigMismatch { path: path.to_path_buf(), preset: cfg.name.clone(), differences: differences.join("; ") });
+        }
+    }
     load_model_from(tensors, path, cfg, dtype, device)
 }
 
@@ -172,7 +185,70 @@ pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
     Ok(out)
 }
 
-/// Writes model tensors as safetensors under the same key names the loader reads.
-pub fn save_safetensors(tensors: &HashMap<String, Tensor>, path: &Path) -> candle_core::Result<()> {
-    candle_core::safetensors::save(tensors, path)
+/// Writes model tensors as safetensors under the same key names the loader reads, with `cfg`
+/// recorded under `CONFIG_METADATA_KEY` when given.
+pub fn save_safetensors(tensors: &HashMap<String, Tensor>, cfg: Option<&Config>, path: &Path) -> candle_core::Result<()> {
+    let metadata = match cfg {
+        Some(cfg) => Some(HashMap::from([(CONFIG_METADATA_KEY.to_string(), serde_json::to_string(cfg).map_err(|e| candle_core::Error::Msg(format!("config to JSON: {e}")))?)])),
+        None => None,
+    };
+    let mut sorted: Vec<(&String, &Tensor)> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0)); // a stable file for the same tensors
+    safetensors::serialize_to_file(sorted, metadata, path).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))
+}
+
+/// The model config a safetensors checkpoint recorded (`CONFIG_METADATA_KEY`), as JSON; `None`
+/// for files without it (PyTorch checkpoints, released or older files).
+pub fn recorded_config(path: &Path) -> Result<Option<serde_json::Value>, CheckpointError> {
+    use std::io::Read;
+    let unreadable = |message: String| CheckpointError::Unreadable { path: path.to_path_buf(), message };
+    let mut f = std::fs::File::open(path).map_err(|e| unreadable(e.to_string()))?;
+    let mut len = [0u8; 8];
+    if f.read_exact(&mut len).is_err() {
+        return Ok(None);
+    }
+    let n = u64::from_le_bytes(len);
+    let file_len = f.metadata().map_err(|e| unreadable(e.to_string()))?.len();
+    if n == 0 || n > file_len.saturating_sub(8) {
+        return Ok(None); // not safetensors (read_tensors says what it is)
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(|e| unreadable(e.to_string()))?;
+    let Ok(header) = serde_json::from_slice::<serde_json::Value>(&header) else { return Ok(None) };
+    let Some(text) = header.get("__metadata__").and_then(|m| m.get(CONFIG_METADATA_KEY)).and_then(|v| v.as_str()) else { return Ok(None) };
+    serde_json::from_str(text).map(Some).map_err(|e| unreadable(format!("metadata `{CONFIG_METADATA_KEY}` is not JSON: {e}")))
+}
+
+/// The config fields (dotted paths) where `saved` and `cfg` differ, each with both values;
+/// the preset's `name` is not compared.
+pub fn config_differences(saved: &serde_json::Value, cfg: &Config) -> Vec<String> {
+    fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                for k in keys {
+                    let null = serde_json::Value::Null;
+                    let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                    walk(&p, x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), out);
+                }
+            }
+            _ if a != b => out.push(format!("`{path}`: checkpoint {a}, preset {b}")),
+            _ => {}
+        }
+    }
+    let mut ours = serde_json::to_value(cfg).expect("Config serialises");
+    let mut saved = saved.clone();
+    for v in [&mut ours, &mut saved] {
+        if let Some(o) = v.as_object_mut() {
+            o.remove("name");
+        }
+    }
+    // A field the checkpoint predates reads as its serde default.
+    let saved = serde_json::from_value::<Config>(saved.clone()).ok().and_then(|c| serde_json::to_value(c).ok()).map(|mut v| {
+        v.as_object_mut().map(|o| o.remove("name"));
+        v
+    }).unwrap_or(saved);
+    let mut out = Vec::new();
+    walk("", &saved, &ours, &mut out);
+    out
 }

@@ -76,6 +76,13 @@ pub struct Config {
     /// What the action head's output is added to (upstream: nothing).
     #[serde(default)]
     pub waypoint_prior: WaypointPrior,
+    /// Add the ego MLP output to every action query's input embedding (upstream: no, the ego
+    /// status reaches the queries only through attention to its one token). From scratch on a
+    /// CPU budget, attention that starts uniform over ~1.5 k tokens hands the query 1/1500 of
+    /// the ego token, and 300 steps learn only the mean trajectory; with the ego status in the
+    /// query's own residual stream the head reads it from step one.
+    #[serde(default)]
+    pub ego_in_action_queries: bool,
 }
 
 /// A fixed trajectory the action head predicts the residual to. Upstream regresses absolute
@@ -127,6 +134,7 @@ impl Config {
             action_queries: 8,
             depth: Some(crate::depth::DepthConfig::released()),
             waypoint_prior: WaypointPrior::None,
+            ego_in_action_queries: false,
         }
     }
 
@@ -139,6 +147,7 @@ impl Config {
         c.vocab = VocabConfig { text_vocab: 64, endoftext_id: 63, codebook_size: 512, dynamic_size: 512 };
         c.depth = Some(crate::depth::DepthConfig { width: 128, heads: 8, tokenizer: crate::tokenizer::MagvitConfig::small() });
         c.waypoint_prior = WaypointPrior::ConstantVelocity;
+        c.ego_in_action_queries = true;
         c
     }
 

@@ -5,7 +5,7 @@ use super::config::{Config, WaypointPrior};
 use super::phi::{Cache, Capture, PassOutput, PhiModel};
 use super::sequence::Sequence;
 use super::tokens::Special;
-use candle_core::{DType, Device, IndexOp, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use crate::depth::DepthEncoder;
 use candle_nn::{linear, Linear, VarBuilder};
 
@@ -45,7 +45,11 @@ impl ActionHead {
     }
     /// No activation between `pred_act_mlps.2` and `pred_trajectory`, as upstream.
     pub fn forward(&self, hidden: &Tensor) -> Result<Tensor> {
-        self.out.forward(&self.l2.forward(&self.l0.forward(hidden)?.silu()?)?)
+        self.out.forward(&self.features(hidden)?)
+    }
+    /// What `pred_trajectory` reads: `pred_act_mlps` of the query's hidden state (…, H/2).
+    pub fn features(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.l2.forward(&self.l0.forward(hidden)?.silu()?)
     }
 }
 
@@ -97,29 +101,52 @@ impl UniWorldVla {
     }
 
     /// Training-style input embeddings: token embeddings with the ego MLP output at the ego
-    /// placeholder and action query k at the middle `<|act|>` of triple k.
+    /// placeholder and action query k (`action_query_embeddings`) at the middle `<|act|>` of
+    /// triple k.
     pub fn input_embeddings(&self, ids: &Tensor, seq: &Sequence, ego: &Tensor) -> Result<Tensor> {
-        let mut e = self.with_ego(self.embed(ids)?, seq, ego)?;
+        let ego_e = self.ego_embedding(ego)?;
+        let mut e = self.with_ego(self.embed(ids)?, seq, &ego_e)?;
         let (b, _, h) = e.dims3()?;
+        let queries = self.queries_with_ego(&ego_e)?;
         for (k, p) in seq.action_query_positions().into_iter().enumerate() {
-            let q = self.action_queries.i(k)?.reshape((1, 1, h))?.broadcast_as((b, 1, h))?.contiguous()?;
-            e = e.slice_assign(&[0..b, p..p + 1, 0..h], &q)?;
+            e = e.slice_assign(&[0..b, p..p + 1, 0..h], &queries.narrow(1, k, 1)?)?;
         }
         Ok(e)
     }
 
-    /// Writes the ego MLP output over the ego placeholder row of `e` (B, T, H).
-    fn with_ego(&self, e: Tensor, seq: &Sequence, ego: &Tensor) -> Result<Tensor> {
+    /// The ego MLP output (B, 1, H) of the ego status (B, 8).
+    fn ego_embedding(&self, ego: &Tensor) -> Result<Tensor> {
+        let b = ego.dim(0)?;
+        self.ego_mlp.forward(&ego.to_dtype(self.dtype())?)?.reshape((b, 1, self.config.phi.hidden_size))
+    }
+
+    /// Writes the ego embedding (B, 1, H) over the ego placeholder row of `e` (B, T, H).
+    fn with_ego(&self, e: Tensor, seq: &Sequence, ego_e: &Tensor) -> Result<Tensor> {
         let (b, _, h) = e.dims3()?;
-        let ego_e = self.ego_mlp.forward(&ego.to_dtype(e.dtype())?)?.reshape((b, 1, h))?;
         let ep = seq.ego_position();
-        e.slice_assign(&[0..b, ep..ep + 1, 0..h], &ego_e)
+        e.slice_assign(&[0..b, ep..ep + 1, 0..h], ego_e)
+    }
+
+    /// The embeddings that stand at the action-query positions, (B, action_queries, H):
+    /// `action_queries`, plus the ego embedding when `Config::ego_in_action_queries`.
+    pub fn action_query_embeddings(&self, ego: &Tensor) -> Result<Tensor> {
+        self.queries_with_ego(&self.ego_embedding(ego)?)
+    }
+
+    fn queries_with_ego(&self, ego_e: &Tensor) -> Result<Tensor> {
+        let (b, _, h) = ego_e.dims3()?;
+        let q = self.action_queries.unsqueeze(0)?.broadcast_as((b, self.config.action_queries, h))?;
+        if self.config.ego_in_action_queries {
+            q.broadcast_add(ego_e)
+        } else {
+            q.contiguous()
+        }
     }
 
     /// Prefill embeddings: token embeddings of the prefix with the ego MLP output at the ego
     /// placeholder (B, prefix, H).
     pub fn prefix_embeddings(&self, seq: &Sequence, ids: &Tensor, ego: &Tensor) -> Result<Tensor> {
-        self.with_ego(self.embed(&ids.narrow(1, 0, seq.prefix_len())?.contiguous()?)?, seq, ego)
+        self.with_ego(self.embed(&ids.narrow(1, 0, seq.prefix_len())?.contiguous()?)?, seq, &self.ego_embedding(ego)?)
     }
 
     /// Context depth tokens (1, F, n, H) from metric depth maps (F, 1, Hc, Wc) of the
@@ -153,14 +180,13 @@ impl UniWorldVla {
         self.depth_encoder.as_ref().ok_or_else(|| candle_core::Error::Msg("this model has no depth encoder (no `depth_encoder.*` tensors in the checkpoint)".into()))
     }
 
-    /// Embeddings of action pass k: [E(<|act|>), query_k, E(<|act|>)], (B, 3, H).
-    pub fn action_pass_embeddings(&self, k: usize, batch: usize) -> Result<Tensor> {
+    /// Embeddings of action pass k: [E(<|act|>), query_k, E(<|act|>)], (B, 3, H), from the
+    /// rollout's `action_query_embeddings` (B, action_queries, H).
+    pub fn action_pass_embeddings(&self, k: usize, queries: &Tensor) -> Result<Tensor> {
+        let b = queries.dim(0)?;
         let act = self.config.tokens().special(Special::Act);
-        let ids = Tensor::new(&[act], self.device())?;
-        let e = self.embed(&ids)?; // (1, H)
-        let q = self.action_queries.i(k..k + 1)?;
-        let triple = Tensor::cat(&[&e, &q, &e], 0)?.unsqueeze(0)?;
-        triple.broadcast_as((batch, 3, self.config.phi.hidden_size))?.contiguous()
+        let e = self.embed(&Tensor::new(&[act], self.device())?)?.unsqueeze(0)?.broadcast_as((b, 1, self.config.phi.hidden_size))?; // (B, 1, H)
+        Tensor::cat(&[&e, &queries.narrow(1, k, 1)?, &e], 1)
     }
 
     pub fn forward(&self, embeds: &Tensor, mask: Option<&Tensor>, cache: Option<&mut Cache>, capture: Capture) -> Result<PassOutput> {

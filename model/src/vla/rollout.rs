@@ -76,7 +76,6 @@ pub struct Rollout<'m> {
     model: &'m UniWorldVla,
     opts: RolloutOptions,
     cache: Cache,
-    batch: usize,
     /// Logits of the last frame pass, to be turned into the next frame.
     pending: Option<Tensor>,
     pending_duration: Duration,
@@ -89,6 +88,8 @@ pub struct Rollout<'m> {
     pub prefix_len: usize,
     /// `waypoint_prior` of the ego status, (B, actions, 3), added to the head's output.
     prior: Option<Tensor>,
+    /// `action_query_embeddings` of the ego status, (B, action_queries, H), built once.
+    queries: Tensor,
 }
 
 impl<'m> Rollout<'m> {
@@ -102,7 +103,6 @@ impl<'m> Rollout<'m> {
     /// `ego` (B, 8) is what those embeddings were built with (for the waypoint prior).
     pub fn prefill_embeddings(model: &'m UniWorldVla, seq: &Sequence, embeds: Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
         let prefix_len = seq.prefix_len();
-        let batch = embeds.dim(0)?;
         if embeds.dim(1)? != prefix_len {
             candle_core::bail!("prefill embeddings have {} rows, the prefix has {prefix_len}", embeds.dim(1)?);
         }
@@ -123,7 +123,6 @@ impl<'m> Rollout<'m> {
             model,
             opts,
             cache,
-            batch,
             pending: Some(logits),
             pending_duration: prefill_duration,
             steps_done: 0,
@@ -133,6 +132,7 @@ impl<'m> Rollout<'m> {
             prefill_duration,
             prefix_len,
             prior: model.waypoint_prior(ego, model.config.layout.actions)?,
+            queries: model.action_query_embeddings(ego)?,
         })
     }
 
@@ -192,7 +192,7 @@ impl<'m> Rollout<'m> {
 
         // Action pass k.
         let start = Instant::now();
-        let act = model.action_pass_embeddings(k, self.batch)?;
+        let act = model.action_pass_embeddings(k, &self.queries)?;
         let rows = [1usize];
         let capture = if self.opts.capture_attention { Capture::Rows(&rows) } else { Capture::None };
         let (hidden, attention) = self.pass(&act, capture)?;
