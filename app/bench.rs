@@ -13,7 +13,7 @@ use uniworld_model::vla::Config;
 /// in the same run, the references each is divided by: a full recompute without the KV cache,
 /// a memory-read floor (weights streamed twice per step at the measured read bandwidth) and a
 /// compute floor (prefill FLOPs at the measured matmul rate of that dtype).
-pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType]) -> Result<String> {
+pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], kernel_ab: bool) -> Result<String> {
     let threads = rayon_threads();
     let scene = uniworld_model::world::generate(0);
     let mut codec = crate::codec::FrameCodec::load(&crate::codec::TokenizerChoice::Placeholder, cfg, 0, crate::codec::DecodeContext::Causal)?;
@@ -68,12 +68,74 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType]) 
             33.0 / (fp + ap),
             (fp + ap) / step_floor
         ));
+        if kernel_ab {
+            // The same rollout with every matmul on candle's gemm (the prefill's rows exceed the
+            // kernel's range either way, so only the steps differ).
+            uniworld_model::small_m::set_enabled(false);
+            let gemm = measure(false, steps);
+            uniworld_model::small_m::set_enabled(true);
+            let (_, gemm, _) = gemm?;
+            let later: Vec<&(f64, f64)> = gemm.iter().skip(1).collect();
+            let g_fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
+            let g_ap = gemm.iter().map(|s| s.1).sum::<f64>() / gemm.len().max(1) as f64;
+            out.push_str(&format!(
+                "[{name}] candle gemm only (small-m kernel off): frame pass {g_fp:.4} s, action pass {g_ap:.4} s, step {:.4} s -> small-m kernel x{:.2} frame, x{:.2} action, x{:.2} step\n",
+                g_fp + g_ap,
+                g_fp / fp,
+                g_ap / ap,
+                (g_fp + g_ap) / (fp + ap)
+            ));
+        }
         if no_cache_steps > 0 {
             let (_, full, _) = measure(true, no_cache_steps + 1)?;
             let later: Vec<&(f64, f64)> = full.iter().skip(1).collect();
             let f_fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
             let f_ap = full.iter().map(|s| s.1).sum::<f64>() / full.len().max(1) as f64;
             out.push_str(&format!("[{name}] no cache: frame pass {f_fp:.4} s, action pass {f_ap:.4} s, step {:.4} s -> KV cache speed-up x{:.1} per step\n", f_fp + f_ap, (f_fp + f_ap) / (fp + ap)));
+        }
+    }
+    Ok(out)
+}
+
+/// The backbone's linear shapes at step-loop row counts: candle's gemm against the small-M
+/// kernel, per dtype, best of `reps` each, and which one the model uses there.
+pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<String> {
+    use candle_core::{Device, Tensor};
+    let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
+    let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}\n", cfg.name, rayon_threads());
+    out.push_str(&format!("{:<6} {:>4} {:>14} {:>10} {:>10} {:>7}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "ratio"));
+    let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
+        f()?;
+        let mut t = f64::MAX;
+        for _ in 0..reps.max(1) {
+            let s = Instant::now();
+            std::hint::black_box(f()?);
+            t = t.min(s.elapsed().as_secs_f64());
+        }
+        Ok(t)
+    };
+    for &dtype in dtypes {
+        for &(k, n) in &[(h, h), (h, i), (i, h)] {
+            let w = Tensor::randn(0f32, 0.02, (n, k), &Device::Cpu)?.to_dtype(dtype)?;
+            for m in [1usize, 3, 8, 16, 30, 32] {
+                let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?.to_dtype(dtype)?;
+                let flops = 2.0 * (m * k * n) as f64;
+                let gemm = best(&|| Ok(x.matmul(&w.t()?)?))?;
+                let kernel = match uniworld_model::small_m::kernel_is_fast() {
+                    true => {
+                        uniworld_model::small_m::set_enabled(true);
+                        // Force the kernel even beyond the dtype's threshold, to show where it stops paying.
+                        Some(best(&|| Ok(uniworld_model::small_m::force_matmul_t(&x, &w)?))?)
+                    }
+                    false => None,
+                };
+                let used = if uniworld_model::small_m::matmul_t(&x, &w)?.is_some() { "small-m" } else { "candle" };
+                let (ks, ratio) = match kernel {
+                    Some(t) => (format!("{:.1}", flops / t / 1e9), format!("x{:.2}", gemm / t)),
+                    None => ("-".into(), "-".into()),
+                };
+                out.push_str(&format!("{:<6} {m:>4} {:>14} {:>10.1} {ks:>10} {ratio:>7}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9));
+            }
         }
     }
     Ok(out)

@@ -223,6 +223,13 @@ enum Command {
         /// Measure the recorder's overhead (rollout with vs without recording) and bytes per step.
         #[arg(long)]
         recording: bool,
+        /// Time the backbone's linear shapes at step-loop row counts: candle's gemm vs the
+        /// small-M kernel, per dtype.
+        #[arg(long)]
+        matmul: bool,
+        /// Also time the steps with the small-M kernel off (candle's gemm for every matmul).
+        #[arg(long)]
+        kernel_ab: bool,
     },
     /// PDM score (NAVSIM v1.1) of one 8-waypoint trajectory on a scene, every sub-score.
     Score {
@@ -656,14 +663,20 @@ fn main() -> Result<()> {
             print!("{}", uniworld::bench::recording_overhead(&cfg, reps)?);
             Ok(())
         }
+        Command::Bench { preset, matmul: true, dtype, reps, .. } => {
+            let cfg = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
+            let dtypes: Vec<candle_core::DType> = dtype.iter().map(|d| d.dtype()).collect();
+            print!("{}", uniworld::bench::matmul_kernels(&cfg, &dtypes, reps)?);
+            Ok(())
+        }
         Command::Bench { tokenizer: Some(t), reps, .. } => {
             print!("{}", uniworld::bench_tokenizer::run(&t, reps)?);
             Ok(())
         }
-        Command::Bench { preset, steps, no_cache_steps, dtype, tokenizer: None, .. } => {
+        Command::Bench { preset, steps, no_cache_steps, dtype, tokenizer: None, kernel_ab, .. } => {
             let cfg = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
             let dtypes: Vec<candle_core::DType> = dtype.iter().map(|d| d.dtype()).collect();
-            print!("{}", uniworld::bench::run(&cfg, steps, no_cache_steps, &dtypes)?);
+            print!("{}", uniworld::bench::run(&cfg, steps, no_cache_steps, &dtypes, kernel_ab)?);
             Ok(())
         }
         Command::Score { scene, trajectory, expert, json } => {

@@ -5,6 +5,7 @@ pub mod depth;
 pub mod metrics;
 pub mod nn;
 pub mod parity;
+pub mod small_m;
 pub mod weights;
 pub mod tokenizer;
 pub mod train;

@@ -109,6 +109,8 @@ fn bad_checkpoints_give_clear_errors() {
     other.ego_in_action_queries = !cfg.ego_in_action_queries;
     let e = load_model(&g, &other, DType::F32, &Device::Cpu).expect_err("config differs").to_string();
     assert!(e.contains("good.safetensors") && e.contains("`ego_in_action_queries`: checkpoint true, preset false"), "{e}");
+    let listing = uniworld_model::vla::checkpoint::inspect(&g).unwrap();
+    assert!(listing.contains("records the model config it was trained with (`tiny`)") && listing.contains("matches preset `tiny`"), "{listing}");
     // A file without the config (released checkpoints) loads with the preset's.
     let bare = dir.path().join("bare.safetensors");
     save_safetensors(&good, None, &bare).unwrap();

@@ -175,10 +175,16 @@ pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
         let dt: Vec<String> = dtypes.iter().map(|(d, c)| format!("{d}x{c}")).collect();
         out.push_str(&format!("  {g:<36} {n:>5} tensors {:>12.3} M  [{}]\n", *elems as f64 / 1e6, dt.join(", ")));
     }
+    let recorded = recorded_config(path)?;
+    if let Some(c) = &recorded {
+        out.push_str(&format!("records the model config it was trained with (`{}`)\n", c.get("name").and_then(|n| n.as_str()).unwrap_or("?")));
+    }
     for name in Config::PRESETS {
         let cfg = Config::preset(name).expect("listed preset");
+        let differences = recorded.as_ref().map(|c| config_differences(c, &cfg)).unwrap_or_default();
         match check_against(&tensors, &cfg) {
-            None => out.push_str(&format!("matches preset `{name}`\n")),
+            None if differences.is_empty() => out.push_str(&format!("matches preset `{name}`\n")),
+            None => out.push_str(&format!("has the tensors of preset `{name}` but another config: {}\n", differences.join("; "))),
             Some(r) => out.push_str(&format!("does not match `{name}` ({})\n", r.lines().next().unwrap_or(""))),
         }
     }

@@ -7,7 +7,8 @@ use super::sequence::Sequence;
 use super::tokens::Special;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use crate::depth::DepthEncoder;
-use candle_nn::{linear, Linear, VarBuilder};
+use crate::small_m::{linear, Linear};
+use candle_nn::VarBuilder;
 
 /// `ego_mlps`: Linear(8, H/2) -> SiLU -> Linear(H/2, H).
 #[derive(Debug)]

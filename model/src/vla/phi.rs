@@ -6,7 +6,8 @@
 use super::config::PhiConfig;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use crate::nn::{layer_norm, LayerNorm};
-use candle_nn::{kv_cache::KvCache, linear, Embedding, Linear, VarBuilder};
+use crate::small_m::{linear, Linear};
+use candle_nn::{kv_cache::KvCache, Embedding, VarBuilder};
 
 /// cos/sin tables for the rotary channels of every position.
 #[derive(Debug, Clone)]

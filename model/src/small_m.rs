@@ -1,0 +1,356 @@
+//! A CPU matmul for the step loop's few-row products, `y = x · Wᵀ (+ b)` with `x` (M, K) and
+//! `W` (N, K) as `nn.Linear` stores it, used when M is at most `SMALL_M_MAX_F32` / `SMALL_M_MAX_BF16`.
+//!
+//! Why: a frame pass multiplies 30 rows and an action pass 3 rows by every weight matrix.
+//! candle's gemm packs and blocks for large M; at M = 30 it reached ~42 GFLOP/s per core here and
+//! its bf16 path ~17 (measured, `uniworld bench --matmul`). This kernel keeps a 4-row block of W
+//! in L1 while every row block of `x` passes over it, so W streams from memory once, with
+//! 16-lane accumulators the compiler turns into AVX-512 (or AVX2) FMAs; bf16 weights are widened
+//! to f32 in registers and accumulated in f32 (half the bytes of f32 weights, the same sums).
+
+use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use half::bf16;
+use rayon::prelude::*;
+
+/// Rows of `x` up to which the kernel beats candle's gemm, per weight dtype (measured with
+/// `uniworld bench --matmul`): bf16 at every step-loop size; f32 only at an action pass's few
+/// rows (at 30 rows candle's f32 gemm is as fast).
+pub const SMALL_M_MAX_BF16: usize = 32;
+pub const SMALL_M_MAX_F32: usize = 8;
+
+/// Process-wide switch, for benchmarking the kernel against candle's gemm in one run.
+static ENABLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+pub fn set_enabled(on: bool) {
+    ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Rows of `x` and of `W` per register block: 6 x 4 zmm accumulators, 10 loads per 24 FMAs, and
+/// M = 30 (a frame pass) splits into five full blocks.
+const MR: usize = 6;
+const NR: usize = 4;
+
+/// `candle_nn::Linear` whose forward takes the small-M kernel when it applies.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    inner: candle_nn::Linear,
+}
+
+/// Like `candle_nn::linear`: weight `(out, in)` and bias `(out)` under `vb`.
+pub fn linear(in_dim: usize, out_dim: usize, vb: candle_nn::VarBuilder) -> Result<Linear> {
+    Ok(Linear { inner: candle_nn::linear(in_dim, out_dim, vb)? })
+}
+
+impl Linear {
+    pub fn weight(&self) -> &Tensor {
+        self.inner.weight()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match matmul_t(x, self.inner.weight())? {
+            Some(y) => match self.inner.bias() {
+                Some(b) => y.broadcast_add(b),
+                None => Ok(y),
+            },
+            None => self.inner.forward(x),
+        }
+    }
+}
+
+/// `x · Wᵀ` over the last dimension of `x` through the kernel, or `None` where it does not
+/// apply (switched off, no AVX-512, gradients tracked, not CPU, other dtypes, non-contiguous,
+/// more rows than the dtype's `SMALL_M_MAX_*`).
+pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
+    let k = x.dim(candle_core::D::Minus1)?;
+    let rows = x.elem_count() / k.max(1);
+    let max_rows = match (x.dtype(), w.dtype()) {
+        (DType::F32, DType::F32) => SMALL_M_MAX_F32,
+        (DType::BF16, DType::BF16) => SMALL_M_MAX_BF16,
+        _ => 0,
+    };
+    if !ENABLED.load(std::sync::atomic::Ordering::Relaxed) || !kernel_is_fast() || rows == 0 || rows > max_rows || !x.device().is_cpu() || x.track_op() || w.track_op() || !x.is_contiguous() || !w.is_contiguous() || w.rank() != 2 || w.dim(1)? != k {
+        return Ok(None);
+    }
+    let mut out_dims = x.dims().to_vec();
+    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
+    let y = x.reshape((rows, k))?.apply_op2_no_bwd(w, &SmallM)?;
+    Ok(Some(y.reshape(out_dims)?))
+}
+
+/// The kernel whatever the row count (for benchmarking where the thresholds lie); errors where
+/// it cannot run at all.
+pub fn force_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if !kernel_is_fast() {
+        candle_core::bail!("the small-m kernel needs AVX-512F");
+    }
+    let k = x.dim(candle_core::D::Minus1)?;
+    let rows = x.elem_count() / k.max(1);
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let mut out_dims = x.dims().to_vec();
+    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
+    x.reshape((rows, k))?.apply_op2_no_bwd(&w, &SmallM)?.reshape(out_dims)
+}
+
+struct SmallM;
+
+impl CustomOp2 for SmallM {
+    fn name(&self) -> &'static str {
+        "small-m-matmul-t"
+    }
+
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (m, k) = xl.shape().dims2()?;
+        let (n, _) = wl.shape().dims2()?;
+        let (Some((x0, x1)), Some((w0, w1))) = (xl.contiguous_offsets(), wl.contiguous_offsets()) else {
+            candle_core::bail!("small-m matmul needs contiguous inputs")
+        };
+        let out = match (xs, ws) {
+            (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(matmul_t_slices(&x[x0..x1], &w[w0..w1], m, k, n)),
+            (CpuStorage::BF16(x), CpuStorage::BF16(w)) => {
+                let xf: Vec<f32> = x[x0..x1].iter().map(|v| v.to_f32()).collect();
+                CpuStorage::BF16(matmul_t_slices(&xf, &w[w0..w1], m, k, n).into_iter().map(bf16::from_f32).collect())
+            }
+            _ => candle_core::bail!("small-m matmul: unsupported dtypes {:?} x {:?}", xs.dtype(), ws.dtype()),
+        };
+        Ok((out, Shape::from((m, n))))
+    }
+}
+
+/// A weight element: widened to f32 (and, on x86_64, 16 of them loaded as f32 lanes).
+pub trait Weight: Copy + Send + Sync {
+    fn f32(self) -> f32;
+    #[cfg(target_arch = "x86_64")]
+    /// # Safety
+    /// 16 elements must be readable at `p`, and the CPU must have AVX-512F.
+    unsafe fn load16(p: *const Self) -> std::arch::x86_64::__m512;
+}
+impl Weight for f32 {
+    #[inline(always)]
+    fn f32(self) -> f32 {
+        self
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn load16(p: *const f32) -> std::arch::x86_64::__m512 {
+        std::arch::x86_64::_mm512_loadu_ps(p)
+    }
+}
+impl Weight for bf16 {
+    /// bf16 is the top half of an f32.
+    #[inline(always)]
+    fn f32(self) -> f32 {
+        f32::from_bits((self.to_bits() as u32) << 16)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn load16(p: *const bf16) -> std::arch::x86_64::__m512 {
+        use std::arch::x86_64::*;
+        _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(_mm256_loadu_si256(p as *const __m256i))))
+    }
+}
+
+/// `y (m, n) = x (m, k) · w (n, k)ᵀ`, rows of `w` split across rayon's threads.
+pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usize) -> Vec<f32> {
+    assert_eq!(x.len(), m * k, "x is not (m, k)");
+    assert_eq!(w.len(), n * k, "w is not (n, k)");
+    // Transposed output (n, m): each task owns whole rows of it.
+    let mut yt = vec![0f32; n * m];
+    let threads = rayon::current_num_threads().max(1);
+    let rows_per_task = (n.div_ceil(threads * 4)).next_multiple_of(NR).max(NR);
+    let kernel = select_kernel::<W>();
+    yt.par_chunks_mut(rows_per_task * m).enumerate().for_each(|(t, chunk)| {
+        let n0 = t * rows_per_task;
+        // SAFETY: `select_kernel` returns the AVX-512 variant only on a CPU that has it; the
+        // slices' lengths are checked inside.
+        unsafe { kernel(x, m, k, &w[n0 * k..(n0 + chunk.len() / m) * k], chunk) };
+    });
+    let mut y = vec![0f32; m * n];
+    for (j, row) in yt.chunks_exact(m).enumerate() {
+        for (i, v) in row.iter().enumerate() {
+            y[i * n + j] = *v;
+        }
+    }
+    y
+}
+
+/// Whether the vector kernel runs here; elsewhere candle's gemm is faster than the portable loops.
+pub fn kernel_is_fast() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        avx512::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+type Kernel<W> = unsafe fn(&[f32], usize, usize, &[W], &mut [f32]);
+
+/// The AVX-512 kernel where this CPU has it, else the portable loops (which the compiler
+/// vectorises for the build's baseline target only).
+fn select_kernel<W: Weight>() -> Kernel<W> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx512::available() {
+            return avx512::rows::<W>;
+        }
+    }
+    portable_rows::<W>
+}
+
+/// `yt (n_local, m)` for the rows of `w` given, one dot product at a time (the reference path).
+unsafe fn portable_rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
+    let n = w.len() / k;
+    for j in 0..n {
+        for i in 0..m {
+            let (xr, wr) = (&x[i * k..(i + 1) * k], &w[j * k..(j + 1) * k]);
+            yt[j * m + i] = xr.iter().zip(wr).map(|(a, b)| a * b.f32()).sum();
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Weight, MR, NR};
+    use std::arch::x86_64::*;
+
+    pub fn available() -> bool {
+        is_x86_feature_detected!("avx512f")
+    }
+
+    /// `yt (n_local, m)`: NR rows of `w` at a time against every MR-row block of `x` (the NR rows
+    /// stay in L1/L2 meanwhile, so W streams from memory once).
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
+        let n = w.len() / k;
+        let mut j = 0;
+        while j < n {
+            let nr = NR.min(n - j);
+            let mut i = 0;
+            while i < m {
+                let mr = MR.min(m - i);
+                let p = Block { i, j, k, m };
+                match (mr, nr) {
+                    (6, NR) => micro::<W, 6, NR>(x, w, yt, p),
+                    (5, NR) => micro::<W, 5, NR>(x, w, yt, p),
+                    (4, NR) => micro::<W, 4, NR>(x, w, yt, p),
+                    (3, NR) => micro::<W, 3, NR>(x, w, yt, p),
+                    (2, NR) => micro::<W, 2, NR>(x, w, yt, p),
+                    (1, NR) => micro::<W, 1, NR>(x, w, yt, p),
+                    _ => {
+                        for ii in i..i + mr {
+                            for jj in j..j + nr {
+                                micro::<W, 1, 1>(x, w, yt, Block { i: ii, j: jj, ..p });
+                            }
+                        }
+                    }
+                }
+                i += mr;
+            }
+            j += nr;
+        }
+    }
+
+    /// Where a register block sits: rows `i..` of x, rows `j..` of w (row length `k`), and the
+    /// row count `m` of x (the stride of `yt`).
+    #[derive(Clone, Copy)]
+    struct Block {
+        i: usize,
+        j: usize,
+        k: usize,
+        m: usize,
+    }
+
+    /// `A` rows of `x` times `B` rows of `w`, into `yt[(j + b) * m + i + a]`: A·B zmm
+    /// accumulators over K in steps of 16, then a horizontal sum and the K tail.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn micro<W: Weight, const A: usize, const B: usize>(x: &[f32], w: &[W], yt: &mut [f32], p: Block) {
+        let Block { i, j, k, m } = p;
+        assert!((i + A) * k <= x.len() && (j + B) * k <= w.len() && (j + B - 1) * m + i + A <= yt.len());
+        let (xp, wp) = (x.as_ptr(), w.as_ptr());
+        let mut acc = [[_mm512_setzero_ps(); B]; A];
+        let full = k - k % 16;
+        let mut c = 0;
+        while c < full {
+            let mut wv = [_mm512_setzero_ps(); B];
+            for b in 0..B {
+                wv[b] = W::load16(wp.add((j + b) * k + c));
+            }
+            for a in 0..A {
+                let xv = _mm512_loadu_ps(xp.add((i + a) * k + c));
+                for b in 0..B {
+                    acc[a][b] = _mm512_fmadd_ps(xv, wv[b], acc[a][b]);
+                }
+            }
+            c += 16;
+        }
+        for a in 0..A {
+            for b in 0..B {
+                let mut s = _mm512_reduce_add_ps(acc[a][b]);
+                for t in full..k {
+                    s += x[(i + a) * k + t] * w[(j + b) * k + t].f32();
+                }
+                yt[(j + b) * m + i + a] = s;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(x: &[f32], w: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+        let mut y = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                y[i * n + j] = (0..k).map(|t| x[i * k + t] as f64 * w[j * k + t] as f64).sum::<f64>() as f32;
+            }
+        }
+        y
+    }
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        (0..len).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 2001) as f32 / 1000.0 - 1.0).collect()
+    }
+
+    #[test]
+    fn matches_a_plain_dot_product_on_edge_shapes() {
+        // Row counts and widths that leave partial MR/NR blocks and a K tail.
+        for &(m, k, n) in &[(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9)] {
+            let (x, w) = (values(m * k, 1), values(n * k, 7));
+            let want = reference(&x, &w, m, k, n);
+            let got = matmul_t_slices(&x, &w, m, k, n);
+            for (a, b) in got.iter().zip(&want) {
+                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "({m},{k},{n}): {a} vs {b}");
+            }
+            let wb: Vec<bf16> = w.iter().map(|v| bf16::from_f32(*v)).collect();
+            let wr: Vec<f32> = wb.iter().map(|v| v.to_f32()).collect();
+            let want = reference(&x, &wr, m, k, n);
+            for (a, b) in matmul_t_slices(&x, &wb, m, k, n).iter().zip(&want) {
+                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "bf16 ({m},{k},{n}): {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_linear_layer_agrees_with_candle_and_falls_back_beyond_small_m() {
+        let dev = candle_core::Device::Cpu;
+        let w = Tensor::from_vec(values(64 * 96, 3), (64, 96), &dev).unwrap();
+        let b = Tensor::from_vec(values(64, 5), 64, &dev).unwrap();
+        let lin = Linear { inner: candle_nn::Linear::new(w.clone(), Some(b.clone())) };
+        for rows in [1usize, 3, SMALL_M_MAX_F32 + 1] {
+            let x = Tensor::from_vec(values(2 * rows * 96, 9), (2, rows, 96), &dev).unwrap();
+            let want = candle_nn::Linear::new(w.clone(), Some(b.clone())).forward(&x).unwrap();
+            assert_eq!(matmul_t(&x, &w).unwrap().is_some(), kernel_is_fast() && 2 * rows <= SMALL_M_MAX_F32, "rows {rows}");
+            let diff = (lin.forward(&x).unwrap() - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-4, "rows {rows}: {diff}");
+        }
+    }
+}
