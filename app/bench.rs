@@ -58,9 +58,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         // Step k's frame pass is the pass that produced frame k (step 1: the prefill).
         let steps_line: Vec<String> = cached.iter().enumerate().map(|(i, (f, a))| if i == 0 { format!("{}: -/{a:.4}", i + 1) } else { format!("{}: {f:.4}/{a:.4}", i + 1) }).collect();
         out.push_str(&format!("[{name}] per step frame/action pass (s): {}\n", steps_line.join("  ")));
-        let later: Vec<&(f64, f64)> = cached.iter().skip(1).collect();
-        let fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
-        let ap = cached.iter().map(|s| s.1).sum::<f64>() / cached.len().max(1) as f64;
+        let (fp, ap) = mean_passes(&cached);
         let step_floor = 2.0 * weights.streamed as f64 * dtype.size_in_bytes() as f64 / (bandwidth * 1e9);
         out.push_str(&format!(
             "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the memory floor {step_floor:.4} s; final KV {kv}\n",
@@ -74,10 +72,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             uniworld_model::small_m::set_enabled(false);
             let gemm = measure(false, steps);
             uniworld_model::small_m::set_enabled(true);
-            let (_, gemm, _) = gemm?;
-            let later: Vec<&(f64, f64)> = gemm.iter().skip(1).collect();
-            let g_fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
-            let g_ap = gemm.iter().map(|s| s.1).sum::<f64>() / gemm.len().max(1) as f64;
+            let (g_fp, g_ap) = mean_passes(&gemm?.1);
             out.push_str(&format!(
                 "[{name}] candle gemm only (small-m kernel off): frame pass {g_fp:.4} s, action pass {g_ap:.4} s, step {:.4} s -> small-m kernel x{:.2} frame, x{:.2} action, x{:.2} step\n",
                 g_fp + g_ap,
@@ -87,14 +82,20 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             ));
         }
         if no_cache_steps > 0 {
-            let (_, full, _) = measure(true, no_cache_steps + 1)?;
-            let later: Vec<&(f64, f64)> = full.iter().skip(1).collect();
-            let f_fp = later.iter().map(|s| s.0).sum::<f64>() / later.len().max(1) as f64;
-            let f_ap = full.iter().map(|s| s.1).sum::<f64>() / full.len().max(1) as f64;
+            let (f_fp, f_ap) = mean_passes(&measure(true, no_cache_steps + 1)?.1);
             out.push_str(&format!("[{name}] no cache: frame pass {f_fp:.4} s, action pass {f_ap:.4} s, step {:.4} s -> KV cache speed-up x{:.1} per step\n", f_fp + f_ap, (f_fp + f_ap) / (fp + ap)));
         }
     }
     Ok(out)
+}
+
+/// Mean frame-pass and action-pass seconds of timed steps; step 1's frame pass is the prefill's,
+/// so frame passes count from step 2.
+fn mean_passes(steps: &[(f64, f64)]) -> (f64, f64) {
+    let frames: Vec<f64> = steps.iter().skip(1).map(|s| s.0).collect();
+    let frame = frames.iter().sum::<f64>() / frames.len().max(1) as f64;
+    let action = steps.iter().map(|s| s.1).sum::<f64>() / steps.len().max(1) as f64;
+    (frame, action)
 }
 
 /// The backbone's linear shapes at step-loop row counts: candle's gemm against the small-M

@@ -308,6 +308,10 @@ enum Command {
         /// its initialisation and its features are computed once per scene.
         #[arg(long, requires = "depth")]
         train_depth_tokenizer: bool,
+        /// After the steps, refit the action head's output layer (`pred_trajectory`) in closed
+        /// form: ridge regression on the teacher-forced features of the training scenes.
+        #[arg(long)]
+        refit_head: bool,
         /// Train the MagVIT-v2 tokenizer of this preset (small, released) instead of the VLA;
         /// the card's val_loss is then the held-out round-trip PSNR (dB).
         #[arg(long)]
@@ -699,7 +703,7 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
-        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, zero_head_bias, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init } => {
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, zero_head_bias, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init, refit_head } => {
             let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
             let range = |s: &str, what: &str| -> Result<(u64, u64)> {
                 let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
@@ -713,7 +717,7 @@ fn main() -> Result<()> {
                 bail!("{}: the checkpoint must end in .safetensors", out.display());
             }
             let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, head_lr_mult, init_head_bias: !zero_head_bias, ..Default::default() };
-            let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every, freeze_backbone, init, train_depth_tokenizer };
+            let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every, freeze_backbone, init, train_depth_tokenizer, refit_head };
             let card = match &tokenizer_stage {
                 Some(t) => uniworld::train::run_tokenizer(&spec, t)?,
                 None => uniworld::train::run(&spec)?,

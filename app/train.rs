@@ -71,7 +71,25 @@ pub struct Card {
     /// The checkpoint the run started from (`--init`).
     #[serde(default)]
     pub init: Option<String>,
+    /// That checkpoint's own card, when it had one (so one card tells every stage).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_card: Option<Box<Card>>,
+    /// The closed-form refit of the output layer (`--refit-head`), when it ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head_refit: Option<HeadRefit>,
     pub curve: Vec<StepLog>,
+}
+
+/// What `--refit-head` did: ridge regression of `pred_trajectory` on the teacher-forced head
+/// features of the training scenes (row of waypoint k weighted 1/(k+1)^2); teacher-forced
+/// training-set waypoint L1 (unweighted) before and after.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HeadRefit {
+    pub scenes: usize,
+    pub rows: usize,
+    pub ridge: f64,
+    pub l1_before: f64,
+    pub l1_after: f64,
 }
 
 pub struct TrainSpec {
@@ -92,6 +110,8 @@ pub struct TrainSpec {
     /// Also train the depth MagVIT (CDE/DDE). Off: it stays frozen, as in upstream's released
     /// stage (everything but `depth_encoder.magvit_dual_encoder`) and the paper's stage 2.
     pub train_depth_tokenizer: bool,
+    /// After the steps, refit the action head's output layer in closed form (`refit_head`).
+    pub refit_head: bool,
 }
 
 /// The depth MagVIT's parameters (frozen unless `train_depth_tokenizer`).
@@ -229,6 +249,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         }
     }
     pbar.finish_and_clear();
+    let head_refit = if spec.refit_head { Some(refit_head(&varmap, &model, &trainer, &train_set)?) } else { None };
     // Validation loss (no gradient) on held-out scenes.
     let val_trainer = {
         let mut v = Trainer::new(&model, trainer.sequence.clone(), &dev)?;
@@ -243,9 +264,63 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     }
     let val_loss = (!val_set.is_empty()).then(|| val / val_set.len() as f64);
     train::save(&varmap, &opt, Some(&model.config), &spec.out)?;
-    let card = Card { val_loss, ..partial_card(spec, &codec, &opt, &curve, t0) };
+    let card = Card { val_loss, head_refit, ..partial_card(spec, &codec, &opt, &curve, t0) };
     write_card(&spec.out, &card)?;
     Ok(card)
+}
+
+/// Refits `pred_trajectory` (the action head's last, linear layer) by weighted ridge regression:
+/// the teacher-forced features it reads (`ActionHead::features`, all 8 queries of every training
+/// scene) against the waypoint minus the prior, row k weighted 1/(k+1)^2. Adam moves each weight by about lr per step,
+/// so on a CPU budget the zero-initialised layer lags far behind what its input already holds
+/// (a probe after 100 steps: 0.16/0.59/1.59/3.28 m at 1-4 s vs the head's 0.29/0.99/2.30/4.41);
+/// the least-squares optimum of a linear layer is one solve away.
+fn refit_head(varmap: &VarMap, model: &UniWorldVla, trainer: &Trainer, set: &[Example]) -> Result<HeadRefit> {
+    const RIDGE: f64 = 0.3;
+    let mut rows: Vec<Vec<f64>> = Vec::new();
+    let mut row_weights: Vec<f64> = Vec::new();
+    let mut targets: Vec<[f64; 3]> = Vec::new();
+    let mut before = 0.0;
+    for (i, e) in set.iter().enumerate() {
+        let hidden = trainer.query_hidden(&[e], &[i])?.detach();
+        let feats = model.action_head.features(&hidden)?.squeeze(0)?.to_vec2::<f32>()?;
+        let ego = Tensor::new(&e.ego, model.device())?.unsqueeze(0)?;
+        let prior = match model.waypoint_prior(&ego, 8)? {
+            Some(p) => p.squeeze(0)?.to_vec2::<f32>()?,
+            None => vec![vec![0.0; 3]; 8],
+        };
+        let head = model.action_head.forward(&hidden)?.squeeze(0)?.to_vec2::<f32>()?;
+        for k in 0..8 {
+            let mut r: Vec<f64> = feats[k].iter().map(|&v| v as f64).collect();
+            r.push(1.0);
+            rows.push(r);
+            // Residuals grow ~quadratically with the horizon: weight 1/(k+1)^2 so every horizon's
+            // error counts relative to its own scale (unweighted, 4 s dominates and 0.5-1 s get
+            // worse than constant velocity on held-out scenes).
+            row_weights.push(1.0 / ((k + 1) * (k + 1)) as f64);
+            targets.push(std::array::from_fn(|d| (e.waypoints[k][d] - prior[k][d]) as f64));
+            before += (0..3).map(|d| (head[k][d] as f64 - targets.last().expect("pushed")[d]).abs()).sum::<f64>();
+        }
+    }
+    let (n, f) = (rows.len(), rows.first().map(|r| r.len()).context("no training rows to refit on")?);
+    let x = nalgebra::DMatrix::from_fn(n, f, |i, j| rows[i][j]);
+    let y = nalgebra::DMatrix::from_fn(n, 3, |i, j| targets[i][j]);
+    let xw = nalgebra::DMatrix::from_fn(n, f, |i, j| rows[i][j] * row_weights[i]);
+    let mut gram = xw.transpose() * &x;
+    for j in 0..f - 1 {
+        gram[(j, j)] += RIDGE; // the bias column is not shrunk
+    }
+    let w = gram.cholesky().context("refit: the feature Gram matrix is not positive definite")?.solve(&(xw.transpose() * &y)); // (f, 3)
+    let after = (&x * &w - &y).abs().sum();
+    let weight: Vec<f32> = (0..3).flat_map(|d| (0..f - 1).map(move |j| (d, j))).map(|(d, j)| w[(j, d)] as f32).collect();
+    let bias: Vec<f32> = (0..3).map(|d| w[(f - 1, d)] as f32).collect();
+    let data = varmap.data().lock().expect("varmap lock");
+    let var = |name: &str| data.get(name).with_context(|| format!("refit: the model has no `{name}`"));
+    var("pred_trajectory.weight")?.set(&Tensor::from_vec(weight, (3, f - 1), model.device())?)?;
+    var("pred_trajectory.bias")?.set(&Tensor::from_vec(bias, 3, model.device())?)?;
+    let refit = HeadRefit { scenes: set.len(), rows: n, ridge: RIDGE, l1_before: before / (3 * n) as f64, l1_after: after / (3 * n) as f64 };
+    tracing::info!(l1_before = refit.l1_before, l1_after = refit.l1_after, rows = n, "refit pred_trajectory");
+    Ok(refit)
 }
 
 /// `pred_trajectory.bias` = the mean (x, y, heading) of what the head must output over every
@@ -295,6 +370,8 @@ fn card(spec: &TrainSpec, preset: String, tokenizer: String, depth: bool, opt: &
         seconds: t0.elapsed().as_secs_f64(),
         frozen: frozen_parts(spec),
         init: spec.init.as_ref().map(|p| p.display().to_string()),
+        init_card: spec.init.as_ref().and_then(|p| std::fs::read_to_string(card_path(p)).ok()).and_then(|t| serde_json::from_str(&t).ok()).map(Box::new),
+        head_refit: None,
         curve: curve.to_vec(),
     }
 }

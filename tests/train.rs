@@ -21,6 +21,7 @@ fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
         freeze_backbone: false,
         init: None,
         train_depth_tokenizer: false,
+        refit_head: false,
     }
 }
 
@@ -68,4 +69,26 @@ fn the_same_seed_gives_the_same_checkpoint() {
     other.train.seed = 7;
     run(&other).unwrap();
     assert!(std::fs::read(&a).unwrap() != std::fs::read(dir.path().join("c.safetensors")).unwrap(), "another seed gives another model");
+}
+
+#[test]
+fn refitting_the_head_lowers_its_training_error_and_the_card_keeps_every_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    let trained = dir.path().join("trained.safetensors");
+    run(&spec(&trained, 10, false)).unwrap();
+    let mut s = spec(&dir.path().join("refit.safetensors"), 0, false);
+    s.train_seeds = (0, 4);
+    s.init = Some(trained.clone());
+    s.refit_head = true;
+    let card = run(&s).unwrap();
+    let refit = card.head_refit.as_ref().expect("the card records the refit");
+    assert_eq!((refit.scenes, refit.rows), (4, 32));
+    assert!(refit.l1_after < 0.9 * refit.l1_before, "least squares fits the training waypoints better than 10 Adam steps: {refit:?}");
+    assert_eq!(card.init_card.as_ref().map(|c| c.steps_done), Some(10), "the trained stage's card is kept inside");
+    // The refit output layer is what the saved checkpoint holds.
+    let before = uniworld_model::vla::checkpoint::read_tensors(&trained).unwrap();
+    let after = uniworld_model::vla::checkpoint::read_tensors(&dir.path().join("refit.safetensors")).unwrap();
+    let w = |m: &std::collections::HashMap<String, candle_core::Tensor>| m["pred_trajectory.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_ne!(w(&before), w(&after));
+    assert_eq!(before["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(), after["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(), "only the output layer moves");
 }

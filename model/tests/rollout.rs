@@ -111,6 +111,12 @@ fn bad_checkpoints_give_clear_errors() {
     assert!(e.contains("good.safetensors") && e.contains("`ego_in_action_queries`: checkpoint true, preset false"), "{e}");
     let listing = uniworld_model::vla::checkpoint::inspect(&g).unwrap();
     assert!(listing.contains("records the model config it was trained with (`tiny`)") && listing.contains("matches preset `tiny`"), "{listing}");
+    // Saved without depth, loaded by a preset with depth: a depth-free model, not a mismatch.
+    let mut with_depth = cfg.clone();
+    with_depth.depth = Config::small().depth;
+    let nodepth = dir.path().join("nodepth.safetensors");
+    save_safetensors(&good, Some(&Config { depth: None, ..cfg.clone() }), &nodepth).unwrap();
+    assert!(load_model(&nodepth, &with_depth, DType::F32, &Device::Cpu).unwrap().depth_encoder.is_none());
     // A file without the config (released checkpoints) loads with the preset's.
     let bare = dir.path().join("bare.safetensors");
     save_safetensors(&good, None, &bare).unwrap();

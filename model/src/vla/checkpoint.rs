@@ -148,8 +148,16 @@ pub fn load_model_from(tensors: HashMap<String, Tensor>, path: &Path, cfg: &Conf
     if let Some(report) = check_against(&tensors, cfg) {
         return Err(CheckpointError::Mismatch { path: path.to_path_buf(), preset: cfg.name.clone(), report });
     }
-    let vb = VarBuilder::from_tensors(tensors, dtype, device);
-    UniWorldVla::load(cfg, vb).map_err(|source| CheckpointError::Build { path: path.to_path_buf(), source })
+    // Cast one tensor at a time, dropping each original as it goes: the VarBuilder would keep
+    // every f32 tensor alive beside its cast (peak = both copies).
+    let build = |source| CheckpointError::Build { path: path.to_path_buf(), source };
+    let mut cast = HashMap::with_capacity(tensors.len());
+    for (key, t) in tensors {
+        let t = if t.dtype().is_float() && t.dtype() != dtype { t.to_dtype(dtype).map_err(build)? } else { t };
+        cast.insert(key, t);
+    }
+    let vb = VarBuilder::from_tensors(cast, dtype, device);
+    UniWorldVla::load(cfg, vb).map_err(build)
 }
 
 /// A human-readable listing: tensors grouped by module, element counts, and which presets fit.
@@ -226,7 +234,7 @@ pub fn recorded_config(path: &Path) -> Result<Option<serde_json::Value>, Checkpo
 }
 
 /// The config fields (dotted paths) where `saved` and `cfg` differ, each with both values;
-/// the preset's `name` is not compared.
+/// the preset's `name` is not compared, nor its `depth` when the checkpoint has none.
 pub fn config_differences(saved: &serde_json::Value, cfg: &Config) -> Vec<String> {
     fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
         match (a, b) {
@@ -254,6 +262,14 @@ pub fn config_differences(saved: &serde_json::Value, cfg: &Config) -> Vec<String
         v.as_object_mut().map(|o| o.remove("name"));
         v
     }).unwrap_or(saved);
+    // A model saved without depth loads into a depth preset as a depth-free model (its file has
+    // no `depth_encoder.*`), so the preset's depth config is not a difference.
+    let (mut saved, mut ours) = (saved, ours);
+    if saved.get("depth").is_some_and(|d| d.is_null()) {
+        for v in [&mut saved, &mut ours] {
+            v.as_object_mut().map(|o| o.remove("depth"));
+        }
+    }
     let mut out = Vec::new();
     walk("", &saved, &ours, &mut out);
     out
