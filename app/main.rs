@@ -275,8 +275,8 @@ enum Command {
         lr: f64,
         #[arg(long, default_value_t = 50)]
         warmup: usize,
-        /// Learning-rate multiplier of the ego MLP, action queries and action head (1 = one
-        /// group, as upstream; larger helps a head regressing absolute waypoints from scratch).
+        /// Learning-rate multiplier of the action head (`pred_act_mlps`, `pred_trajectory`;
+        /// 1 = one group, as upstream; the shipped small models used 10).
         #[arg(long, default_value_t = 1.0)]
         head_lr_mult: f64,
         /// Keep `pred_trajectory.bias` at 0 instead of the mean training waypoint.
