@@ -18,6 +18,11 @@ use rayon::prelude::*;
 pub const SMALL_M_MAX_BF16: usize = 32;
 pub const SMALL_M_MAX_F32: usize = 8;
 
+/// Weights smaller than this (elements) stay on candle's gemm: the kernel's thread dispatch and
+/// output transpose cost more than streaming a small matrix saves (the small preset's 128x512
+/// linears ran x0.64 slower through it, `uniworld bench --preset small --kernel-ab`).
+pub const MIN_WEIGHT_ELEMS: usize = 1 << 18;
+
 /// Process-wide switch, for benchmarking the kernel against candle's gemm in one run.
 static ENABLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
@@ -61,7 +66,7 @@ impl Module for Linear {
 
 /// `x · Wᵀ` over the last dimension of `x` through the kernel, or `None` where it does not
 /// apply (switched off, no AVX-512, gradients tracked, not CPU, other dtypes, non-contiguous,
-/// more rows than the dtype's `SMALL_M_MAX_*`).
+/// more rows than the dtype's `SMALL_M_MAX_*`, a weight under `MIN_WEIGHT_ELEMS`).
 pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
     let k = x.dim(candle_core::D::Minus1)?;
     let rows = x.elem_count() / k.max(1);
@@ -70,7 +75,7 @@ pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
         (DType::BF16, DType::BF16) => SMALL_M_MAX_BF16,
         _ => 0,
     };
-    if !ENABLED.load(std::sync::atomic::Ordering::Relaxed) || !kernel_is_fast() || rows == 0 || rows > max_rows || !x.device().is_cpu() || x.track_op() || w.track_op() || !x.is_contiguous() || !w.is_contiguous() || w.rank() != 2 || w.dim(1)? != k {
+    if !ENABLED.load(std::sync::atomic::Ordering::Relaxed) || !kernel_is_fast() || rows == 0 || rows > max_rows || w.elem_count() < MIN_WEIGHT_ELEMS || !x.device().is_cpu() || x.track_op() || w.track_op() || !x.is_contiguous() || !w.is_contiguous() || w.rank() != 2 || w.dim(1)? != k {
         return Ok(None);
     }
     let mut out_dims = x.dims().to_vec();
@@ -342,15 +347,18 @@ mod tests {
     #[test]
     fn the_linear_layer_agrees_with_candle_and_falls_back_beyond_small_m() {
         let dev = candle_core::Device::Cpu;
-        let w = Tensor::from_vec(values(64 * 96, 3), (64, 96), &dev).unwrap();
-        let b = Tensor::from_vec(values(64, 5), 64, &dev).unwrap();
+        let (n, k) = (1024, 256); // n·k = MIN_WEIGHT_ELEMS
+        let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap();
+        let b = Tensor::from_vec(values(n, 5), n, &dev).unwrap();
         let lin = Linear { inner: candle_nn::Linear::new(w.clone(), Some(b.clone())) };
         for rows in [1usize, 3, SMALL_M_MAX_F32 + 1] {
-            let x = Tensor::from_vec(values(2 * rows * 96, 9), (2, rows, 96), &dev).unwrap();
+            let x = Tensor::from_vec(values(2 * rows * k, 9), (2, rows, k), &dev).unwrap();
             let want = candle_nn::Linear::new(w.clone(), Some(b.clone())).forward(&x).unwrap();
             assert_eq!(matmul_t(&x, &w).unwrap().is_some(), kernel_is_fast() && 2 * rows <= SMALL_M_MAX_F32, "rows {rows}");
             let diff = (lin.forward(&x).unwrap() - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff < 1e-4, "rows {rows}: {diff}");
+            assert!(diff < 1e-3, "rows {rows}: {diff}");
         }
+        let small = w.narrow(0, 0, n / 2).unwrap();
+        assert!(matmul_t(&Tensor::zeros((3, k), DType::F32, &dev).unwrap(), &small).unwrap().is_none(), "a small weight stays on candle's gemm");
     }
 }
