@@ -78,10 +78,7 @@ pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
     if !ENABLED.load(std::sync::atomic::Ordering::Relaxed) || !kernel_is_fast() || rows == 0 || rows > max_rows || w.elem_count() < MIN_WEIGHT_ELEMS || !x.device().is_cpu() || x.track_op() || w.track_op() || !x.is_contiguous() || !w.is_contiguous() || w.rank() != 2 || w.dim(1)? != k {
         return Ok(None);
     }
-    let mut out_dims = x.dims().to_vec();
-    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
-    let y = x.reshape((rows, k))?.apply_op2_no_bwd(w, &SmallM)?;
-    Ok(Some(y.reshape(out_dims)?))
+    apply(x, w).map(Some)
 }
 
 /// The kernel whatever the row count (for benchmarking where the thresholds lie); errors where
@@ -90,12 +87,15 @@ pub fn force_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !kernel_is_fast() {
         candle_core::bail!("the small-m kernel needs AVX-512F");
     }
+    apply(&x.contiguous()?, &w.contiguous()?)
+}
+
+/// The kernel over `x` (…, K) flattened to rows, reshaped back to (…, N).
+fn apply(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let k = x.dim(candle_core::D::Minus1)?;
-    let rows = x.elem_count() / k.max(1);
-    let (x, w) = (x.contiguous()?, w.contiguous()?);
     let mut out_dims = x.dims().to_vec();
     *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
-    x.reshape((rows, k))?.apply_op2_no_bwd(&w, &SmallM)?.reshape(out_dims)
+    x.reshape((x.elem_count() / k.max(1), k))?.apply_op2_no_bwd(w, &SmallM)?.reshape(out_dims)
 }
 
 struct SmallM;
