@@ -244,6 +244,7 @@ pub fn recording_overhead(cfg: &Config, reps: usize) -> Result<String> {
             scene_source: "bench".into(),
             tokenizer: crate::codec::TokenizerChoice::Placeholder,
             decode: crate::codec::DecodeContext::Causal,
+            frame_decode: crate::pipeline::FrameDecodeArg::Argmax,
             branches: vec![BranchSpec::default()],
             live: Default::default(),
             progress: false,

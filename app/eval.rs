@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use uniworld_model::depth::DepthMode;
 use uniworld_model::metrics::pdm::{self, scorer::PdmResult};
 use uniworld_model::metrics::video;
-use uniworld_model::vla::rollout::RolloutOptions;
+use uniworld_model::vla::rollout::{FrameDecode, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::world::scene::{Scene, SceneMeta};
 
@@ -102,6 +102,8 @@ pub struct EvalSpec {
     pub checkpoints: Vec<(String, Option<PathBuf>)>,
     pub tokenizer: TokenizerChoice,
     pub decode: DecodeContext,
+    /// One row per model, depth mode and frame decoding.
+    pub frame_decodes: Vec<pipeline::FrameDecodeArg>,
     pub seed: u64,
 }
 
@@ -120,9 +122,9 @@ fn frame_metrics(pred: &[image::RgbImage], gt: &[image::RgbImage], fd: &video::R
 }
 
 /// Rolls `model` out on prepared inputs in `depth` mode: 8 waypoints and the 8 decoded frames.
-fn rollout(model: &UniWorldVla, scene: &Scene, prep: &pipeline::Prepared, codec: &mut FrameCodec, depth: DepthMode) -> Result<(Vec<[f64; 3]>, Vec<image::RgbImage>)> {
+fn rollout(model: &UniWorldVla, scene: &Scene, prep: &pipeline::Prepared, codec: &mut FrameCodec, depth: DepthMode, frame_decode: FrameDecode) -> Result<(Vec<[f64; 3]>, Vec<image::RgbImage>)> {
     let cfg = &model.config;
-    let mut roll = pipeline::start_rollout(model, prep, depth, RolloutOptions::default())?;
+    let mut roll = pipeline::start_rollout(model, prep, depth, RolloutOptions { frame_decode, ..Default::default() })?;
     let t = cfg.tokens();
     let (mut wps, mut frames) = (Vec::new(), Vec::new());
     while !roll.is_done() {
@@ -139,10 +141,14 @@ fn rollout(model: &UniWorldVla, scene: &Scene, prep: &pipeline::Prepared, codec:
 /// Evaluates every method on `scenes` (yielded lazily, e.g. rendered on demand).
 pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, shard: &str, progress: &indicatif::ProgressBar) -> Result<EvalResults> {
     let fd = video::Rand3d::new(10);
+    if spec.frame_decodes.is_empty() {
+        bail!("eval needs at least one frame decoding");
+    }
     let mut models = Vec::new();
     for (label, ckpt) in &spec.checkpoints {
         let (m, _) = pipeline::load(&spec.config, ckpt.as_deref(), spec.seed, candle_core::DType::F32)?;
-        models.push((label.clone(), m));
+        let decodes = spec.frame_decodes.iter().map(|&d| pipeline::frame_decode(d, ckpt.as_deref())).collect::<Result<Vec<_>>>()?;
+        models.push((label.clone(), m, decodes));
     }
     let mut codec = FrameCodec::load(&spec.tokenizer, &spec.config, spec.seed, spec.decode)?;
     let (codec_name, _) = codec.describe();
@@ -158,15 +164,17 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
         // Once per scene: the GT frames every row compares with, and the PDM-Closed reference.
         let gt: Vec<image::RgbImage> = (1..=8).map(|k| scene.dynamic_frame(now + 5 * k).rgb).collect();
         let scorer = pdm::ScenePdm::new(meta);
-        for (label, model) in &models {
+        for (label, model, decodes) in &models {
             let modes: Vec<DepthMode> = if model.depth_encoder.is_some() { vec![DepthMode::Paper, DepthMode::Off] } else { vec![DepthMode::Off] };
             // One tokenisation serves every mode (the depth maps are ignored with depth off).
             let prep = pipeline::prepare(&scene, &model.config, &mut codec, modes[0])?;
-            for mode in modes {
-                let (wps, frames) = rollout(model, &scene, &prep, &mut codec, mode)?;
+            for (mode, &decode) in modes.iter().flat_map(|&m| decodes.iter().map(move |d| (m, d))) {
+                let (wps, frames) = rollout(model, &scene, &prep, &mut codec, mode, decode)?;
                 let (psnr, ssim, feats) = frame_metrics(&frames, &gt, &fd);
-                let name = format!("{label} depth {}", mode.name());
-                let description = format!("scheme E, depth {}, tokenizer {codec_name}", mode.name());
+                // Rows keep their old names under upstream's argmax.
+                let codes = if decode == FrameDecode::Argmax { String::new() } else { format!(", codes {}", decode.name()) };
+                let name = format!("{label} depth {}{codes}", mode.name());
+                let description = format!("scheme E, depth {}, tokenizer {codec_name}, frame codes: {}", mode.name(), decode.describe());
                 add(name, description, SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&wps).model()), l2: l2_at(&wps, meta), psnr, ssim, features: Some(feats) });
             }
         }

@@ -42,6 +42,10 @@ struct ModelArgs {
     /// as upstream's evaluation) or causal (only the observed pair).
     #[arg(long, value_enum, default_value = "upstream-eval")]
     decode_context: uniworld::codec::DecodeContext,
+    /// How frame logits become codes: argmax (upstream) or unweighted (the training loss's
+    /// dynamic weighting undone: + ln(α/β) on the logit of the code a position holds now).
+    #[arg(long, value_enum, default_value = "argmax")]
+    frame_decode: uniworld::pipeline::FrameDecodeArg,
     /// Depth: auto (paper when the model has a depth encoder and the scene has depth maps),
     /// paper (fused context embeddings feed the LLM), upstream-release (fusion computed and
     /// discarded, as released), off.
@@ -354,6 +358,10 @@ struct EvalArgs {
     tokenizer: uniworld::codec::TokenizerChoice,
     #[arg(long, value_enum, default_value = "upstream-eval")]
     decode_context: uniworld::codec::DecodeContext,
+    /// Frame decodings, one row each: argmax (upstream), unweighted (the loss's dynamic
+    /// weighting undone: + ln(α/β) on the code a position holds now).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "argmax")]
+    frame_decode: Vec<uniworld::pipeline::FrameDecodeArg>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Evaluate only scenes i, i+n, i+2n, … (`I/N`), for a cluster scheduler; join with `eval merge`.
@@ -421,7 +429,7 @@ fn run_eval(a: EvalArgs) -> Result<()> {
         Ok(dir) => io::read_scene(&dir).map_err(anyhow::Error::from),
         Err(seed) => Ok(world::generate(seed)),
     });
-    let spec = uniworld::eval::EvalSpec { config, checkpoints, tokenizer: a.tokenizer, decode: a.decode_context, seed: a.seed };
+    let spec = uniworld::eval::EvalSpec { config, checkpoints, tokenizer: a.tokenizer, decode: a.decode_context, frame_decodes: a.frame_decode.clone(), seed: a.seed };
     let r = uniworld::eval::evaluate(&spec, scenes, &format!("{shard_i}/{shard_n}"), &bar)?;
     bar.finish_and_clear();
     write_eval(&r, &a.json, &a.markdown)
@@ -525,6 +533,7 @@ fn run_session(model: &ModelArgs, r: Run) -> Result<()> {
         scene_source: r.source,
         tokenizer: model.tokenizer.clone(),
         decode: model.decode_context,
+        frame_decode: model.frame_decode,
         branches: r.branches,
         live: r.live,
         progress,

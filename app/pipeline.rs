@@ -12,11 +12,48 @@ use uniworld_model::depth::DepthMode;
 use uniworld_model::tokenizer::history::HistoryCodes;
 use uniworld_model::vla::checkpoint::{expected_depth_tensors, expected_tensors, load_model, load_model_from};
 use uniworld_model::vla::sequence::{Sequence, SequenceBuilder, SequenceInputs};
-use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
+use uniworld_model::vla::rollout::{FrameDecode, Rollout, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::weights::{self, Expected};
 use uniworld_model::world::render::RenderedFrame;
 use uniworld_model::world::scene::{Command, Scene};
+
+/// How frame logits become codes (`--frame-decode`), before the checkpoint's loss weights
+/// are known.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FrameDecodeArg {
+    /// Upstream: the argmax of the frame logits.
+    Argmax,
+    /// The argmax with the training loss's dynamic weighting (α changed / β unchanged) undone.
+    Unweighted,
+}
+
+/// `arg` for a checkpoint: `unweighted` takes α and β from the checkpoint's card (the stage
+/// that trained the frame loss), else the training defaults (upstream's 1.0 / 0.4).
+pub fn frame_decode(arg: FrameDecodeArg, checkpoint: Option<&Path>) -> Result<FrameDecode> {
+    if arg == FrameDecodeArg::Argmax {
+        return Ok(FrameDecode::Argmax);
+    }
+    let defaults = uniworld_model::train::TrainConfig::default();
+    let (mut alpha, mut beta) = (defaults.alpha, defaults.beta);
+    if let Some(card_file) = checkpoint.map(crate::train::card_path).filter(|c| c.exists()) {
+        let text = std::fs::read_to_string(&card_file).with_context(|| format!("{}: cannot read the card", card_file.display()))?;
+        let card: crate::train::Card = serde_json::from_str(&text).with_context(|| format!("{}: not a training card", card_file.display()))?;
+        // A refit-only stage (0 steps) did not train the frame loss: use the stage that did.
+        let mut stage = &card;
+        while stage.steps_done == 0 {
+            match &stage.init_card {
+                Some(c) => stage = c,
+                None => break,
+            }
+        }
+        (alpha, beta) = (stage.config.alpha, stage.config.beta);
+    }
+    if !(alpha > 0.0 && beta > 0.0) {
+        bail!("--frame-decode unweighted needs positive loss weights, the card says alpha {alpha}, beta {beta}");
+    }
+    Ok(FrameDecode::Unweighted { alpha, beta })
+}
 
 /// Where the weights came from, for the recording's properties.
 #[derive(Debug, Clone)]
@@ -161,7 +198,7 @@ pub fn start_rollout<'m>(model: &'m UniWorldVla, prep: &Prepared, depth: DepthMo
             if mode == DepthMode::Paper { fused } else { embeds }
         }
     };
-    Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, &prep.ego, opts)?)
+    Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, &prep.ids, &prep.ego, opts)?)
 }
 
 /// The trained checkpoints in the repository's `checkpoints/` (preset `small` only): the depth

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use uniworld_model::depth::DepthMode;
-use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
+use uniworld_model::vla::rollout::{FrameDecode, Rollout, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::world::scene::{Command, Scene};
 
@@ -60,6 +60,7 @@ pub struct SessionSpec {
     pub scene_source: String,
     pub tokenizer: TokenizerChoice,
     pub decode: DecodeContext,
+    pub frame_decode: pipeline::FrameDecodeArg,
     pub branches: Vec<BranchSpec>,
     pub live: Live,
     /// Show a progress bar on stderr.
@@ -124,6 +125,7 @@ struct Branch {
     model: Arc<UniWorldVla>,
     prov: Provenance,
     depth: DepthMode,
+    frame_decode: FrameDecode,
     prepared: Prepared,
 }
 
@@ -137,6 +139,7 @@ impl Branch {
             (p("checkpoint_sha256"), self.prov.sha256.clone()),
             (p("weights"), if self.prov.random_init { "RANDOM (untrained) weights: frames and waypoints are noise".into() } else { "checkpoint".into() }),
             (p("depth_mode"), depth_note(self.depth)),
+            (p("frame_codes"), self.frame_decode.describe()),
             (p("driving_command"), command),
         ];
         if self.spec.root.is_empty() || spec.branches.first().is_some_and(|b| b.root == self.spec.root) {
@@ -217,7 +220,8 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
             Some(c) => base.with_command(c)?,
             None => base,
         };
-        branches.push(Branch { spec: b.clone(), model, prov, depth, prepared });
+        let frame_decode = pipeline::frame_decode(spec.frame_decode, b.checkpoint.as_deref())?;
+        branches.push(Branch { spec: b.clone(), model, prov, depth, frame_decode, prepared });
     }
     let roots: Vec<String> = branches.iter().map(|b| b.spec.root.clone()).collect();
     let result = (|| -> Result<(SessionResult, Option<rerun::RecordingStream>)> {
@@ -323,7 +327,6 @@ fn next_record(roll: &mut Rollout, b: &Branch, scene: &Scene, codec: &mut FrameC
 
 fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &mut Pace, progress: bool, send: &dyn Fn(RecordMsg) -> Result<()>) -> Result<(usize, bool)> {
     let actions = branches[0].model.config.layout.actions;
-    let opts = RolloutOptions { capture_attention: true, ..Default::default() };
     let bar = if progress { indicatif::ProgressBar::new((actions * branches.len()) as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} passes  {elapsed_precise}").expect("valid template").progress_chars("=> "));
     bar.set_message("prefill");
@@ -332,6 +335,7 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
     let mut rolls: Vec<Rollout> = Vec::with_capacity(branches.len());
     for (i, b) in branches.iter().enumerate() {
         let start = clock.elapsed().as_secs_f64();
+        let opts = RolloutOptions { capture_attention: true, frame_decode: b.frame_decode, ..Default::default() };
         rolls.push(pipeline::start_rollout(&b.model, &b.prepared, b.depth, opts)?);
         send(RecordMsg::Phases { branch: i, phases: vec![("prefill + frame pass 1".into(), start), ("idle".into(), clock.elapsed().as_secs_f64())] })?;
     }

@@ -3,7 +3,7 @@
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use uniworld_model::vla::checkpoint::{expected_tensors, load_model, load_model_from, save_safetensors};
-use uniworld_model::vla::rollout::{Rollout, RolloutOptions};
+use uniworld_model::vla::rollout::{FrameDecode, Rollout, RolloutOptions};
 use uniworld_model::vla::sequence::{SequenceBuilder, SequenceInputs};
 use uniworld_model::vla::Config;
 
@@ -172,4 +172,59 @@ fn the_constant_velocity_prior_is_added_to_the_head_and_absent_upstream() {
     cfg.waypoint_prior = uniworld_model::vla::config::WaypointPrior::None;
     assert!(rollout(&cfg).iter().all(|wp| wp == &[0.0; 3]), "no prior: the head alone");
     assert_eq!(Config::uniworld_vla().waypoint_prior, uniworld_model::vla::config::WaypointPrior::None, "the released model regresses absolute waypoints");
+}
+
+#[test]
+fn unweighted_frame_decode_adds_ln_alpha_over_beta_to_the_current_code_only() {
+    let cfg = Config::tiny();
+    let model = load_model_from(random_weights(&cfg), "mem".as_ref(), &cfg, DType::F32, &Device::Cpu).unwrap();
+    let t = cfg.tokens();
+    let range = t.generation_range();
+    let n = cfg.layout.dynamic_tokens;
+    let v = t.total_rows() as usize;
+    let bonus = FrameDecode::Unweighted { alpha: 1.0, beta: 0.4 }.copy_bonus();
+    assert!((bonus - 2.5f32.ln()).abs() < 1e-6);
+    // Position j holds code j now; code 50 leads by `gap[j]` nats over it.
+    let gaps = |j: usize| [0.5f32, 1.5, 0.0, -0.3][j % 4];
+    let mut logits = vec![0f32; 30 * v];
+    for j in 0..n {
+        let row = &mut logits[(j + 1) * v..(j + 2) * v];
+        row[(range.start + 50) as usize] = 3.0;
+        row[(range.start + j as u32) as usize] = 3.0 - gaps(j);
+    }
+    let logits = Tensor::from_vec(logits, (1, 30, v), &Device::Cpu).unwrap();
+    let input: Vec<Vec<u32>> = vec![std::iter::once(0).chain((0..n as u32).map(|c| range.start + c)).chain(std::iter::once(0)).collect()];
+    let plain = model.greedy_frame(&logits, &input, 0.0).unwrap();
+    let unweighted = model.greedy_frame(&logits, &input, bonus).unwrap();
+    for j in 0..n {
+        let (p, u) = (plain[0][j + 1] - range.start, unweighted[0][j + 1] - range.start);
+        // argmax: the leader unless the current code leads (gap < 0); a tie goes to the lower id.
+        let leader = if gaps(j) < 0.0 || (gaps(j) == 0.0 && j < 50) { j as u32 } else { 50 };
+        assert_eq!(p, leader, "argmax at position {j}");
+        // unweighted: the current code whenever it trails by less than ln 2.5 = 0.92.
+        assert_eq!(u, if gaps(j) < bonus { j as u32 } else { 50 }, "unweighted at position {j}");
+    }
+    assert!(model.greedy_frame(&logits, &[vec![0; 5]], bonus).is_err(), "a malformed input frame is refused");
+}
+
+#[test]
+fn a_huge_copy_bonus_repeats_the_current_frame_and_argmax_is_the_default() {
+    let cfg = Config::tiny();
+    let model = load_model_from(random_weights(&cfg), "mem".as_ref(), &cfg, DType::F32, &Device::Cpu).unwrap();
+    let (seq, ids, ego) = tiny_inputs(&cfg);
+    let run = |frame_decode: FrameDecode| {
+        let mut r = Rollout::prefill(&model, &seq, &ids, &ego, RolloutOptions { frame_decode, ..Default::default() }).unwrap();
+        let mut out = vec![];
+        while !r.is_done() {
+            out.push(r.step().unwrap());
+        }
+        out
+    };
+    let current: Vec<u32> = ids.narrow(1, seq.prefix_len() - 30, 30).unwrap().to_vec2::<u32>().unwrap().remove(0);
+    let copies = run(FrameDecode::Unweighted { alpha: 1e30, beta: 1.0 });
+    assert!(copies.iter().all(|s| s.frame_ids[0] == current), "every predicted frame is the current one");
+    let argmax = run(FrameDecode::Argmax);
+    assert!(argmax.iter().any(|s| s.frame_ids[0] != current), "random weights change some codes under argmax");
+    let default = run(RolloutOptions::default().frame_decode);
+    assert!(argmax.iter().zip(&default).all(|(a, b)| a.frame_ids == b.frame_ids));
 }

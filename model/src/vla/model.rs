@@ -222,13 +222,34 @@ impl UniWorldVla {
 
     /// Greedy frame ids from the logits of a 30-row frame pass (B, 30, V): rows 1..29,
     /// argmax over the generation range (ids >= vocab_size), wrapped in `<|sod|>`/`<|eod|>`.
-    pub fn greedy_frame(&self, logits30: &Tensor) -> Result<Vec<Vec<u32>>> {
+    /// `input` (B rows of the 30 ids that pass was run over) and a `copy_bonus` > 0 add that
+    /// much to the logit of the id each row holds now before the argmax (see `FrameDecode`).
+    pub fn greedy_frame(&self, logits30: &Tensor, input: &[Vec<u32>], copy_bonus: f32) -> Result<Vec<Vec<u32>>> {
         let t = self.config.tokens();
         let range = t.generation_range();
         let n = self.config.layout.dynamic_tokens;
         let inner = logits30.narrow(1, 1, n)?.narrow(D::Minus1, range.start as usize, (range.end - range.start) as usize)?;
         // Ties go to the lowest index, like torch.argmax: candle's argmax keeps the first max.
-        let idx = inner.argmax(D::Minus1)?.to_dtype(DType::U32)?.to_vec2::<u32>()?;
+        let mut idx = inner.argmax(D::Minus1)?.to_dtype(DType::U32)?.to_vec2::<u32>()?;
+        if copy_bonus > 0.0 {
+            if input.len() != idx.len() || input.iter().any(|r| r.len() != n + 2) {
+                candle_core::bail!("greedy_frame: the input frame must be {} rows of {} ids", idx.len(), n + 2);
+            }
+            // Only the max and the current id's logit matter: argmax(l + bonus·onehot(cur)) is
+            // cur when l[cur] + bonus beats the max (a tie goes to the lower index).
+            let cur: Vec<Vec<u32>> = input.iter().map(|r| r[1..=n].iter().map(|&id| id.saturating_sub(range.start).min(range.end - range.start - 1)).collect()).collect();
+            let inner = inner.to_dtype(DType::F32)?;
+            let max = inner.max(D::Minus1)?.to_vec2::<f32>()?;
+            let at_cur = inner.contiguous()?.gather(&Tensor::new(cur.clone(), inner.device())?.unsqueeze(D::Minus1)?, D::Minus1)?.squeeze(D::Minus1)?.to_vec2::<f32>()?;
+            for b in 0..idx.len() {
+                for j in 0..n {
+                    let biased = at_cur[b][j] + copy_bonus;
+                    if biased > max[b][j] || (biased == max[b][j] && cur[b][j] < idx[b][j]) {
+                        idx[b][j] = cur[b][j];
+                    }
+                }
+            }
+        }
         Ok(idx
             .into_iter()
             .map(|row| {

@@ -19,11 +19,50 @@ pub struct RolloutOptions {
     pub no_cache: bool,
     /// Top-k entries kept per generated position.
     pub top_k: usize,
+    /// How a frame pass's logits become codes.
+    pub frame_decode: FrameDecode,
 }
 
 impl Default for RolloutOptions {
     fn default() -> Self {
-        Self { capture_attention: false, trace: false, no_cache: false, top_k: 5 }
+        Self { capture_attention: false, trace: false, no_cache: false, top_k: 5, frame_decode: FrameDecode::Argmax }
+    }
+}
+
+/// How the frame pass's logits become the next frame's codes.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameDecode {
+    /// Upstream: the argmax of every position's logits.
+    Argmax,
+    /// The argmax of the distribution the weighted loss was fitted to, reweighted back: the
+    /// dynamic-weighted CE (α where the code changes, β where it stays) is minimised by
+    /// q ∝ w·p, so p ∝ q / w, i.e. the code a position holds now gets + ln(α/β) on its logit
+    /// relative to every other code (§8.7's loss; a decode-time correction, not upstream's).
+    Unweighted { alpha: f32, beta: f32 },
+}
+
+impl FrameDecode {
+    /// Logit bonus of the code each position holds now.
+    pub fn copy_bonus(self) -> f32 {
+        match self {
+            FrameDecode::Argmax => 0.0,
+            FrameDecode::Unweighted { alpha, beta } => (alpha / beta).ln(),
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            FrameDecode::Argmax => "argmax",
+            FrameDecode::Unweighted { .. } => "unweighted",
+        }
+    }
+    pub fn describe(self) -> String {
+        match self {
+            FrameDecode::Argmax => "argmax of the frame logits (upstream)".into(),
+            FrameDecode::Unweighted { alpha, beta } => {
+                format!("argmax with the loss's dynamic weighting undone (alpha {alpha}, beta {beta}): + ln(alpha/beta) = {:.3} on the logit of the code a position holds now", self.copy_bonus())
+            }
+        }
     }
 }
 
@@ -90,22 +129,29 @@ pub struct Rollout<'m> {
     prior: Option<Tensor>,
     /// `action_query_embeddings` of the ego status, (B, action_queries, H), built once.
     queries: Tensor,
+    /// Per batch row, the 30 ids the pending frame pass ran over (`<|sod|>` 28 `<|eod|>`).
+    frame_input: Vec<Vec<u32>>,
 }
 
 impl<'m> Rollout<'m> {
     /// Runs the prefill over `seq`'s prefix (prompt + the current frame slot).
     /// `ids` is (B, L) (only the prefix is read), `ego` (B, 8).
     pub fn prefill(model: &'m UniWorldVla, seq: &Sequence, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
-        Self::prefill_embeddings(model, seq, model.prefix_embeddings(seq, ids, ego)?, ego, opts)
+        Self::prefill_embeddings(model, seq, model.prefix_embeddings(seq, ids, ego)?, ids, ego, opts)
     }
 
     /// Runs the prefill over given prefix embeddings (B, prefix, H), e.g. with depth fused in;
-    /// `ego` (B, 8) is what those embeddings were built with (for the waypoint prior).
-    pub fn prefill_embeddings(model: &'m UniWorldVla, seq: &Sequence, embeds: Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
+    /// `ids` (B, L) and `ego` (B, 8) are what those embeddings were built from (the current
+    /// frame's ids for `FrameDecode`, the ego status for the waypoint prior).
+    pub fn prefill_embeddings(model: &'m UniWorldVla, seq: &Sequence, embeds: Tensor, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
         let prefix_len = seq.prefix_len();
         if embeds.dim(1)? != prefix_len {
             candle_core::bail!("prefill embeddings have {} rows, the prefix has {prefix_len}", embeds.dim(1)?);
         }
+        if ids.dim(1)? < prefix_len || ids.dim(0)? != embeds.dim(0)? {
+            candle_core::bail!("prefill ids are {:?}, expected ({}, >= {prefix_len})", ids.dims(), embeds.dim(0)?);
+        }
+        let frame_input = ids.narrow(1, prefix_len - 30, 30)?.to_dtype(DType::U32)?.to_vec2::<u32>()?;
         let device = model.device();
         let full_mask = AllowedMask::build(&seq.segments, MaskVariant::Inference { prefix_len });
         let mask = full_mask.additive(prefix_len, prefix_len, device)?.to_dtype(DType::F32)?;
@@ -133,6 +179,7 @@ impl<'m> Rollout<'m> {
             prefix_len,
             prior: model.waypoint_prior(ego, model.config.layout.actions)?,
             queries: model.action_query_embeddings(ego)?,
+            frame_input,
         })
     }
 
@@ -187,7 +234,7 @@ impl<'m> Rollout<'m> {
         // frame pass always leaves one while pairs remain).
         let Some(logits) = self.pending.take() else { candle_core::bail!("no frame pass pending before pair {}", k + 1) };
         let frame_pass = self.pending_duration;
-        let frame_ids = model.greedy_frame(&logits)?;
+        let frame_ids = model.greedy_frame(&logits, &self.frame_input, self.opts.frame_decode.copy_bonus())?;
         let summary = summarize(&logits, model, self.opts.top_k)?;
 
         // Action pass k.
@@ -225,6 +272,7 @@ impl<'m> Rollout<'m> {
                 self.traces.push(PassTrace { kind: PassKind::Frame, embeds, hidden, logits: logits.clone() });
             }
             self.pending = Some(logits);
+            self.frame_input = frame_ids.clone();
         }
         Ok(StepOutput { step: k + 1, frame_ids, waypoints, logits: summary, frame_pass, action_pass, kv_len: self.kv_len(), attention })
     }
