@@ -69,3 +69,30 @@ fn sharded_eval_merges_into_the_unsharded_table() {
     let o = uniworld().args(["eval", "merge", &p("s0.json"), &p("s0.json")]).output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("appears in two shards"));
 }
+
+#[test]
+fn unweighted_frame_decode_reads_the_loss_weights_of_the_stage_that_trained_frames() {
+    use uniworld::pipeline::{frame_decode, FrameDecodeArg};
+    use uniworld_model::vla::rollout::FrameDecode;
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/small-nodepth.safetensors");
+    assert_eq!(frame_decode(FrameDecodeArg::Argmax, Some(&shipped)).unwrap(), FrameDecode::Argmax);
+    assert_eq!(frame_decode(FrameDecodeArg::Unweighted, Some(&shipped)).unwrap(), FrameDecode::Unweighted { alpha: 1.0, beta: 0.4 });
+    // No card (e.g. a released checkpoint): the training defaults.
+    assert_eq!(frame_decode(FrameDecodeArg::Unweighted, Some(&dir.path().join("none.safetensors"))).unwrap(), FrameDecode::Unweighted { alpha: 1.0, beta: 0.4 });
+    // A refit card (0 steps) over a joint stage trained with other weights: the joint stage's.
+    let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(shipped.with_extension("card.json")).unwrap()).unwrap();
+    let mut edited = card.clone();
+    edited["config"]["alpha"] = 9.0.into();
+    edited["init_card"]["config"]["alpha"] = 2.0.into();
+    edited["init_card"]["config"]["beta"] = 0.5.into();
+    let ckpt = dir.path().join("m.safetensors");
+    std::fs::write(dir.path().join("m.card.json"), edited.to_string()).unwrap();
+    assert_eq!(frame_decode(FrameDecodeArg::Unweighted, Some(&ckpt)).unwrap(), FrameDecode::Unweighted { alpha: 2.0, beta: 0.5 });
+    // Non-positive weights or a broken card are errors that name the card.
+    edited["init_card"]["config"]["beta"] = 0.0.into();
+    std::fs::write(dir.path().join("m.card.json"), edited.to_string()).unwrap();
+    assert!(frame_decode(FrameDecodeArg::Unweighted, Some(&ckpt)).unwrap_err().to_string().contains("beta 0"));
+    std::fs::write(dir.path().join("m.card.json"), "{").unwrap();
+    assert!(format!("{:#}", frame_decode(FrameDecodeArg::Unweighted, Some(&ckpt)).unwrap_err()).contains("m.card.json"));
+}
