@@ -67,19 +67,30 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             (fp + ap) / step_floor
         ));
         if kernel_ab {
-            // The same rollout with every matmul on candle's gemm (the prefill's rows exceed the
-            // kernel's range either way, so only the steps differ).
-            uniworld_model::small_m::set_enabled(false);
-            let gemm = measure(false, steps);
-            uniworld_model::small_m::set_enabled(true);
-            let (g_fp, g_ap) = mean_passes(&gemm?.1);
-            out.push_str(&format!(
-                "[{name}] candle gemm only (small-m kernel off): frame pass {g_fp:.4} s, action pass {g_ap:.4} s, step {:.4} s -> small-m kernel x{:.2} frame, x{:.2} action, x{:.2} step\n",
-                g_fp + g_ap,
-                g_fp / fp,
-                g_ap / ap,
-                (g_fp + g_ap) / (fp + ap)
-            ));
+            // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
+            // limit), then with every matmul on candle's gemm.
+            let mut variants = Vec::new();
+            if dtype == DType::BF16 && uniworld_model::amx::available() {
+                variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", true, false));
+            }
+            variants.push(("candle gemm only (small-m kernel and AMX off)", false, false));
+            for (label, small_m, amx) in variants {
+                uniworld_model::small_m::set_enabled(small_m);
+                uniworld_model::amx::set_enabled(amx);
+                let other = measure(false, steps);
+                uniworld_model::small_m::set_enabled(true);
+                uniworld_model::amx::set_enabled(true);
+                let (o_prefill, o_steps, _) = other?;
+                let (o_fp, o_ap) = mean_passes(&o_steps);
+                out.push_str(&format!(
+                    "[{name}] {label}: prefill {o_prefill:.3} s, frame pass {o_fp:.4} s, action pass {o_ap:.4} s, step {:.4} s -> the default path x{:.2} prefill, x{:.2} frame, x{:.2} action, x{:.2} step\n",
+                    o_fp + o_ap,
+                    o_prefill / prefill,
+                    o_fp / fp,
+                    o_ap / ap,
+                    (o_fp + o_ap) / (fp + ap)
+                ));
+            }
         }
         if no_cache_steps > 0 {
             let (f_fp, f_ap) = mean_passes(&measure(true, no_cache_steps + 1)?.1);
@@ -98,13 +109,18 @@ fn mean_passes(steps: &[(f64, f64)]) -> (f64, f64) {
     (frame, action)
 }
 
-/// The backbone's linear shapes at step-loop row counts: candle's gemm against the small-M
-/// kernel, per dtype, best of `reps` each, and which one the model uses there.
+/// The backbone's linear shapes at step-loop row counts and the prefill's: candle's gemm, the
+/// AVX-512 small-M kernel and (bf16, where the CPU has it) the AMX path, per dtype, best of
+/// `reps` each, and which one the model uses there.
 pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<String> {
     use candle_core::{Device, Tensor};
+    use uniworld_model::{amx, small_m};
+    let scene = uniworld_model::world::generate(0);
+    let mut codec = crate::codec::FrameCodec::load(&crate::codec::TokenizerChoice::Placeholder, cfg, 0, crate::codec::DecodeContext::Causal)?;
+    let prefill_rows = pipeline::prepare(&scene, cfg, &mut codec, uniworld_model::depth::DepthMode::Off)?.sequence.prefix_len();
     let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
-    let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}\n", cfg.name, rayon_threads());
-    out.push_str(&format!("{:<6} {:>4} {:>14} {:>10} {:>10} {:>7}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "ratio"));
+    let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}; AMX {}\n", cfg.name, rayon_threads(), if amx::available() { "available" } else { "not available" });
+    out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "avx512", "amx", "best/cnd"));
     let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
         f()?;
         let mut t = f64::MAX;
@@ -115,27 +131,27 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
         }
         Ok(t)
     };
+    let has_amx = amx::available();
     for &dtype in dtypes {
         for &(k, n) in &[(h, h), (h, i), (i, h)] {
             let w = Tensor::randn(0f32, 0.02, (n, k), &Device::Cpu)?.to_dtype(dtype)?;
-            for m in [1usize, 3, 8, 16, 30, 32] {
+            for m in [1usize, 3, 8, 16, 30, 32, prefill_rows] {
                 let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?.to_dtype(dtype)?;
                 let flops = 2.0 * (m * k * n) as f64;
                 let gemm = best(&|| Ok(x.matmul(&w.t()?)?))?;
-                let kernel = match uniworld_model::small_m::kernel_is_fast() {
-                    true => {
-                        uniworld_model::small_m::set_enabled(true);
-                        // Force the kernel even beyond the dtype's threshold, to show where it stops paying.
-                        Some(best(&|| Ok(uniworld_model::small_m::force_matmul_t(&x, &w)?))?)
-                    }
-                    false => None,
+                // Each kernel forced whatever the row count, to show where it stops paying.
+                amx::set_enabled(false);
+                let avx = if small_m::kernel_is_fast() { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
+                amx::set_enabled(true);
+                let tiles = if has_amx && dtype == DType::BF16 && amx::supports(k) { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
+                let used = match small_m::matmul_t(&x, &w)?.is_some() {
+                    true if tiles.is_some() => "amx",
+                    true => "small-m",
+                    false => "candle",
                 };
-                let used = if uniworld_model::small_m::matmul_t(&x, &w)?.is_some() { "small-m" } else { "candle" };
-                let (ks, ratio) = match kernel {
-                    Some(t) => (format!("{:.1}", flops / t / 1e9), format!("x{:.2}", gemm / t)),
-                    None => ("-".into(), "-".into()),
-                };
-                out.push_str(&format!("{:<6} {m:>4} {:>14} {:>10.1} {ks:>10} {ratio:>7}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9));
+                let rate = |t: Option<f64>| t.map(|t| format!("{:.1}", flops / t / 1e9)).unwrap_or_else(|| "-".into());
+                let fastest = [avx, tiles].into_iter().flatten().fold(gemm, f64::min);
+                out.push_str(&format!("{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>9}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9, rate(avx), rate(tiles), format!("x{:.2}", gemm / fastest)));
             }
         }
     }

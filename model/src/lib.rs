@@ -1,6 +1,7 @@
 //! uniworld-model: the Uni-World VLA model (backbone, tokenizer, depth fusion), its synthetic
 //! driving world, and the metrics used to score rollouts.
 
+pub mod amx;
 pub mod depth;
 pub mod metrics;
 pub mod nn;

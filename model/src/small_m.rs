@@ -7,6 +7,8 @@
 //! in L1 while every row block of `x` passes over it, so W streams from memory once, with
 //! 16-lane accumulators the compiler turns into AVX-512 (or AVX2) FMAs; bf16 weights are widened
 //! to f32 in registers and accumulated in f32 (half the bytes of f32 weights, the same sums).
+//! Where the CPU has AMX, bf16 products go to the tile unit instead (`crate::amx`), at any row
+//! count.
 
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 use half::bf16;
@@ -34,6 +36,8 @@ pub fn set_enabled(on: bool) {
 /// M = 30 (a frame pass) splits into five full blocks.
 const MR: usize = 6;
 const NR: usize = 4;
+/// Columns of K per tile: 30 rows x 256 f32 of `x` (30 KiB) + 4 rows of `w` fit a 48 KiB L1.
+const KC: usize = 256;
 
 /// `candle_nn::Linear` whose forward takes the small-M kernel when it applies.
 #[derive(Debug, Clone)]
@@ -72,6 +76,8 @@ pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
     let rows = x.elem_count() / k.max(1);
     let max_rows = match (x.dtype(), w.dtype()) {
         (DType::F32, DType::F32) => SMALL_M_MAX_F32,
+        // The tile unit has compute to spare at any row count (the prefill's included).
+        (DType::BF16, DType::BF16) if crate::amx::available() && crate::amx::supports(k) => usize::MAX,
         (DType::BF16, DType::BF16) => SMALL_M_MAX_BF16,
         _ => 0,
     };
@@ -113,6 +119,12 @@ impl CustomOp2 for SmallM {
         };
         let out = match (xs, ws) {
             (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(matmul_t_slices(&x[x0..x1], &w[w0..w1], m, k, n)),
+            (CpuStorage::BF16(x), CpuStorage::BF16(w)) if crate::amx::available() && crate::amx::supports(k) => {
+                let (x, w) = (&x[x0..x1], &w[w0..w1]);
+                // W's rows past the last whole tile go through the vector kernel.
+                let tail = |rest: &[bf16]| matmul_t_slices(&x.iter().map(|v| v.to_f32()).collect::<Vec<_>>(), rest, m, k, rest.len() / k);
+                CpuStorage::BF16(crate::amx::matmul_t(x, w, m, k, n, tail))
+            }
             (CpuStorage::BF16(x), CpuStorage::BF16(w)) => {
                 let xf: Vec<f32> = x[x0..x1].iter().map(|v| v.to_f32()).collect();
                 CpuStorage::BF16(matmul_t_slices(&xf, &w[w0..w1], m, k, n).into_iter().map(bf16::from_f32).collect())
@@ -221,68 +233,103 @@ unsafe fn portable_rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{Weight, MR, NR};
+    use super::{Weight, KC, MR, NR};
     use std::arch::x86_64::*;
 
     pub fn available() -> bool {
         is_x86_feature_detected!("avx512f")
     }
 
-    /// `yt (n_local, m)`: NR rows of `w` at a time against every MR-row block of `x` (the NR rows
-    /// stay in L1/L2 meanwhile, so W streams from memory once).
+    /// `yt (n_local, m)`: NR rows of `w` at a time against every MR-row block of `x`, over K in
+    /// tiles of `KC` so that the tile of every row of `x` (30 x 256 f32 = 30 KiB at a frame
+    /// pass) and of the NR rows of `w` stay in L1 while all row blocks pass; W streams from
+    /// memory once. The MR x NR vector accumulators of each row block are parked between tiles.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
         let n = w.len() / k;
+        let full = k - k % 16;
+        let mut acc = vec![[[_mm512_setzero_ps(); NR]; MR]; m.div_ceil(MR)];
         let mut j = 0;
         while j < n {
             let nr = NR.min(n - j);
-            let mut i = 0;
-            while i < m {
-                let mr = MR.min(m - i);
-                let p = Block { i, j, k, m };
-                match (mr, nr) {
-                    (6, NR) => micro::<W, 6, NR>(x, w, yt, p),
-                    (5, NR) => micro::<W, 5, NR>(x, w, yt, p),
-                    (4, NR) => micro::<W, 4, NR>(x, w, yt, p),
-                    (3, NR) => micro::<W, 3, NR>(x, w, yt, p),
-                    (2, NR) => micro::<W, 2, NR>(x, w, yt, p),
-                    (1, NR) => micro::<W, 1, NR>(x, w, yt, p),
-                    _ => {
-                        for ii in i..i + mr {
-                            for jj in j..j + nr {
-                                micro::<W, 1, 1>(x, w, yt, Block { i: ii, j: jj, ..p });
-                            }
-                        }
+            acc.iter_mut().for_each(|a| *a = [[_mm512_setzero_ps(); NR]; MR]);
+            let mut c0 = 0;
+            while c0 < full {
+                let c1 = (c0 + KC).min(full);
+                for (ib, acc_block) in acc.iter_mut().enumerate() {
+                    let i = ib * MR;
+                    let p = Block { i, j, k };
+                    match (MR.min(m - i), nr) {
+                    (1, 1) => tile::<W, 1, 1>(x, w, p, c0, c1, acc_block),
+                    (1, 2) => tile::<W, 1, 2>(x, w, p, c0, c1, acc_block),
+                    (1, 3) => tile::<W, 1, 3>(x, w, p, c0, c1, acc_block),
+                    (1, 4) => tile::<W, 1, 4>(x, w, p, c0, c1, acc_block),
+                    (2, 1) => tile::<W, 2, 1>(x, w, p, c0, c1, acc_block),
+                    (2, 2) => tile::<W, 2, 2>(x, w, p, c0, c1, acc_block),
+                    (2, 3) => tile::<W, 2, 3>(x, w, p, c0, c1, acc_block),
+                    (2, 4) => tile::<W, 2, 4>(x, w, p, c0, c1, acc_block),
+                    (3, 1) => tile::<W, 3, 1>(x, w, p, c0, c1, acc_block),
+                    (3, 2) => tile::<W, 3, 2>(x, w, p, c0, c1, acc_block),
+                    (3, 3) => tile::<W, 3, 3>(x, w, p, c0, c1, acc_block),
+                    (3, 4) => tile::<W, 3, 4>(x, w, p, c0, c1, acc_block),
+                    (4, 1) => tile::<W, 4, 1>(x, w, p, c0, c1, acc_block),
+                    (4, 2) => tile::<W, 4, 2>(x, w, p, c0, c1, acc_block),
+                    (4, 3) => tile::<W, 4, 3>(x, w, p, c0, c1, acc_block),
+                    (4, 4) => tile::<W, 4, 4>(x, w, p, c0, c1, acc_block),
+                    (5, 1) => tile::<W, 5, 1>(x, w, p, c0, c1, acc_block),
+                    (5, 2) => tile::<W, 5, 2>(x, w, p, c0, c1, acc_block),
+                    (5, 3) => tile::<W, 5, 3>(x, w, p, c0, c1, acc_block),
+                    (5, 4) => tile::<W, 5, 4>(x, w, p, c0, c1, acc_block),
+                    (6, 1) => tile::<W, 6, 1>(x, w, p, c0, c1, acc_block),
+                    (6, 2) => tile::<W, 6, 2>(x, w, p, c0, c1, acc_block),
+                    (6, 3) => tile::<W, 6, 3>(x, w, p, c0, c1, acc_block),
+                    (6, 4) => tile::<W, 6, 4>(x, w, p, c0, c1, acc_block),
+                        _ => unreachable!("block sizes are at most MR x NR"),
                     }
                 }
-                i += mr;
+                c0 = c1;
+            }
+            // Horizontal sums, plus the K tail past the last multiple of 16.
+            for (ib, acc_block) in acc.iter().enumerate() {
+                let i = ib * MR;
+                for a in 0..MR.min(m - i) {
+                    for b in 0..nr {
+                        let mut s = _mm512_reduce_add_ps(acc_block[a][b]);
+                        for t in full..k {
+                            s += x[(i + a) * k + t] * w[(j + b) * k + t].f32();
+                        }
+                        yt[(j + b) * m + i + a] = s;
+                    }
+                }
             }
             j += nr;
         }
     }
 
-    /// Where a register block sits: rows `i..` of x, rows `j..` of w (row length `k`), and the
-    /// row count `m` of x (the stride of `yt`).
+    /// Where a register block sits: rows `i..` of x, rows `j..` of w (row length `k`).
     #[derive(Clone, Copy)]
     struct Block {
         i: usize,
         j: usize,
         k: usize,
-        m: usize,
     }
 
-    /// `A` rows of `x` times `B` rows of `w`, into `yt[(j + b) * m + i + a]`: A·B zmm
-    /// accumulators over K in steps of 16, then a horizontal sum and the K tail.
+    /// `A` rows of `x` times `B` rows of `w` over columns `c0..c1` (multiples of 16): the A·B
+    /// accumulators come in from `parked`, live in zmm registers over the tile, and go back.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn micro<W: Weight, const A: usize, const B: usize>(x: &[f32], w: &[W], yt: &mut [f32], p: Block) {
-        let Block { i, j, k, m } = p;
-        assert!((i + A) * k <= x.len() && (j + B) * k <= w.len() && (j + B - 1) * m + i + A <= yt.len());
+    unsafe fn tile<W: Weight, const A: usize, const B: usize>(x: &[f32], w: &[W], p: Block, c0: usize, c1: usize, parked: &mut [[__m512; NR]; MR]) {
+        let Block { i, j, k, .. } = p;
+        assert!((i + A) * k <= x.len() && (j + B) * k <= w.len() && c1 <= k && c0 % 16 == 0 && (c1 - c0) % 16 == 0);
         let (xp, wp) = (x.as_ptr(), w.as_ptr());
         let mut acc = [[_mm512_setzero_ps(); B]; A];
-        let full = k - k % 16;
-        let mut c = 0;
-        while c < full {
+        for a in 0..A {
+            for b in 0..B {
+                acc[a][b] = parked[a][b];
+            }
+        }
+        let mut c = c0;
+        while c < c1 {
             let mut wv = [_mm512_setzero_ps(); B];
             for b in 0..B {
                 wv[b] = W::load16(wp.add((j + b) * k + c));
@@ -297,11 +344,7 @@ mod avx512 {
         }
         for a in 0..A {
             for b in 0..B {
-                let mut s = _mm512_reduce_add_ps(acc[a][b]);
-                for t in full..k {
-                    s += x[(i + a) * k + t] * w[(j + b) * k + t].f32();
-                }
-                yt[(j + b) * m + i + a] = s;
+                parked[a][b] = acc[a][b];
             }
         }
     }
@@ -357,6 +400,21 @@ mod tests {
             assert_eq!(matmul_t(&x, &w).unwrap().is_some(), kernel_is_fast() && 2 * rows <= SMALL_M_MAX_F32, "rows {rows}");
             let diff = (lin.forward(&x).unwrap() - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-3, "rows {rows}: {diff}");
+        }
+        // bf16: the AMX path where the CPU has it (at any row count, a prefill's too), else
+        // the vector kernel up to SMALL_M_MAX_BF16 rows; either way candle's bf16 result within
+        // bf16 rounding.
+        let (wb, bb) = (w.to_dtype(DType::BF16).unwrap(), b.to_dtype(DType::BF16).unwrap());
+        let lin = Linear { inner: candle_nn::Linear::new(wb.clone(), Some(bb.clone())) };
+        for rows in [1usize, 30, 100] {
+            let x = Tensor::from_vec(values(rows * k, 11), (1, rows, k), &dev).unwrap().to_dtype(DType::BF16).unwrap();
+            let want = candle_nn::Linear::new(wb.clone(), Some(bb.clone())).forward(&x).unwrap().to_dtype(DType::F32).unwrap();
+            let uses = matmul_t(&x, &wb).unwrap().is_some();
+            assert_eq!(uses, kernel_is_fast() && (rows <= SMALL_M_MAX_BF16 || crate::amx::available()), "bf16 rows {rows}");
+            let got = lin.forward(&x).unwrap().to_dtype(DType::F32).unwrap();
+            let scale = want.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-2 * scale, "bf16 rows {rows}: {diff} (scale {scale})");
         }
         let small = w.narrow(0, 0, n / 2).unwrap();
         assert!(matmul_t(&Tensor::zeros((3, k), DType::F32, &dev).unwrap(), &small).unwrap().is_none(), "a small weight stays on candle's gemm");
