@@ -12,6 +12,7 @@
 //! at stride K) and B from `x` packed once per call, C is a 16 (n) x 16 (m) block of `yᵀ`.
 //! Eight tile registers: four C blocks (2 n-blocks x 2 m-blocks), two A, two B.
 
+use crate::small_m::Epilogue;
 use half::bf16;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -63,9 +64,10 @@ pub fn supports(k: usize) -> bool {
     k % KT == 0 && k > 0
 }
 
-/// `y (m, n) = x (m, k) · w (n, k)ᵀ` in bf16 (f32 accumulation). Needs `available()` and
-/// `supports(k)`; rows of `w` past the last multiple of 16 go through `tail`.
-pub fn matmul_t(x: &[bf16], w: &[bf16], m: usize, k: usize, n: usize, tail: impl Fn(&[bf16]) -> Vec<f32>) -> Vec<bf16> {
+/// `y (m, n) = epi(x (m, k) · w (n, k)ᵀ)` rounded to bf16 (f32 accumulation and epilogue).
+/// Needs `available()` and `supports(k)`; rows of `w` past the last multiple of 16 go through
+/// `tail` (their `(m, rows)` outputs, epilogue applied).
+pub fn matmul_t(x: &[bf16], w: &[bf16], m: usize, k: usize, n: usize, epi: &Epilogue, tail: impl Fn(&[bf16], &Epilogue) -> Vec<f32>) -> Vec<bf16> {
     assert!(available() && supports(k), "amx::matmul_t called where it does not apply");
     assert_eq!(x.len(), m * k, "x is not (m, k)");
     assert_eq!(w.len(), n * k, "w is not (n, k)");
@@ -80,10 +82,12 @@ pub fn matmul_t(x: &[bf16], w: &[bf16], m: usize, k: usize, n: usize, tail: impl
         let (n0, n1) = (t * rows_per_task, ((t + 1) * rows_per_task).min(n_tiles));
         // SAFETY: `available()` holds (asserted), every tile access stays inside `w`, `packed`
         // and the task's own columns n0..n1 of `y` (see `rows`).
-        unsafe { rows(&packed, m, k, w, n, n0, n1, out) };
+        unsafe { rows(&packed, m, k, w, n, n0, n1, out, epi) };
     });
     if n_tiles < n {
-        let rest = tail(&w[n_tiles * k..]);
+        // The tail's own epilogue sees its columns from 0: shift the bias to them.
+        let shifted = Epilogue { bias: epi.bias.map(|b| &b[n_tiles..]), ..*epi };
+        let rest = tail(&w[n_tiles * k..], &shifted);
         for i in 0..m {
             for (j, v) in rest[i * (n - n_tiles)..(i + 1) * (n - n_tiles)].iter().enumerate() {
                 y[i * n + n_tiles + j] = bf16::from_f32(*v);
@@ -131,7 +135,7 @@ struct TileConfig {
 /// Rows n0..n1 (multiples of 16) of W against every 16-row block of x, into y's columns.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: usize, n1: usize, out: OutPtr) {
+unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: usize, n1: usize, out: OutPtr, epi: &Epilogue) {
     use std::arch::asm;
     let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
     for t in 0..8 {
@@ -179,7 +183,7 @@ unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: us
                 for col in 0..T.min(m - m_base) {
                     let dst = out.0.add((m_base + col) * n + n_base);
                     for r in 0..T {
-                        *dst.add(r) = bf16::from_f32(block[r * T + col]);
+                        *dst.add(r) = bf16::from_f32(epi.apply(n_base + r, block[r * T + col]));
                     }
                 }
             }
@@ -192,7 +196,7 @@ unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: us
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)]
-unsafe fn rows(_: &[bf16], _: usize, _: usize, _: &[bf16], _: usize, _: usize, _: usize, _: OutPtr) {
+unsafe fn rows(_: &[bf16], _: usize, _: usize, _: &[bf16], _: usize, _: usize, _: usize, _: OutPtr, _: &Epilogue) {
     unreachable!("AMX is x86_64 only")
 }
 
@@ -216,13 +220,16 @@ mod tests {
             let (x, w) = (values(m * k, 1), values(n * k, 7));
             let dot = |i: usize, j: usize| (0..k).map(|t| x[i * k + t].to_f64() * w[j * k + t].to_f64()).sum::<f64>();
             let tail_start = n - n % T;
-            let got = matmul_t(&x, &w, m, k, n, |rest| {
+            // With a bias and gelu fused in, so the tail's shifted bias is checked too.
+            let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.25 - 3.0).collect();
+            let epi = Epilogue { bias: Some(&bias), gelu: true };
+            let got = matmul_t(&x, &w, m, k, n, &epi, |rest, e| {
                 let rows = rest.len() / k;
-                (0..m).flat_map(|i| (0..rows).map(move |j| (i, j))).map(|(i, j)| dot(i, tail_start + j) as f32).collect()
+                (0..m).flat_map(|i| (0..rows).map(move |j| (i, j))).map(|(i, j)| e.apply(j, dot(i, tail_start + j) as f32)).collect()
             });
             for i in 0..m {
                 for j in 0..n {
-                    let want = dot(i, j);
+                    let want = epi.apply(j, dot(i, j) as f32) as f64;
                     let tol = 1e-2 * (1.0 + want.abs()); // bf16 output rounding: 2^-8 relative
                     assert!((got[i * n + j].to_f64() - want).abs() <= tol, "({m},{k},{n}) y[{i}][{j}] = {} vs {want}", got[i * n + j]);
                 }

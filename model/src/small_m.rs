@@ -10,15 +10,15 @@
 //! Where the CPU has AMX, bf16 products go to the tile unit instead (`crate::amx`), at any row
 //! count.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use half::bf16;
 use rayon::prelude::*;
 
 /// Rows of `x` up to which the kernel beats candle's gemm, per weight dtype (measured with
-/// `uniworld bench --matmul`): bf16 at every step-loop size; f32 only at an action pass's few
-/// rows (at 30 rows candle's f32 gemm is as fast).
+/// `uniworld bench --matmul`): every step-loop size (a frame pass's 30 rows included, since K is
+/// tiled to keep `x` in L1; untiled, f32 at 30 rows only tied candle).
 pub const SMALL_M_MAX_BF16: usize = 32;
-pub const SMALL_M_MAX_F32: usize = 8;
+pub const SMALL_M_MAX_F32: usize = 32;
 
 /// Weights smaller than this (elements) stay on candle's gemm: the kernel's thread dispatch and
 /// output transpose cost more than streaming a small matrix saves (the small preset's 128x512
@@ -58,20 +58,28 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match matmul_t(x, self.inner.weight())? {
-            Some(y) => match self.inner.bias() {
-                Some(b) => y.broadcast_add(b),
-                None => Ok(y),
-            },
-            None => self.inner.forward(x),
+        match kernel_applies(x, self.inner.weight())? {
+            true => apply(x, self.inner.weight(), self.inner.bias(), false),
+            false => self.inner.forward(x),
         }
     }
 }
 
-/// `x · Wᵀ` over the last dimension of `x` through the kernel, or `None` where it does not
-/// apply (switched off, no AVX-512, gradients tracked, not CPU, other dtypes, non-contiguous,
-/// more rows than the dtype's `SMALL_M_MAX_*`, a weight under `MIN_WEIGHT_ELEMS`).
-pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
+impl Linear {
+    /// `gelu(x · Wᵀ + b)` (tanh approximation, candle's formula): fused into the kernel's
+    /// output where it applies, so a bf16 activation is rounded once rather than per op.
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        match kernel_applies(x, self.inner.weight())? {
+            true => apply(x, self.inner.weight(), self.inner.bias(), true),
+            false => self.inner.forward(x)?.gelu(),
+        }
+    }
+}
+
+/// Whether the kernel takes `x · Wᵀ` (else: switched off, no AVX-512, gradients tracked, not
+/// CPU, other dtypes, non-contiguous, more rows than the dtype's `SMALL_M_MAX_*`, a weight
+/// under `MIN_WEIGHT_ELEMS`).
+fn kernel_applies(x: &Tensor, w: &Tensor) -> Result<bool> {
     let k = x.dim(candle_core::D::Minus1)?;
     let rows = x.elem_count() / k.max(1);
     let max_rows = match (x.dtype(), w.dtype()) {
@@ -81,10 +89,27 @@ pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
         (DType::BF16, DType::BF16) => SMALL_M_MAX_BF16,
         _ => 0,
     };
-    if !ENABLED.load(std::sync::atomic::Ordering::Relaxed) || !kernel_is_fast() || rows == 0 || rows > max_rows || w.elem_count() < MIN_WEIGHT_ELEMS || !x.device().is_cpu() || x.track_op() || w.track_op() || !x.is_contiguous() || !w.is_contiguous() || w.rank() != 2 || w.dim(1)? != k {
-        return Ok(None);
+    Ok(ENABLED.load(std::sync::atomic::Ordering::Relaxed)
+        && kernel_is_fast()
+        && rows > 0
+        && rows <= max_rows
+        && w.elem_count() >= MIN_WEIGHT_ELEMS
+        && x.device().is_cpu()
+        && !x.track_op()
+        && !w.track_op()
+        && x.is_contiguous()
+        && w.is_contiguous()
+        && w.rank() == 2
+        && w.dim(1)? == k)
+}
+
+/// `x · Wᵀ` over the last dimension of `x` through the kernel, or `None` where it does not
+/// apply (see `kernel_applies`).
+pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
+    match kernel_applies(x, w)? {
+        true => apply(x, w, None, false).map(Some),
+        false => Ok(None),
     }
-    apply(x, w).map(Some)
 }
 
 /// The kernel whatever the row count (for benchmarking where the thresholds lie); errors where
@@ -93,18 +118,93 @@ pub fn force_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !kernel_is_fast() {
         candle_core::bail!("the small-m kernel needs AVX-512F");
     }
-    apply(&x.contiguous()?, &w.contiguous()?)
+    apply(&x.contiguous()?, &w.contiguous()?, None, false)
 }
 
-/// The kernel over `x` (…, K) flattened to rows, reshaped back to (…, N).
-fn apply(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+/// The kernel over `x` (…, K) flattened to rows, reshaped back to (…, N), with the bias and
+/// gelu applied to each output before it is written.
+fn apply(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, gelu: bool) -> Result<Tensor> {
     let k = x.dim(candle_core::D::Minus1)?;
     let mut out_dims = x.dims().to_vec();
     *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
-    x.reshape((x.elem_count() / k.max(1), k))?.apply_op2_no_bwd(w, &SmallM)?.reshape(out_dims)
+    let x2 = x.reshape((x.elem_count() / k.max(1), k))?;
+    let op = SmallM { gelu };
+    match bias {
+        Some(b) => x2.apply_op3_no_bwd(w, &b.contiguous()?, &op)?,
+        None => x2.apply_op2_no_bwd(w, &op)?,
+    }
+    .reshape(out_dims)
 }
 
-struct SmallM;
+/// What the kernel does to each `(x · Wᵀ)[i][j]` before writing it: `+ bias[j]`, then gelu.
+#[derive(Clone, Copy)]
+pub struct Epilogue<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub gelu: bool,
+}
+
+impl Epilogue<'_> {
+    /// Nothing added.
+    pub const NONE: Epilogue<'static> = Epilogue { bias: None, gelu: false };
+
+    #[inline(always)]
+    #[allow(clippy::excessive_precision)]
+    pub fn apply(&self, j: usize, v: f32) -> f32 {
+        let v = match self.bias {
+            Some(b) => v + b[j],
+            None => v,
+        };
+        if self.gelu {
+            // candle's `gelu` (tanh approximation), term for term, so f32 results are the same bits.
+            0.5 * v * (1.0 + f32::tanh(0.79788456080286535587989211986876373_f32 * v * (1.0 + 0.044715 * v * v)))
+        } else {
+            v
+        }
+    }
+}
+
+struct SmallM {
+    gelu: bool,
+}
+
+impl SmallM {
+    fn run(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bias: Option<(&CpuStorage, &Layout)>) -> Result<(CpuStorage, Shape)> {
+        let (m, k) = xl.shape().dims2()?;
+        let (n, _) = wl.shape().dims2()?;
+        let (Some((x0, x1)), Some((w0, w1))) = (xl.contiguous_offsets(), wl.contiguous_offsets()) else {
+            candle_core::bail!("small-m matmul needs contiguous inputs")
+        };
+        let bias: Option<Vec<f32>> = match bias {
+            None => None,
+            Some((bs, bl)) => {
+                let Some((b0, b1)) = bl.contiguous_offsets().filter(|(b0, b1)| b1 - b0 == n) else {
+                    candle_core::bail!("small-m matmul: the bias must be {n} contiguous values")
+                };
+                Some(match bs {
+                    CpuStorage::F32(b) => b[b0..b1].to_vec(),
+                    CpuStorage::BF16(b) => b[b0..b1].iter().map(|v| v.to_f32()).collect(),
+                    _ => candle_core::bail!("small-m matmul: unsupported bias dtype {:?}", bs.dtype()),
+                })
+            }
+        };
+        let epi = Epilogue { bias: bias.as_deref(), gelu: self.gelu };
+        let out = match (xs, ws) {
+            (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(matmul_t_slices(&x[x0..x1], &w[w0..w1], m, k, n, &epi)),
+            (CpuStorage::BF16(x), CpuStorage::BF16(w)) if crate::amx::available() && crate::amx::supports(k) => {
+                let (x, w) = (&x[x0..x1], &w[w0..w1]);
+                // W's rows past the last whole tile go through the vector kernel.
+                let tail = |rest: &[bf16], epi: &Epilogue| matmul_t_slices(&x.iter().map(|v| v.to_f32()).collect::<Vec<_>>(), rest, m, k, rest.len() / k, epi);
+                CpuStorage::BF16(crate::amx::matmul_t(x, w, m, k, n, &epi, tail))
+            }
+            (CpuStorage::BF16(x), CpuStorage::BF16(w)) => {
+                let xf: Vec<f32> = x[x0..x1].iter().map(|v| v.to_f32()).collect();
+                CpuStorage::BF16(matmul_t_slices(&xf, &w[w0..w1], m, k, n, &epi).into_iter().map(bf16::from_f32).collect())
+            }
+            _ => candle_core::bail!("small-m matmul: unsupported dtypes {:?} x {:?}", xs.dtype(), ws.dtype()),
+        };
+        Ok((out, Shape::from((m, n))))
+    }
+}
 
 impl CustomOp2 for SmallM {
     fn name(&self) -> &'static str {
@@ -112,26 +212,17 @@ impl CustomOp2 for SmallM {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (m, k) = xl.shape().dims2()?;
-        let (n, _) = wl.shape().dims2()?;
-        let (Some((x0, x1)), Some((w0, w1))) = (xl.contiguous_offsets(), wl.contiguous_offsets()) else {
-            candle_core::bail!("small-m matmul needs contiguous inputs")
-        };
-        let out = match (xs, ws) {
-            (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(matmul_t_slices(&x[x0..x1], &w[w0..w1], m, k, n)),
-            (CpuStorage::BF16(x), CpuStorage::BF16(w)) if crate::amx::available() && crate::amx::supports(k) => {
-                let (x, w) = (&x[x0..x1], &w[w0..w1]);
-                // W's rows past the last whole tile go through the vector kernel.
-                let tail = |rest: &[bf16]| matmul_t_slices(&x.iter().map(|v| v.to_f32()).collect::<Vec<_>>(), rest, m, k, rest.len() / k);
-                CpuStorage::BF16(crate::amx::matmul_t(x, w, m, k, n, tail))
-            }
-            (CpuStorage::BF16(x), CpuStorage::BF16(w)) => {
-                let xf: Vec<f32> = x[x0..x1].iter().map(|v| v.to_f32()).collect();
-                CpuStorage::BF16(matmul_t_slices(&xf, &w[w0..w1], m, k, n).into_iter().map(bf16::from_f32).collect())
-            }
-            _ => candle_core::bail!("small-m matmul: unsupported dtypes {:?} x {:?}", xs.dtype(), ws.dtype()),
-        };
-        Ok((out, Shape::from((m, n))))
+        self.run(xs, xl, ws, wl, None)
+    }
+}
+
+impl CustomOp3 for SmallM {
+    fn name(&self) -> &'static str {
+        "small-m-matmul-t-bias"
+    }
+
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run(xs, xl, ws, wl, Some((bs, bl)))
     }
 }
 
@@ -170,8 +261,8 @@ impl Weight for bf16 {
     }
 }
 
-/// `y (m, n) = x (m, k) · w (n, k)ᵀ`, rows of `w` split across rayon's threads.
-pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usize) -> Vec<f32> {
+/// `y (m, n) = epi(x (m, k) · w (n, k)ᵀ)`, rows of `w` split across rayon's threads.
+pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<f32> {
     assert_eq!(x.len(), m * k, "x is not (m, k)");
     assert_eq!(w.len(), n * k, "w is not (n, k)");
     // Transposed output (n, m): each task owns whole rows of it.
@@ -188,7 +279,7 @@ pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usi
     let mut y = vec![0f32; m * n];
     for (j, row) in yt.chunks_exact(m).enumerate() {
         for (i, v) in row.iter().enumerate() {
-            y[i * n + j] = *v;
+            y[i * n + j] = epi.apply(j, *v);
         }
     }
     y
@@ -374,14 +465,14 @@ mod tests {
         for &(m, k, n) in &[(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9)] {
             let (x, w) = (values(m * k, 1), values(n * k, 7));
             let want = reference(&x, &w, m, k, n);
-            let got = matmul_t_slices(&x, &w, m, k, n);
+            let got = matmul_t_slices(&x, &w, m, k, n, &Epilogue::NONE);
             for (a, b) in got.iter().zip(&want) {
                 assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "({m},{k},{n}): {a} vs {b}");
             }
             let wb: Vec<bf16> = w.iter().map(|v| bf16::from_f32(*v)).collect();
             let wr: Vec<f32> = wb.iter().map(|v| v.to_f32()).collect();
             let want = reference(&x, &wr, m, k, n);
-            for (a, b) in matmul_t_slices(&x, &wb, m, k, n).iter().zip(&want) {
+            for (a, b) in matmul_t_slices(&x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
                 assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "bf16 ({m},{k},{n}): {a} vs {b}");
             }
         }
@@ -398,8 +489,11 @@ mod tests {
             let x = Tensor::from_vec(values(2 * rows * k, 9), (2, rows, k), &dev).unwrap();
             let want = candle_nn::Linear::new(w.clone(), Some(b.clone())).forward(&x).unwrap();
             assert_eq!(matmul_t(&x, &w).unwrap().is_some(), kernel_is_fast() && 2 * rows <= SMALL_M_MAX_F32, "rows {rows}");
-            let diff = (lin.forward(&x).unwrap() - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let diff = (lin.forward(&x).unwrap() - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-3, "rows {rows}: {diff}");
+            // gelu fused into the output = candle's gelu of the output.
+            let diff = (lin.forward_gelu(&x).unwrap() - want.gelu().unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-3, "gelu rows {rows}: {diff}");
         }
         // bf16: the AMX path where the CPU has it (at any row count, a prefill's too), else
         // the vector kernel up to SMALL_M_MAX_BF16 rows; either way candle's bf16 result within

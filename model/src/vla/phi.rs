@@ -92,17 +92,19 @@ impl Attention {
             };
             y.transpose(1, 2)?.contiguous()
         };
-        let q = rotary.apply(&split(self.q_proj.forward(x)?, &self.q_layernorm)?, pos)?;
-        let k = rotary.apply(&split(self.k_proj.forward(x)?, &self.k_layernorm)?, pos)?.contiguous()?;
-        let v = split(self.v_proj.forward(x)?, &None)?;
+        let in_dtype = x.dtype();
+        // Attention runs in f32 whatever the weights (scores and softmax in f32, as the eager
+        // path does); the new tokens' k and v are widened once, so the cache holds f32 and no
+        // pass re-widens it.
+        let q = rotary.apply(&split(self.q_proj.forward(x)?, &self.q_layernorm)?, pos)?.to_dtype(DType::F32)?;
+        let k = rotary.apply(&split(self.k_proj.forward(x)?, &self.k_layernorm)?, pos)?.to_dtype(DType::F32)?.contiguous()?;
+        let v = split(self.v_proj.forward(x)?, &None)?.to_dtype(DType::F32)?;
         let (k, v) = match cache {
             Some(c) => c.append(&k, &v)?,
             None => (k, v),
         };
-        let in_dtype = q.dtype();
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        // Scores and softmax in f32, as the eager path does.
-        let scores = (q.to_dtype(DType::F32)?.matmul(&k.to_dtype(DType::F32)?.t()?)? * scale)?;
+        let scores = (q.matmul(&k.t()?)? * scale)?;
         let scores = match mask {
             Some(m) => scores.broadcast_add(m)?,
             None => scores,
@@ -115,7 +117,7 @@ impl Attention {
                 Some(probs.index_select(&idx, 2)?.mean(1)?)
             }
         };
-        let out = probs.to_dtype(in_dtype)?.matmul(&v)?;
+        let out = probs.matmul(&v)?.to_dtype(in_dtype)?;
         let out = out.transpose(1, 2)?.reshape((b, t, self.heads * self.head_dim))?;
         Ok((self.dense.forward(&out)?, captured))
     }
@@ -133,7 +135,7 @@ impl Mlp {
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // gelu_new = tanh approximation (candle's `gelu`).
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+        self.fc2.forward(&self.fc1.forward_gelu(x)?)
     }
 }
 
