@@ -96,3 +96,33 @@ fn unweighted_frame_decode_reads_the_loss_weights_of_the_stage_that_trained_fram
     std::fs::write(dir.path().join("m.card.json"), "{").unwrap();
     assert!(format!("{:#}", frame_decode(FrameDecodeArg::Unweighted, Some(&ckpt)).unwrap_err()).contains("m.card.json"));
 }
+
+#[test]
+fn eval_with_i3d_weights_reports_fvd_on_400_features_and_names_a_bad_file() {
+    use uniworld_model::metrics::i3d;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Random weights under the port's key names (the real Kinetics weights are not available).
+    let mut t = uniworld_model::weights::random_tensors(&i3d::expected_tensors().unwrap(), 5).unwrap();
+    for (k, v) in t.iter_mut() {
+        if k.ends_with("running_var") {
+            *v = v.abs().unwrap();
+        }
+    }
+    let weights = d.join("i3d.safetensors");
+    candle_core::safetensors::save(&t, &weights).unwrap();
+    let ckpt = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/small-nodepth.safetensors");
+    let json = d.join("r.json");
+    let table = stdout_of(&["eval", "--seeds", "1000..1001", "--checkpoint", ckpt.to_str().unwrap(), "--i3d", weights.to_str().unwrap(), "--json", json.to_str().unwrap()]);
+    assert!(table.contains("FVD (I3D logits") && table.contains("i3d.safetensors"), "{table}");
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let feats = &r["methods"][0]["scenes"][0]["features"];
+    assert_eq!((feats[0].as_array().unwrap().len(), feats[1].as_array().unwrap().len()), (400, 400));
+    // Copy-last's generated clip differs from the real one, so its features do too.
+    let copy = r["methods"].as_array().unwrap().iter().find(|m| m["name"].as_str().unwrap().starts_with("constant velocity")).unwrap();
+    assert_ne!(copy["scenes"][0]["features"][0], copy["scenes"][0]["features"][1]);
+    std::fs::write(d.join("bad.safetensors"), b"not weights").unwrap();
+    let o = uniworld().args(["eval", "--seeds", "1000..1001", "--i3d", d.join("bad.safetensors").to_str().unwrap()]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("bad.safetensors"), "{err}");
+}
