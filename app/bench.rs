@@ -49,7 +49,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         let name = format!("{dtype:?}").to_lowercase();
         let gflops = matmul_gflops(prefix, cfg.phi.hidden_size, cfg.phi.intermediate_size, dtype)?;
         let prefill_floor = weights.prefill_flops(cfg, prefix) / (gflops * 1e9);
-        out.push_str(&format!("[{name}] model built in {build:.1} s; peak RSS {peak:.0} MiB; matmul {prefix}x{}x{} {gflops:.1} GFLOP/s (measured)\n", cfg.phi.hidden_size, cfg.phi.intermediate_size));
+        out.push_str(&format!("[{name}] model built in {build:.1} s; peak RSS {peak:.0} MiB; matmul {prefix}x{}x{} {gflops:.1} GFLOP/s (measured, the best of candle's gemm and the model's kernels)\n", cfg.phi.hidden_size, cfg.phi.intermediate_size));
         out.push_str(&format!(
             "[{name}] prefill {prefix} tokens {prefill:.3} s ({:.0} tok/s) = x{:.2} the compute floor {prefill_floor:.3} s\n",
             prefix as f64 / prefill,
@@ -59,9 +59,15 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         let steps_line: Vec<String> = cached.iter().enumerate().map(|(i, (f, a))| if i == 0 { format!("{}: -/{a:.4}", i + 1) } else { format!("{}: {f:.4}/{a:.4}", i + 1) }).collect();
         out.push_str(&format!("[{name}] per step frame/action pass (s): {}\n", steps_line.join("  ")));
         let (fp, ap) = mean_passes(&cached);
-        let step_floor = 2.0 * weights.streamed as f64 * dtype.size_in_bytes() as f64 / (bandwidth * 1e9);
+        // A pass reads every streamed weight once; the 30-row frame pass may be compute-bound
+        // instead (its linears and its attention over the cache, at the measured 30-row rate).
+        let read = weights.streamed as f64 * dtype.size_in_bytes() as f64 / (bandwidth * 1e9);
+        let (h, layers) = (cfg.phi.hidden_size as f64, cfg.phi.num_hidden_layers as f64);
+        let frame_flops = 2.0 * 30.0 * weights.linear as f64 + 4.0 * 30.0 * kv as f64 * h * layers;
+        let frame_compute = frame_flops / (matmul_gflops(30, cfg.phi.hidden_size, cfg.phi.intermediate_size, dtype)? * 1e9);
+        let step_floor = frame_compute.max(read) + read;
         out.push_str(&format!(
-            "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the memory floor {step_floor:.4} s; final KV {kv}\n",
+            "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the step floor {step_floor:.4} s (frame pass max(compute {frame_compute:.4}, read {read:.4}) + action pass read); final KV {kv}\n",
             fp + ap,
             33.0 / (fp + ap),
             (fp + ap) / step_floor
@@ -211,15 +217,22 @@ fn read_bandwidth_gbs(threads: usize) -> f64 {
 }
 
 /// Best of 3 (m x k) @ (k x n) candle matmuls in `dtype`, in GFLOP/s.
+/// The best of the model's matmul paths at (m, k) · (k, n): candle's gemm, and the small-M / AMX
+/// kernel where it takes the shape (for bf16 on an AMX CPU it does at any row count).
 fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
     let dev = candle_core::Device::Cpu;
     let a = candle_core::Tensor::randn(0f32, 1.0, (m, k), &dev)?.to_dtype(dtype)?;
-    let b = candle_core::Tensor::randn(0f32, 1.0, (k, n), &dev)?.to_dtype(dtype)?;
+    let w = candle_core::Tensor::randn(0f32, 1.0, (n, k), &dev)?.to_dtype(dtype)?;
+    let wt = w.t()?.contiguous()?;
     let mut best = 0f64;
     for _ in 0..3 {
         let t = Instant::now();
-        std::hint::black_box(a.matmul(&b)?);
+        std::hint::black_box(a.matmul(&wt)?);
         best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
+        let t = Instant::now();
+        if std::hint::black_box(uniworld_model::small_m::matmul_t(&a, &w)?).is_some() {
+            best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
+        }
     }
     Ok(best)
 }
