@@ -36,19 +36,22 @@ fn tiny_inputs(cfg: &Config) -> (uniworld_model::vla::sequence::Sequence, Tensor
     (seq, ids, ego)
 }
 
+/// Every frame-action pair of one rollout.
+fn all_steps(model: &uniworld_model::vla::UniWorldVla, seq: &uniworld_model::vla::sequence::Sequence, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Vec<uniworld_model::vla::rollout::StepOutput> {
+    let mut r = Rollout::prefill(model, seq, ids, ego, opts).unwrap();
+    let mut out = vec![];
+    while !r.is_done() {
+        out.push(r.step().unwrap());
+    }
+    out
+}
+
 #[test]
 fn kv_cache_rollout_equals_full_recompute() {
     let cfg = Config::tiny();
     let model = load_model_from(random_weights(&cfg), "mem".as_ref(), &cfg, DType::F32, &Device::Cpu).unwrap();
     let (seq, ids, ego) = tiny_inputs(&cfg);
-    let run = |no_cache: bool| {
-        let mut r = Rollout::prefill(&model, &seq, &ids, &ego, RolloutOptions { no_cache, ..Default::default() }).unwrap();
-        let mut out = vec![];
-        while !r.is_done() {
-            out.push(r.step().unwrap());
-        }
-        out
-    };
+    let run = |no_cache: bool| all_steps(&model, &seq, &ids, &ego, RolloutOptions { no_cache, ..Default::default() });
     let (cached, full) = (run(false), run(true));
     assert_eq!(cached.len(), 8);
     let distinct: std::collections::HashSet<_> = cached.iter().map(|s| s.waypoints[0][0].to_bits()).collect();
@@ -212,14 +215,7 @@ fn a_huge_copy_bonus_repeats_the_current_frame_and_argmax_is_the_default() {
     let cfg = Config::tiny();
     let model = load_model_from(random_weights(&cfg), "mem".as_ref(), &cfg, DType::F32, &Device::Cpu).unwrap();
     let (seq, ids, ego) = tiny_inputs(&cfg);
-    let run = |frame_decode: FrameDecode| {
-        let mut r = Rollout::prefill(&model, &seq, &ids, &ego, RolloutOptions { frame_decode, ..Default::default() }).unwrap();
-        let mut out = vec![];
-        while !r.is_done() {
-            out.push(r.step().unwrap());
-        }
-        out
-    };
+    let run = |frame_decode: FrameDecode| all_steps(&model, &seq, &ids, &ego, RolloutOptions { frame_decode, ..Default::default() });
     let current: Vec<u32> = ids.narrow(1, seq.prefix_len() - 30, 30).unwrap().to_vec2::<u32>().unwrap().remove(0);
     let copies = run(FrameDecode::Unweighted { alpha: 1e30, beta: 1.0 });
     assert!(copies.iter().all(|s| s.frame_ids[0] == current), "every predicted frame is the current one");
