@@ -406,10 +406,25 @@ fn run_eval(a: EvalArgs) -> Result<()> {
             _ => vec![random()],
         }
     } else {
-        a.checkpoint.iter().map(|c| match c {
+        let mut v: Vec<(String, Option<PathBuf>)> = a.checkpoint.iter().map(|c| match c {
             CheckpointArg::Random => random(),
             CheckpointArg::File(p) => named(p.clone()),
-        }).collect()
+        }).collect();
+        // Rows are keyed by label: two files with one stem (a/m.safetensors, b/m.safetensors)
+        // are labelled by their whole paths instead of merging into one row.
+        let labels: Vec<String> = v.iter().map(|(l, _)| l.clone()).collect();
+        for (label, path) in v.iter_mut() {
+            if labels.iter().filter(|l| *l == label).count() > 1 {
+                match path {
+                    Some(p) => *label = p.display().to_string(),
+                    None => bail!("--checkpoint random given twice: the rows would be the same"),
+                }
+            }
+        }
+        if let Some(dup) = v.iter().enumerate().find_map(|(i, (l, _))| v[..i].iter().any(|(m, _)| m == l).then(|| l.clone())) {
+            bail!("--checkpoint {dup} given twice");
+        }
+        v
     };
     let sources: Vec<Result<PathBuf, u64>> = match &a.scenes {
         Some(dir) if dir.join("scene.json").exists() => vec![Ok(dir.clone())],

@@ -126,3 +126,20 @@ fn eval_with_i3d_weights_reports_fvd_on_400_features_and_names_a_bad_file() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("bad.safetensors"), "{err}");
 }
+
+#[test]
+fn checkpoints_with_one_file_name_get_their_own_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/small-nodepth.safetensors");
+    let other = dir.path().join("small-nodepth.safetensors");
+    std::fs::copy(&shipped, &other).unwrap();
+    let json = dir.path().join("r.json");
+    stdout_of(&["eval", "--seeds", "1000..1001", "--checkpoint", shipped.to_str().unwrap(), "--checkpoint", other.to_str().unwrap(), "--json", json.to_str().unwrap()]);
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows: Vec<(&str, usize)> = r["methods"].as_array().unwrap().iter().map(|m| (m["name"].as_str().unwrap(), m["scenes"].as_array().unwrap().len())).collect();
+    let model_rows: Vec<&(&str, usize)> = rows.iter().filter(|(n, _)| n.contains("small-nodepth")).collect();
+    assert_eq!(model_rows.len(), 2, "{rows:?}");
+    assert!(model_rows.iter().all(|(_, scenes)| *scenes == 1), "{rows:?}");
+    let o = uniworld().args(["eval", "--seeds", "1000..1001", "--checkpoint", shipped.to_str().unwrap(), "--checkpoint", shipped.to_str().unwrap()]).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("given twice"));
+}
