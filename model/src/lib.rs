@@ -2,6 +2,7 @@
 //! driving world, and the metrics used to score rollouts.
 
 pub mod amx;
+pub mod attention;
 pub mod depth;
 pub mod metrics;
 pub mod nn;

@@ -104,21 +104,32 @@ impl Attention {
             None => (k, v),
         };
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let scores = (q.matmul(&k.t()?)? * scale)?;
-        let scores = match mask {
-            Some(m) => scores.broadcast_add(m)?,
-            None => scores,
+        // An incremental pass sees every cached key (no mask) and, unless its attention is
+        // captured, goes through the fused kernel.
+        let fused = match (mask, capture) {
+            (None, Capture::None) => crate::attention::cached_attention(&q, &k, &v, scale as f32)?,
+            _ => None,
         };
-        let probs = crate::nn::softmax_last_dim(&scores)?;
-        let captured = match capture {
-            Capture::None => None,
-            Capture::Rows(rows) => {
-                let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), x.device())?;
-                Some(probs.index_select(&idx, 2)?.mean(1)?)
+        let (out, captured) = match fused {
+            Some(out) => (out, None),
+            None => {
+                let scores = (q.matmul(&k.t()?)? * scale)?;
+                let scores = match mask {
+                    Some(m) => scores.broadcast_add(m)?,
+                    None => scores,
+                };
+                let probs = crate::nn::softmax_last_dim(&scores)?;
+                let captured = match capture {
+                    Capture::None => None,
+                    Capture::Rows(rows) => {
+                        let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), x.device())?;
+                        Some(probs.index_select(&idx, 2)?.mean(1)?)
+                    }
+                };
+                (probs.matmul(&v)?, captured)
             }
         };
-        let out = probs.matmul(&v)?.to_dtype(in_dtype)?;
-        let out = out.transpose(1, 2)?.reshape((b, t, self.heads * self.head_dim))?;
+        let out = out.to_dtype(in_dtype)?.transpose(1, 2)?.reshape((b, t, self.heads * self.head_dim))?;
         Ok((self.dense.forward(&out)?, captured))
     }
 }
