@@ -182,8 +182,12 @@ unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: us
                 let (n_base, m_base) = (nb + dn * T, (mb + dm) * T);
                 for col in 0..T.min(m - m_base) {
                     let dst = out.0.add((m_base + col) * n + n_base);
-                    for r in 0..T {
-                        *dst.add(r) = bf16::from_f32(epi.apply(n_base + r, block[r * T + col]));
+                    if vector_epilogue() {
+                        epilogue16(block, col, epi, n_base, dst);
+                    } else {
+                        for r in 0..T {
+                            *dst.add(r) = bf16::from_f32(epi.apply(n_base + r, block[r * T + col]));
+                        }
                     }
                 }
             }
@@ -192,6 +196,32 @@ unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: us
         nb += if two_n { 2 * T } else { T };
     }
     asm!("tilerelease", options(nostack, nomem));
+}
+
+/// Whether the epilogue runs 16 lanes at a time (AVX-512F + AVX512-BF16, which every AMX CPU
+/// so far has); profiled, the scalar `tanh` of the fused gelu was ~8 % of a bf16 step.
+#[cfg(target_arch = "x86_64")]
+fn vector_epilogue() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16"))
+}
+
+/// Column `col` of a stored C tile (`block[r * T + col]`, r = output column n_base + r) through
+/// the epilogue (bias, then gelu, as `Epilogue::apply`), rounded to bf16 (nearest even) into
+/// `dst[0..16]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn epilogue16(block: &[f32; T * T], col: usize, epi: &Epilogue, n_base: usize, dst: *mut bf16) {
+    use std::arch::x86_64::*;
+    let idx = _mm512_add_epi32(_mm512_setr_epi32(0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240), _mm512_set1_epi32(col as i32));
+    let mut v = _mm512_i32gather_ps::<4>(idx, block.as_ptr());
+    if let Some(b) = epi.bias {
+        v = _mm512_add_ps(v, _mm512_loadu_ps(b.as_ptr().add(n_base)));
+    }
+    if epi.gelu {
+        v = crate::simd::x86::gelu(v);
+    }
+    _mm256_storeu_si256(dst as *mut __m256i, std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(v)));
 }
 
 #[cfg(not(target_arch = "x86_64"))]

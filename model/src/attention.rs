@@ -4,10 +4,10 @@
 //! Why: a 30-row frame pass over a ~1.7 k-token cache is 32 heads x 24 layers of two small
 //! products (30x64·64x1700 and 30x1700·1700x64). Through candle each is a packed gemm call plus
 //! a scalar-`exp` softmax over a materialised score tensor; profiled, that was ~18 % (gemm) +
-//! ~7 % (`expf`) of a bf16 step. Here one task per head keeps its scores in a reused buffer,
-//! takes 16 keys at a time against 8 queries in registers, exponentiates 16 lanes at once and
-//! accumulates `p·v` with 6 queries x (head_dim / 16) accumulators, reading K and V in place
-//! from the cache's strided view.
+//! ~7 % (`expf`) of a bf16 step. Here one task per head keeps its scores in a reused buffer
+//! (key-major, 16 queries per vector), exponentiates 16 lanes at once and accumulates `p·v`
+//! with 6 queries x (head_dim / 16) accumulators, reading K and V in place from the cache's
+//! strided view.
 
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -90,6 +90,7 @@ impl CustomOp3 for FusedAttention {
 }
 
 /// One head's operands: q (t, d) contiguous; k and v rows `j` at `j * stride`.
+#[derive(Clone, Copy)]
 struct Head<'a> {
     q: &'a [f32],
     k: &'a [f32],
@@ -105,74 +106,97 @@ struct Head<'a> {
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::Head;
+    use crate::simd::x86::exp_nonpositive;
     use std::arch::x86_64::*;
 
-    /// Queries per score block (8 accumulators) and per output block (6 x d/16 accumulators).
-    const QS: usize = 8;
+    /// Keys per score block (4 keys x `QV` query vectors of accumulators) and queries per
+    /// output block (6 x d/16 accumulators).
+    const KB: usize = 4;
     const QO: usize = 6;
 
+    /// Scores are kept transposed, sᵀ[j][i] (key-major, queries padded to `lanes`): a key's
+    /// score against 16 queries is one FMA per channel with the key's channel broadcast against
+    /// the pre-scaled, transposed queries, so no key is ever transposed, and the softmax runs
+    /// down the key axis with each lane a query (no horizontal reductions).
     #[target_feature(enable = "avx512f")]
     pub unsafe fn head(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
-        let (t, len, d) = (hd.t, hd.len, hd.d);
-        // Score rows padded to 16 keys, so blocks store whole vectors.
-        let row = len.div_ceil(16) * 16;
-        scores.clear();
-        scores.resize(t * row, 0.0);
-        let mut kt = [0f32; 64 * 16];
-        for j0 in (0..len).step_by(16) {
-            let n = (len - j0).min(16);
-            // K block transposed: kt[c * 16 + j] = k[j0 + j][c] (missing keys stay 0).
-            for j in 0..16 {
-                for c in 0..d {
-                    kt[c * 16 + j] = if j < n { *hd.k.get_unchecked((j0 + j) * hd.k_stride + c) } else { 0.0 };
+        match hd.t.div_ceil(16) {
+            1 => head_for::<1>(hd, scores, out),
+            _ => {
+                // Query groups of 32: scores and outputs per group.
+                for i0 in (0..hd.t).step_by(32) {
+                    let t = (hd.t - i0).min(32);
+                    let sub = Head { q: &hd.q[i0 * hd.d..(i0 + t) * hd.d], t, ..*hd };
+                    head_for::<2>(&sub, scores, &mut out[i0 * hd.d..(i0 + t) * hd.d]);
                 }
             }
-            for i0 in (0..t).step_by(QS) {
-                let m = (t - i0).min(QS);
-                let mut acc = [_mm512_setzero_ps(); QS];
-                for c in 0..d {
-                    let kc = _mm512_loadu_ps(kt.as_ptr().add(c * 16));
-                    for (i, a) in acc.iter_mut().enumerate().take(m) {
-                        *a = _mm512_fmadd_ps(_mm512_set1_ps(*hd.q.get_unchecked((i0 + i) * d + c)), kc, *a);
-                    }
-                }
-                let scale = _mm512_set1_ps(hd.scale);
-                for (i, a) in acc.iter().enumerate().take(m) {
-                    _mm512_storeu_ps(scores.as_mut_ptr().add((i0 + i) * row + j0), _mm512_mul_ps(*a, scale));
-                }
-            }
-        }
-        // Softmax numerators in place (padding keys -> 0) and each row's 1 / sum.
-        let mut inv_sum = vec![0f32; t];
-        let tail = if len % 16 == 0 { 0xffff } else { (1u32 << (len % 16)) as u16 - 1 };
-        for (i, inv) in inv_sum.iter_mut().enumerate() {
-            let s = &mut scores[i * row..(i + 1) * row];
-            let blocks = row / 16;
-            let mask_of = |b: usize| if b + 1 == blocks { tail } else { 0xffff };
-            let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
-            for b in 0..blocks {
-                mx = _mm512_mask_max_ps(mx, mask_of(b), mx, _mm512_loadu_ps(s.as_ptr().add(b * 16)));
-            }
-            let mx = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
-            let mut sum = _mm512_setzero_ps();
-            for b in 0..blocks {
-                let p = _mm512_maskz_mov_ps(mask_of(b), exp_nonpositive(_mm512_sub_ps(_mm512_loadu_ps(s.as_ptr().add(b * 16)), mx)));
-                _mm512_storeu_ps(s.as_mut_ptr().add(b * 16), p);
-                sum = _mm512_add_ps(sum, p);
-            }
-            *inv = 1.0 / _mm512_reduce_add_ps(sum);
-        }
-        match d / 16 {
-            1 => weighted_values::<1>(hd, scores, row, &inv_sum, out),
-            2 => weighted_values::<2>(hd, scores, row, &inv_sum, out),
-            3 => weighted_values::<3>(hd, scores, row, &inv_sum, out),
-            _ => weighted_values::<4>(hd, scores, row, &inv_sum, out),
         }
     }
 
-    /// out[i] = Σ_j p[i][j] · v[j] / Σ_j p[i][j], 6 queries at a time over every key.
     #[target_feature(enable = "avx512f")]
-    unsafe fn weighted_values<const NV: usize>(hd: &Head, p: &[f32], row: usize, inv_sum: &[f32], out: &mut [f32]) {
+    unsafe fn head_for<const QV: usize>(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
+        let (t, len, d) = (hd.t, hd.len, hd.d);
+        let lanes = QV * 16;
+        // qt[c][i] = q[i][c] · scale, zero for padding queries.
+        let mut qt = [0f32; 64 * 32];
+        for i in 0..t {
+            for c in 0..d {
+                qt[c * lanes + i] = hd.q[i * d + c] * hd.scale;
+            }
+        }
+        scores.clear();
+        scores.resize(len * lanes, 0.0);
+        let s = scores.as_mut_ptr();
+        let mut j = 0;
+        while j < len {
+            let n = (len - j).min(KB);
+            let mut acc = [[_mm512_setzero_ps(); QV]; KB];
+            for c in 0..d {
+                let qv: [__m512; QV] = std::array::from_fn(|v| _mm512_loadu_ps(qt.as_ptr().add(c * lanes + v * 16)));
+                for (u, a) in acc.iter_mut().enumerate().take(n) {
+                    let kc = _mm512_set1_ps(*hd.k.get_unchecked((j + u) * hd.k_stride + c));
+                    for v in 0..QV {
+                        a[v] = _mm512_fmadd_ps(qv[v], kc, a[v]);
+                    }
+                }
+            }
+            for (u, a) in acc.iter().enumerate().take(n) {
+                for (v, av) in a.iter().enumerate() {
+                    _mm512_storeu_ps(s.add((j + u) * lanes + v * 16), *av);
+                }
+            }
+            j += n;
+        }
+        // Softmax numerators down the key axis, each lane one query.
+        let mut mx = [_mm512_set1_ps(f32::NEG_INFINITY); QV];
+        for j in 0..len {
+            for (v, m) in mx.iter_mut().enumerate() {
+                *m = _mm512_max_ps(*m, _mm512_loadu_ps(s.add(j * lanes + v * 16)));
+            }
+        }
+        let mut sum = [_mm512_setzero_ps(); QV];
+        for j in 0..len {
+            for v in 0..QV {
+                let p = exp_nonpositive(_mm512_sub_ps(_mm512_loadu_ps(s.add(j * lanes + v * 16)), mx[v]));
+                _mm512_storeu_ps(s.add(j * lanes + v * 16), p);
+                sum[v] = _mm512_add_ps(sum[v], p);
+            }
+        }
+        let mut inv_sum = [0f32; 32];
+        for (v, sv) in sum.iter().enumerate() {
+            _mm512_storeu_ps(inv_sum.as_mut_ptr().add(v * 16), _mm512_div_ps(_mm512_set1_ps(1.0), *sv));
+        }
+        match d / 16 {
+            1 => weighted_values::<1>(hd, scores, lanes, &inv_sum, out),
+            2 => weighted_values::<2>(hd, scores, lanes, &inv_sum, out),
+            3 => weighted_values::<3>(hd, scores, lanes, &inv_sum, out),
+            _ => weighted_values::<4>(hd, scores, lanes, &inv_sum, out),
+        }
+    }
+
+    /// out[i] = Σ_j p[j][i] · v[j] / Σ_j p[j][i], 6 queries at a time over every key.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn weighted_values<const NV: usize>(hd: &Head, p: &[f32], lanes: usize, inv_sum: &[f32], out: &mut [f32]) {
         let d = NV * 16;
         for i0 in (0..hd.t).step_by(QO) {
             let m = (hd.t - i0).min(QO);
@@ -181,7 +205,7 @@ mod x86 {
                 let vr = hd.v.as_ptr().add(j * hd.v_stride);
                 let vv: [__m512; NV] = std::array::from_fn(|n| _mm512_loadu_ps(vr.add(n * 16)));
                 for (i, a) in acc.iter_mut().enumerate().take(m) {
-                    let w = _mm512_set1_ps(*p.get_unchecked((i0 + i) * row + j));
+                    let w = _mm512_set1_ps(*p.get_unchecked(j * lanes + i0 + i));
                     for n in 0..NV {
                         a[n] = _mm512_fmadd_ps(w, vv[n], a[n]);
                     }
@@ -191,47 +215,6 @@ mod x86 {
                 let s = _mm512_set1_ps(inv_sum[i0 + i]);
                 for (n, an) in a.iter().enumerate() {
                     _mm512_storeu_ps(out.as_mut_ptr().add((i0 + i) * d + n * 16), _mm512_mul_ps(*an, s));
-                }
-            }
-        }
-    }
-
-    /// e^x for x <= 0 (16 lanes): x = n·ln2 + r, |r| <= ln2/2, e^r by Cephes' expf polynomial,
-    /// scaled by 2^n; below -87.3 it flushes to 0 as expf does (within an ulp or two of libm).
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::excessive_precision)]
-    unsafe fn exp_nonpositive(x: __m512) -> __m512 {
-        let underflow = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(-87.336_54));
-        let x = _mm512_max_ps(x, _mm512_set1_ps(-87.336_54));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_375), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
-        let mut y = _mm512_set1_ps(1.987_569_150_0e-4);
-        for c in [1.398_199_950_7e-3, 8.333_451_907_3e-3, 4.166_579_589_4e-2, 1.666_666_545_9e-1, 5.000_000_120_1e-1] {
-            y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(c));
-        }
-        let y = _mm512_fmadd_ps(_mm512_mul_ps(y, r), r, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
-        _mm512_maskz_mov_ps(!underflow, _mm512_scalef_ps(y, n))
-    }
-
-    #[cfg(test)]
-    mod tests {
-        #[test]
-        fn vector_exp_is_within_two_ulp_of_libm() {
-            if !std::is_x86_feature_detected!("avx512f") {
-                return;
-            }
-            let xs: Vec<f32> = (0..=20000).map(|i| -90.0 * i as f32 / 20000.0).chain([0.0, -1e-30, -0.5, -87.3, -88.0, f32::NEG_INFINITY]).collect();
-            for chunk in xs.chunks(16) {
-                let mut buf = [0f32; 16];
-                buf[..chunk.len()].copy_from_slice(chunk);
-                let mut got = [0f32; 16];
-                // SAFETY: AVX-512F checked above; 16-element buffers.
-                unsafe { std::arch::x86_64::_mm512_storeu_ps(got.as_mut_ptr(), super::exp_nonpositive(std::arch::x86_64::_mm512_loadu_ps(buf.as_ptr()))) };
-                for (x, g) in chunk.iter().zip(got) {
-                    let want = x.exp();
-                    let ulp = (want.to_bits() as i64 - g.to_bits() as i64).abs();
-                    assert!(ulp <= 2 || (want < 1e-37 && g < 1e-37), "exp({x}) = {g}, libm {want} ({ulp} ulp)");
                 }
             }
         }
@@ -255,7 +238,7 @@ mod tests {
             return;
         }
         let dev = Device::Cpu;
-        for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32)] {
+        for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16)] {
             let q = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
             // K and V as the KV cache returns them: the first `len` rows of a longer buffer.
             let k = Tensor::randn(0f32, 1.0, (b, h, len + 5, d), &dev).unwrap().narrow(2, 0, len).unwrap();

@@ -7,6 +7,7 @@ pub mod depth;
 pub mod metrics;
 pub mod nn;
 pub mod parity;
+pub mod simd;
 pub mod small_m;
 pub mod weights;
 pub mod tokenizer;
