@@ -19,10 +19,11 @@ pub fn set_enabled(on: bool) {
     ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// `softmax(q·kᵀ·scale)·v` for q (B, H, T, D) and k, v (B, H, L, D) in f32, or `None` where
-/// the kernel does not apply (switched off, no AVX-512F, gradients tracked, not CPU/f32,
-/// head_dim not one of 16/32/48/64, or k/v rows not contiguous).
-pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32) -> Result<Option<Tensor>> {
+/// `softmax(q·kᵀ·scale + mask)·v` for q (B, H, T, D) and k, v (B, H, L, D) in f32, where query
+/// i sees keys `0..limits[i]` (`None`: every key), or `None` where the kernel does not apply
+/// (switched off, no AVX-512F, gradients tracked, not CPU/f32, head_dim not one of
+/// 16/32/48/64, k/v rows not contiguous, limits not one per query in 1..=L).
+pub fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
     let applies = ENABLED.load(std::sync::atomic::Ordering::Relaxed)
         && avx512()
         && [q, k, v].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.rank() == 4)
@@ -32,12 +33,34 @@ pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32) -> Resul
         && k.dims()[..2] == q.dims()[..2]
         && k.dim(2)? > 0
         && k.layout().stride()[3] == 1
-        && v.layout().stride()[3] == 1;
+        && v.layout().stride()[3] == 1
+        && limits.is_none_or(|l| l.len() == q.dim(2).unwrap_or(0) && l.iter().all(|&n| n >= 1 && n as usize <= k.dim(2).unwrap_or(0)));
     if !applies {
         return Ok(None);
     }
     let q = q.contiguous()?;
-    q.apply_op3_no_bwd(k, v, &FusedAttention { scale }).map(Some)
+    q.apply_op3_no_bwd(k, v, &FusedAttention { scale, limits: limits.map(|l| l.to_vec()) }).map(Some)
+}
+
+/// The additive mask (…, T, L) as per-query key limits, when every row allows exactly a prefix
+/// of the keys (0 on `0..limit`, blocked after): what the omni-attention mask is (causal
+/// across segments, a segment sees up to its end, spec §4.1). `None` for any other mask.
+pub fn key_limits(mask: &Tensor) -> Result<Option<Vec<u32>>> {
+    if mask.rank() < 2 || mask.dims()[..mask.rank() - 2].iter().any(|&d| d != 1) {
+        return Ok(None);
+    }
+    let (t, l) = (mask.dim(mask.rank() - 2)?, mask.dim(mask.rank() - 1)?);
+    let rows = mask.reshape((t, l))?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+    let mut limits = Vec::with_capacity(rows.len());
+    for row in &rows {
+        let allowed = row.iter().take_while(|&&v| v == 0.0).count();
+        // Blocked: at most -1e18, so e^(s - max) is exactly 0 in f32 either way.
+        if allowed == 0 || row[allowed..].iter().any(|&v| v > -1e18) {
+            return Ok(None);
+        }
+        limits.push(allowed as u32);
+    }
+    Ok(Some(limits))
 }
 
 fn avx512() -> bool {
@@ -52,6 +75,7 @@ fn avx512() -> bool {
 
 struct FusedAttention {
     scale: f32,
+    limits: Option<Vec<u32>>,
 }
 
 /// Where head (b, h) of a (B, H, L, D) layout starts, and its row stride.
@@ -77,7 +101,7 @@ impl CustomOp3 for FusedAttention {
             let (bi, hi) = (bh / h, bh % h);
             let (k0, ks) = head_view(kl, bi, hi);
             let (v0, vs) = head_view(vl, bi, hi);
-            let head = Head { q: &q[bh * t * d..(bh + 1) * t * d], k: &k[k0..], k_stride: ks, v: &v[v0..], v_stride: vs, t, len, d, scale: self.scale };
+            let head = Head { q: &q[bh * t * d..(bh + 1) * t * d], k: &k[k0..], k_stride: ks, v: &v[v0..], v_stride: vs, t, len, d, scale: self.scale, limits: self.limits.as_deref() };
             // SAFETY: `cached_attention` checked AVX-512F and d in {16, 32, 48, 64}; every index
             // is within the (t, d) query block and the (len, d) strided key/value views.
             #[cfg(target_arch = "x86_64")]
@@ -101,6 +125,8 @@ struct Head<'a> {
     len: usize,
     d: usize,
     scale: f32,
+    /// Per query, how many keys it sees (`None`: all `len`).
+    limits: Option<&'a [u32]>,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -126,7 +152,7 @@ mod x86 {
                 // Query groups of 32: scores and outputs per group.
                 for i0 in (0..hd.t).step_by(32) {
                     let t = (hd.t - i0).min(32);
-                    let sub = Head { q: &hd.q[i0 * hd.d..(i0 + t) * hd.d], t, ..*hd };
+                    let sub = Head { q: &hd.q[i0 * hd.d..(i0 + t) * hd.d], t, limits: hd.limits.map(|l| &l[i0..i0 + t]), ..*hd };
                     head_for::<2>(&sub, scores, &mut out[i0 * hd.d..(i0 + t) * hd.d]);
                 }
             }
@@ -144,12 +170,25 @@ mod x86 {
                 qt[c * lanes + i] = hd.q[i * d + c] * hd.scale;
             }
         }
+        // Keys any query of this group sees; past a query's own limit its scores are -inf.
+        let seen = hd.limits.map_or(len, |l| l.iter().max().map_or(len, |&m| m as usize));
+        let lane_limits: Option<[__m512i; QV]> = hd.limits.map(|l| {
+            let mut padded = [len as i32; 32];
+            for (p, &n) in padded.iter_mut().zip(l) {
+                *p = n as i32;
+            }
+            std::array::from_fn(|v| _mm512_loadu_si512(padded.as_ptr().add(v * 16) as *const _))
+        });
+        let masked = |j: usize, v: usize, x: __m512| match &lane_limits {
+            Some(lim) => _mm512_mask_mov_ps(_mm512_set1_ps(f32::NEG_INFINITY), _mm512_cmplt_epi32_mask(_mm512_set1_epi32(j as i32), lim[v]), x),
+            None => x,
+        };
         scores.clear();
-        scores.resize(len * lanes, 0.0);
+        scores.resize(seen * lanes, 0.0);
         let s = scores.as_mut_ptr();
         let mut j = 0;
-        while j < len {
-            let n = (len - j).min(KB);
+        while j < seen {
+            let n = (seen - j).min(KB);
             let mut acc = [[_mm512_setzero_ps(); QV]; KB];
             for c in 0..d {
                 let qv: [__m512; QV] = std::array::from_fn(|v| _mm512_loadu_ps(qt.as_ptr().add(c * lanes + v * 16)));
@@ -169,15 +208,15 @@ mod x86 {
         }
         // Softmax numerators down the key axis, each lane one query.
         let mut mx = [_mm512_set1_ps(f32::NEG_INFINITY); QV];
-        for j in 0..len {
+        for j in 0..seen {
             for (v, m) in mx.iter_mut().enumerate() {
-                *m = _mm512_max_ps(*m, _mm512_loadu_ps(s.add(j * lanes + v * 16)));
+                *m = _mm512_max_ps(*m, masked(j, v, _mm512_loadu_ps(s.add(j * lanes + v * 16))));
             }
         }
         let mut sum = [_mm512_setzero_ps(); QV];
-        for j in 0..len {
+        for j in 0..seen {
             for v in 0..QV {
-                let p = exp_nonpositive(_mm512_sub_ps(_mm512_loadu_ps(s.add(j * lanes + v * 16)), mx[v]));
+                let p = exp_nonpositive(_mm512_sub_ps(masked(j, v, _mm512_loadu_ps(s.add(j * lanes + v * 16))), mx[v]));
                 _mm512_storeu_ps(s.add(j * lanes + v * 16), p);
                 sum[v] = _mm512_add_ps(sum[v], p);
             }
@@ -187,21 +226,21 @@ mod x86 {
             _mm512_storeu_ps(inv_sum.as_mut_ptr().add(v * 16), _mm512_div_ps(_mm512_set1_ps(1.0), *sv));
         }
         match d / 16 {
-            1 => weighted_values::<1>(hd, scores, lanes, &inv_sum, out),
-            2 => weighted_values::<2>(hd, scores, lanes, &inv_sum, out),
-            3 => weighted_values::<3>(hd, scores, lanes, &inv_sum, out),
-            _ => weighted_values::<4>(hd, scores, lanes, &inv_sum, out),
+            1 => weighted_values::<1>(hd, scores, seen, lanes, &inv_sum, out),
+            2 => weighted_values::<2>(hd, scores, seen, lanes, &inv_sum, out),
+            3 => weighted_values::<3>(hd, scores, seen, lanes, &inv_sum, out),
+            _ => weighted_values::<4>(hd, scores, seen, lanes, &inv_sum, out),
         }
     }
 
-    /// out[i] = Σ_j p[j][i] · v[j] / Σ_j p[j][i], 6 queries at a time over every key.
+    /// out[i] = Σ_j p[j][i] · v[j] / Σ_j p[j][i], 6 queries at a time over keys 0..seen.
     #[target_feature(enable = "avx512f")]
-    unsafe fn weighted_values<const NV: usize>(hd: &Head, p: &[f32], lanes: usize, inv_sum: &[f32], out: &mut [f32]) {
+    unsafe fn weighted_values<const NV: usize>(hd: &Head, p: &[f32], seen: usize, lanes: usize, inv_sum: &[f32], out: &mut [f32]) {
         let d = NV * 16;
         for i0 in (0..hd.t).step_by(QO) {
             let m = (hd.t - i0).min(QO);
             let mut acc = [[_mm512_setzero_ps(); NV]; QO];
-            for j in 0..hd.len {
+            for j in 0..seen {
                 let vr = hd.v.as_ptr().add(j * hd.v_stride);
                 let vv: [__m512; NV] = std::array::from_fn(|n| _mm512_loadu_ps(vr.add(n * 16)));
                 for (i, a) in acc.iter_mut().enumerate().take(m) {
@@ -244,7 +283,7 @@ mod tests {
             let k = Tensor::randn(0f32, 1.0, (b, h, len + 5, d), &dev).unwrap().narrow(2, 0, len).unwrap();
             let v = Tensor::randn(0f32, 1.0, (b, h, len + 5, d), &dev).unwrap().narrow(2, 0, len).unwrap();
             let scale = 3.0 / (d as f64).sqrt(); // peaky rows too
-            let got = cached_attention(&q, &k, &v, scale as f32).unwrap().expect("the kernel applies");
+            let got = fused_attention(&q, &k, &v, scale as f32, None).unwrap().expect("the kernel applies");
             let want = reference(&q, &k, &v, scale);
             let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
             assert!(err < 2e-5, "(b {b}, h {h}, t {t}, len {len}, d {d}): max |diff| {err}");
@@ -260,13 +299,50 @@ mod tests {
         let q = (Tensor::randn(0f32, 1.0, (1, 1, 4, 16), &dev).unwrap() * 1e3).unwrap();
         let k = Tensor::randn(0f32, 1.0, (1, 1, 40, 16), &dev).unwrap();
         let v = Tensor::randn(0f32, 1.0, (1, 1, 40, 16), &dev).unwrap();
-        let got = cached_attention(&q, &k, &v, 1.0).unwrap().unwrap();
+        let got = fused_attention(&q, &k, &v, 1.0, None).unwrap().unwrap();
         let want = reference(&q, &k, &v, 1.0);
         let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
         assert!(err < 1e-4, "one-hot rows: {err}");
         let odd = Tensor::zeros((1, 1, 2, 24), DType::F32, &dev).unwrap();
-        assert!(cached_attention(&odd, &odd, &odd, 1.0).unwrap().is_none(), "head_dim 24 is left to candle");
+        assert!(fused_attention(&odd, &odd, &odd, 1.0, None).unwrap().is_none(), "head_dim 24 is left to candle");
         let half = q.to_dtype(DType::BF16).unwrap();
-        assert!(cached_attention(&half, &half, &half, 1.0).unwrap().is_none(), "bf16 is left to candle");
+        assert!(fused_attention(&half, &half, &half, 1.0, None).unwrap().is_none(), "bf16 is left to candle");
+    }
+
+    #[test]
+    fn prefix_masks_become_key_limits_and_match_candle_with_the_mask() {
+        let dev = Device::Cpu;
+        let blocked = crate::vla::mask::BLOCKED;
+        let mask_of = |limits: &[usize], len: usize| {
+            let v: Vec<f32> = limits.iter().flat_map(|&n| (0..len).map(move |j| if j < n { 0.0 } else { blocked })).collect();
+            Tensor::from_vec(v, (1, 1, limits.len(), len), &dev).unwrap()
+        };
+        // Causal rows, one "segment" (rows 3..6 see up to key 6) and the last rows seeing all.
+        let len = 70;
+        let limits: Vec<usize> = (0..40).map(|i| if (3..6).contains(&i) { 6 } else if i >= 37 { len } else { i + 1 }).collect();
+        let mask = mask_of(&limits, len);
+        let got = key_limits(&mask).unwrap().expect("a prefix mask");
+        assert_eq!(got, limits.iter().map(|&n| n as u32).collect::<Vec<_>>());
+        // A hole, a fully blocked row, or a partial value is not a prefix mask.
+        let mut holed = mask.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        holed[5 * len + 1] = blocked;
+        assert!(key_limits(&Tensor::from_vec(holed, (1, 1, 40, len), &dev).unwrap()).unwrap().is_none());
+        assert!(key_limits(&mask_of(&[3, 0], len)).unwrap().is_none());
+        assert!(key_limits(&(mask.clone() * 0.5).unwrap().affine(1.0, -1.0).unwrap()).unwrap().is_none());
+        if !avx512() {
+            return;
+        }
+        for d in [16, 64] {
+            let q = Tensor::randn(0f32, 1.0, (2, 3, 40, d), &dev).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (2, 3, len, d), &dev).unwrap();
+            let v = Tensor::randn(0f32, 1.0, (2, 3, len, d), &dev).unwrap();
+            let scale = 2.0 / (d as f64).sqrt();
+            let fused = fused_attention(&q, &k, &v, scale as f32, Some(&got)).unwrap().expect("the kernel applies");
+            let s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap().broadcast_add(&mask).unwrap();
+            let want = candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(&v).unwrap();
+            let err = (fused - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 2e-5, "d {d}: max |diff| {err}");
+        }
+        assert!(fused_attention(&Tensor::zeros((1, 1, 2, 16), DType::F32, &dev).unwrap(), &Tensor::zeros((1, 1, 4, 16), DType::F32, &dev).unwrap(), &Tensor::zeros((1, 1, 4, 16), DType::F32, &dev).unwrap(), 1.0, Some(&[1, 5])).unwrap().is_none(), "a limit past the keys is refused");
     }
 }

@@ -82,7 +82,9 @@ impl Attention {
         })
     }
 
-    fn forward(&self, x: &Tensor, pos: usize, mask: Option<&Tensor>, rotary: &Rotary, cache: Option<&mut KvCache>, capture: Capture) -> Result<(Tensor, Option<Tensor>)> {
+    /// `limits`: `mask` as per-query key limits (`attention::key_limits`), when it has that form.
+    #[allow(clippy::too_many_arguments)]
+    fn forward(&self, x: &Tensor, pos: usize, mask: Option<&Tensor>, limits: Option<&[u32]>, rotary: &Rotary, cache: Option<&mut KvCache>, capture: Capture) -> Result<(Tensor, Option<Tensor>)> {
         let (b, t, _) = x.dims3()?;
         let split = |y: Tensor, ln: &Option<LayerNorm>| -> Result<Tensor> {
             let y = y.reshape((b, t, self.heads, self.head_dim))?;
@@ -104,10 +106,12 @@ impl Attention {
             None => (k, v),
         };
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        // An incremental pass sees every cached key (no mask) and, unless its attention is
-        // captured, goes through the fused kernel.
-        let fused = match (mask, capture) {
-            (None, Capture::None) => crate::attention::cached_attention(&q, &k, &v, scale as f32)?,
+        // An incremental pass sees every cached key (no mask), the prefill a prefix of the keys
+        // per query (the omni-attention mask): both go through the fused kernel unless their
+        // attention is captured.
+        let fused = match (mask, limits, capture) {
+            (None, _, Capture::None) => crate::attention::fused_attention(&q, &k, &v, scale as f32, None)?,
+            (Some(_), Some(l), Capture::None) => crate::attention::fused_attention(&q, &k, &v, scale as f32, Some(l))?,
             _ => None,
         };
         let (out, captured) = match fused {
@@ -223,10 +227,15 @@ impl PhiModel {
         let pos = cache.as_ref().map(|c| c.len()).unwrap_or(0);
         let mut x = embeds.clone();
         let mut attention = Vec::new();
+        // Once per pass, not per layer (training keeps candle's differentiable path).
+        let limits = match mask {
+            Some(m) if !embeds.track_op() => crate::attention::key_limits(m)?,
+            _ => None,
+        };
         for (i, layer) in self.layers.iter().enumerate() {
             let h = layer.input_layernorm.forward(&x)?;
             let kv = cache.as_mut().map(|c| &mut c.layers[i]);
-            let (a, probs) = layer.self_attn.forward(&h, pos, mask, &self.rotary, kv, capture)?;
+            let (a, probs) = layer.self_attn.forward(&h, pos, mask, limits.as_deref(), &self.rotary, kv, capture)?;
             let m = layer.mlp.forward(&h)?;
             x = ((a + m)? + x)?;
             if let Some(p) = probs {
