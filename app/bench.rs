@@ -74,18 +74,21 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         ));
         if kernel_ab {
             // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
-            // limit), then with every matmul on candle's gemm.
+            // limit), with candle's attention instead of the fused kernel, then on candle alone.
             let mut variants = Vec::new();
             if dtype == DType::BF16 && uniworld_model::amx::available() {
-                variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", true, false));
+                variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", true, false, true));
             }
-            variants.push(("candle gemm only (small-m kernel and AMX off)", false, false));
-            for (label, small_m, amx) in variants {
+            variants.push(("fused attention off (candle's matmuls and softmax)", true, true, false));
+            variants.push(("candle only (small-m kernel, AMX and fused attention off)", false, false, false));
+            for (label, small_m, amx, attention) in variants {
                 uniworld_model::small_m::set_enabled(small_m);
                 uniworld_model::amx::set_enabled(amx);
+                uniworld_model::attention::set_enabled(attention);
                 let other = measure(false, steps);
                 uniworld_model::small_m::set_enabled(true);
                 uniworld_model::amx::set_enabled(true);
+                uniworld_model::attention::set_enabled(true);
                 let (o_prefill, o_steps, _) = other?;
                 let (o_fp, o_ap) = mean_passes(&o_steps);
                 out.push_str(&format!(

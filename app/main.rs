@@ -231,7 +231,8 @@ enum Command {
         /// small-M kernel, per dtype.
         #[arg(long)]
         matmul: bool,
-        /// Also time the steps with the small-M kernel off (candle's gemm for every matmul).
+        /// Also time the rollout with the model's kernels off, one at a time and all together:
+        /// AMX (bf16), the fused attention, everything (candle's gemm and ops only).
         #[arg(long)]
         kernel_ab: bool,
     },
