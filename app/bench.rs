@@ -21,12 +21,14 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
     let prefix = prep.sequence.prefix_len();
     let weights = WeightCount::of(cfg)?;
     let bandwidth = read_bandwidth_gbs(threads);
+    let fma_peak = uniworld_model::simd::fma_peak_gflops(threads);
     let mut out = format!(
-        "preset {} (hidden {}, {} layers, {:.1} M streamed parameters), {threads} threads; memory read {bandwidth:.1} GB/s (measured)\n",
+        "preset {} (hidden {}, {} layers, {:.1} M streamed parameters), {threads} threads; memory read {bandwidth:.1} GB/s; f32 FMA peak {} (measured)\n",
         cfg.name,
         cfg.phi.hidden_size,
         cfg.phi.num_hidden_layers,
-        weights.streamed as f64 / 1e6
+        weights.streamed as f64 / 1e6,
+        fma_peak.map_or("n/a (no AVX-512)".to_string(), |g| format!("{g:.0} GFLOP/s, all threads at once"))
     );
     for &dtype in dtypes {
         reset_peak_rss();
@@ -72,6 +74,17 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             33.0 / (fp + ap),
             (fp + ap) / step_floor
         ));
+        if let (DType::F32, Some(peak)) = (dtype, fma_peak) {
+            // What no f32 kernel can beat here: every FLOP at the FMA peak, every byte at the
+            // measured read bandwidth.
+            let (prefill_ceiling, frame_ceiling) = (weights.prefill_flops(cfg, prefix) / (peak * 1e9), frame_flops / (peak * 1e9));
+            let step_ceiling = frame_ceiling.max(read) + read;
+            out.push_str(&format!(
+                "[{name}] at the FMA peak: prefill >= {prefill_ceiling:.3} s (measured x{:.2}), step >= {step_ceiling:.4} s (frame pass max({frame_ceiling:.4}, read) + read; measured x{:.2})\n",
+                prefill / prefill_ceiling,
+                (fp + ap) / step_ceiling
+            ));
+        }
         if kernel_ab {
             // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
             // limit), with candle's attention instead of the fused kernel, then on candle alone.

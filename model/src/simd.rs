@@ -1,5 +1,5 @@
 //! AVX-512 elementwise functions the kernels share: e^x for x <= 0 (the softmax's numerators)
-//! and candle's tanh-approximation gelu.
+//! and candle's tanh-approximation gelu; and the FMA peak probe the benchmark reports.
 
 #[cfg(target_arch = "x86_64")]
 pub mod x86 {
@@ -41,6 +41,25 @@ pub mod x86 {
     pub fn gelu(v: __m512) -> __m512 {
         let inner = _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.79788456080286535587989211986876373), v), _mm512_fmadd_ps(_mm512_mul_ps(v, v), _mm512_set1_ps(0.044715), _mm512_set1_ps(1.0)));
         _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), v), _mm512_add_ps(_mm512_set1_ps(1.0), tanh(inner)))
+    }
+
+    /// Sustained f32 FMA throughput of the calling thread over `iters` rounds of 12 independent
+    /// zmm accumulators (enough to cover the FMA latency on two ports), in GFLOP/s.
+    #[target_feature(enable = "avx512f")]
+    pub fn fma_gflops(iters: usize) -> f64 {
+        let mut acc = [_mm512_set1_ps(0.0); 12];
+        let (a, b) = (_mm512_set1_ps(1.000001), _mm512_set1_ps(0.999999));
+        let start = std::time::Instant::now();
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm512_fmadd_ps(*v, a, b);
+            }
+        }
+        let secs = start.elapsed().as_secs_f64();
+        // Keep the sums alive.
+        let sink: f32 = acc.iter().map(|v| _mm512_reduce_add_ps(*v)).sum();
+        std::hint::black_box(sink);
+        iters as f64 * 12.0 * 32.0 / secs / 1e9
     }
 
     #[cfg(test)]
@@ -88,5 +107,27 @@ pub mod x86 {
                 assert!((g - want).abs() <= 2e-7 * (1.0 + want.abs()), "gelu({x}) = {g}, scalar {want}");
             }
         }
+    }
+}
+
+/// The f32 FMA peak of `threads` threads running at once (AVX-512; `None` without it), GFLOP/s:
+/// the compute ceiling a CPU kernel cannot pass. Two vCPUs may share one core's FMA units.
+pub fn fma_peak_gflops(threads: usize) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !is_x86_feature_detected!("avx512f") {
+            return None;
+        }
+        // SAFETY (in each thread): AVX-512F checked above.
+        let per_thread: Vec<f64> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads.max(1)).map(|_| s.spawn(|| unsafe { x86::fma_gflops(25_000_000) })).collect();
+            handles.into_iter().map(|h| h.join().expect("the FMA probe does not panic")).collect()
+        });
+        Some(per_thread.iter().sum())
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = threads;
+        None
     }
 }
