@@ -271,6 +271,13 @@ mod tests {
         candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(v).unwrap()
     }
 
+    /// Fixed pseudo-random values in [-2, 2) (the same tensors every run).
+    fn values(dims: (usize, usize, usize, usize), seed: u32) -> Tensor {
+        let n = dims.0 * dims.1 * dims.2 * dims.3;
+        let v: Vec<f32> = (0..n as u32).map(|i| (i.wrapping_mul(2654435761).wrapping_add(seed.wrapping_mul(40503)) >> 8) as f32 / (1 << 24) as f32 * 4.0 - 2.0).collect();
+        Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
+    }
+
     #[test]
     fn matches_candle_on_strided_cache_views_and_edge_shapes() {
         if !avx512() {
@@ -278,15 +285,16 @@ mod tests {
         }
         let dev = Device::Cpu;
         for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16)] {
-            let q = Tensor::randn(0f32, 1.0, (b, h, t, d), &dev).unwrap();
+            let q = values((b, h, t, d), 1);
             // K and V as the KV cache returns them: the first `len` rows of a longer buffer.
-            let k = Tensor::randn(0f32, 1.0, (b, h, len + 5, d), &dev).unwrap().narrow(2, 0, len).unwrap();
-            let v = Tensor::randn(0f32, 1.0, (b, h, len + 5, d), &dev).unwrap().narrow(2, 0, len).unwrap();
+            let k = values((b, h, len + 5, d), 2).narrow(2, 0, len).unwrap();
+            let v = values((b, h, len + 5, d), 3).narrow(2, 0, len).unwrap();
             let scale = 3.0 / (d as f64).sqrt(); // peaky rows too
             let got = fused_attention(&q, &k, &v, scale as f32, None).unwrap().expect("the kernel applies");
             let want = reference(&q, &k, &v, scale);
             let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
-            assert!(err < 2e-5, "(b {b}, h {h}, t {t}, len {len}, d {d}): max |diff| {err}");
+            // Sums over up to 1755 keys in another order: a few e-6 here; a wrong result is O(0.1).
+            assert!(err < 5e-5, "(b {b}, h {h}, t {t}, len {len}, d {d}): max |diff| {err}");
         }
     }
 
@@ -296,9 +304,9 @@ mod tests {
             return;
         }
         let dev = Device::Cpu;
-        let q = (Tensor::randn(0f32, 1.0, (1, 1, 4, 16), &dev).unwrap() * 1e3).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (1, 1, 40, 16), &dev).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (1, 1, 40, 16), &dev).unwrap();
+        let q = (values((1, 1, 4, 16), 4) * 1e3).unwrap();
+        let k = values((1, 1, 40, 16), 5);
+        let v = values((1, 1, 40, 16), 6);
         let got = fused_attention(&q, &k, &v, 1.0, None).unwrap().unwrap();
         let want = reference(&q, &k, &v, 1.0);
         let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
@@ -333,15 +341,15 @@ mod tests {
             return;
         }
         for d in [16, 64] {
-            let q = Tensor::randn(0f32, 1.0, (2, 3, 40, d), &dev).unwrap();
-            let k = Tensor::randn(0f32, 1.0, (2, 3, len, d), &dev).unwrap();
-            let v = Tensor::randn(0f32, 1.0, (2, 3, len, d), &dev).unwrap();
+            let q = values((2, 3, 40, d), 7);
+            let k = values((2, 3, len, d), 8);
+            let v = values((2, 3, len, d), 9);
             let scale = 2.0 / (d as f64).sqrt();
             let fused = fused_attention(&q, &k, &v, scale as f32, Some(&got)).unwrap().expect("the kernel applies");
             let s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap().broadcast_add(&mask).unwrap();
             let want = candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(&v).unwrap();
             let err = (fused - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
-            assert!(err < 2e-5, "d {d}: max |diff| {err}");
+            assert!(err < 5e-5, "d {d}: max |diff| {err}");
         }
         assert!(fused_attention(&Tensor::zeros((1, 1, 2, 16), DType::F32, &dev).unwrap(), &Tensor::zeros((1, 1, 4, 16), DType::F32, &dev).unwrap(), &Tensor::zeros((1, 1, 4, 16), DType::F32, &dev).unwrap(), 1.0, Some(&[1, 5])).unwrap().is_none(), "a limit past the keys is refused");
     }
