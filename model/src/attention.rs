@@ -1,5 +1,7 @@
-//! Fused attention for the step loop's incremental passes: `softmax(q·kᵀ·scale)·v` per head over
-//! the whole KV cache (no mask: a frame or action pass may attend to every cached key), f32.
+//! Fused attention, `softmax(q·kᵀ·scale)·v` per head in f32: for the step loop's incremental
+//! passes over the whole KV cache (no mask: a frame or action pass may attend to every cached
+//! key) and for the prefill, whose omni-attention mask lets each query see a prefix of the keys
+//! (`key_limits`).
 //!
 //! Why: a 30-row frame pass over a ~1.7 k-token cache is 32 heads x 24 layers of two small
 //! products (30x64·64x1700 and 30x1700·1700x64). Through candle each is a packed gemm call plus
@@ -102,7 +104,7 @@ impl CustomOp3 for FusedAttention {
             let (k0, ks) = head_view(kl, bi, hi);
             let (v0, vs) = head_view(vl, bi, hi);
             let head = Head { q: &q[bh * t * d..(bh + 1) * t * d], k: &k[k0..], k_stride: ks, v: &v[v0..], v_stride: vs, t, len, d, scale: self.scale, limits: self.limits.as_deref() };
-            // SAFETY: `cached_attention` checked AVX-512F and d in {16, 32, 48, 64}; every index
+            // SAFETY: `fused_attention` checked AVX-512F and d in {16, 32, 48, 64}; every index
             // is within the (t, d) query block and the (len, d) strided key/value views.
             #[cfg(target_arch = "x86_64")]
             unsafe {
