@@ -27,7 +27,7 @@ pub fn set_enabled(on: bool) {
 /// 16/32/48/64, k/v rows not contiguous, limits not one per query in 1..=L).
 pub fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
     let applies = ENABLED.load(std::sync::atomic::Ordering::Relaxed)
-        && avx512()
+        && crate::small_m::kernel_is_fast() // AVX-512F here
         && [q, k, v].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.rank() == 4)
         && matches!(q.dim(3)?, 16 | 32 | 48 | 64)
         && k.dims() == v.dims()
@@ -63,16 +63,6 @@ pub fn key_limits(mask: &Tensor) -> Result<Option<Vec<u32>>> {
         limits.push(allowed as u32);
     }
     Ok(Some(limits))
-}
-
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *HAS.get_or_init(|| is_x86_feature_detected!("avx512f"))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 struct FusedAttention {
@@ -282,7 +272,7 @@ mod tests {
 
     #[test]
     fn matches_candle_on_strided_cache_views_and_edge_shapes() {
-        if !avx512() {
+        if !crate::small_m::kernel_is_fast() {
             return;
         }
         let dev = Device::Cpu;
@@ -302,7 +292,7 @@ mod tests {
 
     #[test]
     fn huge_scores_stay_finite_and_other_shapes_fall_back() {
-        if !avx512() {
+        if !crate::small_m::kernel_is_fast() {
             return;
         }
         let dev = Device::Cpu;
@@ -339,7 +329,7 @@ mod tests {
         assert!(key_limits(&Tensor::from_vec(holed, (1, 1, 40, len), &dev).unwrap()).unwrap().is_none());
         assert!(key_limits(&mask_of(&[3, 0], len)).unwrap().is_none());
         assert!(key_limits(&(mask.clone() * 0.5).unwrap().affine(1.0, -1.0).unwrap()).unwrap().is_none());
-        if !avx512() {
+        if !crate::small_m::kernel_is_fast() {
             return;
         }
         for d in [16, 64] {

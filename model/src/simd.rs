@@ -115,8 +115,8 @@ pub mod x86 {
 pub fn fma_peak_gflops(threads: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
-        if !is_x86_feature_detected!("avx512f") {
-            return None;
+        if !crate::small_m::kernel_is_fast() {
+            return None; // no AVX-512F
         }
         // SAFETY (in each thread): AVX-512F checked above.
         let per_thread: Vec<f64> = std::thread::scope(|s| {

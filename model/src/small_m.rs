@@ -285,7 +285,8 @@ pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usi
     y
 }
 
-/// Whether the vector kernel runs here; elsewhere candle's gemm is faster than the portable loops.
+/// Whether this CPU has AVX-512F, which the vector kernels (this one, `attention`, `simd`) need;
+/// elsewhere candle's gemm is faster than the portable loops.
 pub fn kernel_is_fast() -> bool {
     #[cfg(target_arch = "x86_64")]
     {

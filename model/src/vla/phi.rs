@@ -107,11 +107,10 @@ impl Attention {
         };
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         // An incremental pass sees every cached key (no mask), the prefill a prefix of the keys
-        // per query (the omni-attention mask): both go through the fused kernel unless their
-        // attention is captured.
-        let fused = match (mask, limits, capture) {
-            (None, _, Capture::None) => crate::attention::fused_attention(&q, &k, &v, scale as f32, None)?,
-            (Some(_), Some(l), Capture::None) => crate::attention::fused_attention(&q, &k, &v, scale as f32, Some(l))?,
+        // per query (the omni-attention mask, as `limits`): both go through the fused kernel
+        // unless their attention is captured; any other mask stays on candle's path.
+        let fused = match capture {
+            Capture::None if mask.is_none() || limits.is_some() => crate::attention::fused_attention(&q, &k, &v, scale as f32, limits)?,
             _ => None,
         };
         let (out, captured) = match fused {
