@@ -41,8 +41,8 @@ impl std::str::FromStr for TokenizerChoice {
 /// Which context pair decodes predicted frame k (spec §7.6, §12).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DecodeContext {
-    /// As upstream's evaluation: the ground-truth context pair of second floor((k-1)/2),
-    /// future frames included.
+    /// As upstream's evaluation: the ground-truth context pair of the second the frame's slot
+    /// input lies in (scheme E's frame k: floor((k-1)/2)), future frames included.
     UpstreamEval,
     /// Only what the model saw: the pair (t-0.1, t) for every step.
     Causal,
@@ -56,20 +56,20 @@ impl DecodeContext {
         }
     }
 
-    /// The second whose context pair decodes predicted frame `step` (1-based).
-    fn pair_second(self, step: usize) -> usize {
+    /// The second whose context pair decodes the predicted frame at `tenths` after t.
+    fn pair_second(self, tenths: u32) -> usize {
         match self {
-            DecodeContext::UpstreamEval => decode_pair_second(step),
+            DecodeContext::UpstreamEval => decode_pair_second(tenths),
             DecodeContext::Causal => 0,
         }
     }
 }
 
 /// The context pair of second `s`, which must lie inside the scene.
-fn checked_pair(scene: &Scene, step: usize, s: usize) -> Result<[usize; 2]> {
+fn checked_pair(scene: &Scene, tenths: u32, s: usize) -> Result<[usize; 2]> {
     let pair = context_pair(scene.meta.current_frame, s);
     if pair[1] >= scene.frames.len() {
-        bail!("decoding frame {step} needs context frame {} but the scene has {} frames", pair[1], scene.frames.len());
+        bail!("decoding the frame at t+{:.1} s needs context frame {} but the scene has {} frames", tenths as f64 / 10.0, pair[1], scene.frames.len());
     }
     Ok(pair)
 }
@@ -192,13 +192,13 @@ impl FrameCodec {
         }
     }
 
-    /// Codes of ground-truth future frames: for each (k, s), frame t+0.5k tokenised with the
-    /// context pair of second s (spec §3.1: slot k and its label use pair floor(k/2)). The
-    /// placeholder tokenizer ignores the pair.
-    pub fn future_codes(&mut self, scene: &Scene, dynamic: &[RgbImage], cfg: &Config, frames: &[(usize, usize)]) -> Result<Vec<Vec<u32>>> {
+    /// Codes of ground-truth future frames: for each (τ, s), the frame τ tenths of a second
+    /// after t tokenised with the context pair of second s (spec §3.1: scheme E's slot k and its
+    /// label use pair floor(k/2)). The placeholder tokenizer ignores the pair.
+    pub fn future_codes(&mut self, scene: &Scene, dynamic: &[RgbImage], cfg: &Config, frames: &[(u32, usize)]) -> Result<Vec<Vec<u32>>> {
         let now = scene.meta.current_frame;
         match self {
-            FrameCodec::Placeholder { dynamic: dq, .. } => Ok(frames.iter().map(|&(k, _)| dq.encode(&dynamic[now + 5 * k], cfg.layout.dynamic_grid.0, cfg.layout.dynamic_grid.1).codes).collect()),
+            FrameCodec::Placeholder { dynamic: dq, .. } => Ok(frames.iter().map(|&(k, _)| dq.encode(&dynamic[now + k as usize], cfg.layout.dynamic_grid.0, cfg.layout.dynamic_grid.1).codes).collect()),
             FrameCodec::Magvit { model, .. } => {
                 let mut pairs: HashMap<usize, Vec<Tensor>> = HashMap::new();
                 let mut out = Vec::with_capacity(frames.len());
@@ -208,7 +208,7 @@ impl FrameCodec {
                         let px = images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?;
                         pairs.insert(s, model.encode_context(&px)?.cond_features);
                     }
-                    let px = images_to_tensor(&[&dynamic[now + 5 * k]], model.config.dynamic_hw, &Device::Cpu)?;
+                    let px = images_to_tensor(&[&dynamic[now + k as usize]], model.config.dynamic_hw, &Device::Cpu)?;
                     out.push(model.encode_dynamic(&px, &pairs[&s])?.codes.remove(0));
                 }
                 Ok(out)
@@ -216,12 +216,13 @@ impl FrameCodec {
         }
     }
 
-    /// Decodes the codes of predicted frame `step` (1-based) to an RGB image at the dynamic size.
-    pub fn decode(&mut self, scene: &Scene, step: usize, codes: &[u32], cfg: &Config) -> Result<RgbImage> {
+    /// Decodes the codes of the frame predicted for `tenths` after t to an RGB image at the
+    /// dynamic size.
+    pub fn decode(&mut self, scene: &Scene, tenths: u32, codes: &[u32], cfg: &Config) -> Result<RgbImage> {
         match self {
             FrameCodec::Placeholder { dynamic, colors, decode, bases, .. } => {
-                let s = decode.pair_second(step);
-                let pair = checked_pair(scene, step, s)?;
+                let s = decode.pair_second(tenths);
+                let pair = checked_pair(scene, tenths, s)?;
                 let (rows, cols) = cfg.layout.dynamic_grid;
                 let (base, enc) = bases.get_or_try_insert(scene, s, || {
                     let rgb = scene.dynamic_frame(pair[1]).rgb;
@@ -231,8 +232,8 @@ impl FrameCodec {
                 Ok(colors.decode_over(codes, base, enc, rows, cols))
             }
             FrameCodec::Magvit { model, decode, pair_cache, .. } => {
-                let s = decode.pair_second(step);
-                let pair = checked_pair(scene, step, s)?;
+                let s = decode.pair_second(tenths);
+                let pair = checked_pair(scene, tenths, s)?;
                 let cond = pair_cache.get_or_try_insert(scene, s, || {
                     let px = images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?;
                     let codes = model.encode_context(&px)?.codes;

@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use uniworld_model::depth::DepthMode;
 use uniworld_model::metrics::pdm::{self, scorer::PdmResult};
 use uniworld_model::metrics::video;
-use uniworld_model::vla::rollout::{FrameDecode, RolloutOptions};
+use uniworld_model::vla::rollout::{scored_waypoints, FrameDecode, RolloutOptions};
+use uniworld_model::vla::sequence::waypoint_tenths;
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::world::scene::{Scene, SceneMeta};
 
@@ -153,20 +154,32 @@ fn frame_metrics(pred: &[image::RgbImage], gt: &[image::RgbImage], fd: &Extracto
     Ok((psnr, ssim, [fd.features(&generated)?, real.to_vec()]))
 }
 
-/// Rolls `model` out on prepared inputs in `depth` mode: 8 waypoints and the 8 decoded frames.
+/// Rolls `model` out on prepared inputs in `depth` mode: the 8 scored waypoints
+/// (`scored_waypoints`) and a decoded frame at each of their times — the frame the scheme
+/// predicted for that time, or, where it predicts none (scheme A at 0.5, 1.5 … s), its latest
+/// frame before (the current frame before the first).
 fn rollout(model: &UniWorldVla, scene: &Scene, prep: &pipeline::Prepared, codec: &mut FrameCodec, depth: DepthMode, frame_decode: FrameDecode) -> Result<(Vec<[f64; 3]>, Vec<image::RgbImage>)> {
     let cfg = &model.config;
     let mut roll = pipeline::start_rollout(model, prep, depth, RolloutOptions { frame_decode, ..Default::default() })?;
     let t = cfg.tokens();
-    let (mut wps, mut frames) = (Vec::new(), Vec::new());
+    // Per scored time, the step whose frame stands for it; only those frames are decoded
+    // (scheme B predicts 40, 8 are scored).
+    let plan = cfg.plan();
+    let source: Vec<Option<usize>> = waypoint_tenths(cfg.layout.actions).into_iter().map(|w| plan.iter().rposition(|p| p.frame <= w)).collect();
+    let mut decoded = std::collections::HashMap::new();
+    let mut steps = Vec::with_capacity(plan.len());
     while !roll.is_done() {
         let out = roll.step()?;
-        let ids = &out.frame_ids[0];
-        let codes: Vec<u32> = ids[1..ids.len() - 1].iter().map(|&id| t.dynamic_code(id)).collect();
-        frames.push(codec.decode(scene, out.step, &codes, cfg)?);
-        let w = out.waypoints[0];
-        wps.push([w[0] as f64, w[1] as f64, w[2] as f64]);
+        let k = out.step - 1;
+        if source.contains(&Some(k)) {
+            let ids = &out.frame_ids[0];
+            let codes: Vec<u32> = ids[1..ids.len() - 1].iter().map(|&id| t.dynamic_code(id)).collect();
+            decoded.insert(k, codec.decode(scene, out.frame_tenths, &codes, cfg)?);
+        }
+        steps.push(out);
     }
+    let frames = source.iter().map(|s| s.and_then(|k| decoded.get(&k).cloned()).unwrap_or_else(|| scene.dynamic_frame(scene.meta.current_frame).rgb)).collect();
+    let wps = scored_waypoints(cfg, &steps).swap_remove(0).into_iter().map(|w| [w[0] as f64, w[1] as f64, w[2] as f64]).collect();
     Ok((wps, frames))
 }
 
@@ -207,7 +220,7 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
                 // Rows keep their old names under upstream's argmax.
                 let codes = if decode == FrameDecode::Argmax { String::new() } else { format!(", codes {}", decode.name()) };
                 let name = format!("{label} depth {}{codes}", mode.name());
-                let description = format!("scheme E, depth {}, tokenizer {codec_name}, frame codes: {}", mode.name(), decode.describe());
+                let description = format!("scheme {} ({}), depth {}, tokenizer {codec_name}, frame codes: {}", model.config.scheme, model.config.scheme.reading(), mode.name(), decode.describe());
                 add(name, description, SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&wps).model()), l2: l2_at(&wps, meta), psnr, ssim, features: Some(feats) });
             }
         }
@@ -288,7 +301,7 @@ pub fn markdown(r: &EvalResults) -> String {
         out.push_str(&format!("| {} | {} | {p} | {} | {} | {} | {fd} |\n", s.name, s.scenes, s.l2.map(|v| format!("{v:.2}")).join(" / "), horizons(&s.psnr, &picks), horizons(&s.ssim, &picks)));
     }
     out.push_str(&format!(
-        "\nPDMS: NAVSIM v1.1 definition, mean of per-scene scores; EP against uniworld's PDM-Closed re-implementation. L2 is project-defined (not a NAVSIM metric). FD column: {}. Schemes A–D are not implemented (only E), so they have no rows.\n",
+        "\nPDMS: NAVSIM v1.1 definition, mean of per-scene scores; EP against uniworld's PDM-Closed re-implementation. L2 is project-defined (not a NAVSIM metric). FD column: {}. Schemes A–D exist only as names in the paper (Table 4); their layouts here are uniworld's reading of those names (see each row's description).\n",
         r.extractor
     ));
     out

@@ -34,6 +34,10 @@ struct ModelArgs {
     /// Seed for random weights and the synthetic scene.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Generation scheme A–E (paper Table 4; E = upstream's) for random weights; a checkpoint
+    /// brings the scheme it was trained in.
+    #[arg(long)]
+    scheme: Option<uniworld_model::vla::sequence::Scheme>,
     /// Frame tokenizer: `placeholder` (no MagVIT weights), `random[:PRESET]` (MagVIT-v2 with
     /// random weights; presets small, released) or a MagVIT-v2 .safetensors file.
     #[arg(long, default_value = "placeholder")]
@@ -260,7 +264,7 @@ enum Command {
         #[command(flatten)]
         args: EvalArgs,
     },
-    /// Train a preset on synthetic scenes (teacher-forced scheme E, AdamW, warm-up + cosine,
+    /// Train a preset on synthetic scenes (teacher-forced, scheme E unless --scheme, AdamW, warm-up + cosine,
     /// clipping); writes FILE.safetensors (loader key names), FILE.optim.safetensors and
     /// FILE.card.json; --resume continues from them.
     Train {
@@ -291,6 +295,9 @@ enum Command {
         seed: u64,
         #[arg(long, default_value = "placeholder")]
         tokenizer: uniworld::codec::TokenizerChoice,
+        /// Generation scheme A–E the sequences are laid out in (paper Table 4; E = upstream's).
+        #[arg(long, default_value = "E")]
+        scheme: uniworld_model::vla::sequence::Scheme,
         /// Train with depth: context depth fused into the embeddings (paper mode), depth encoder
         /// trained jointly.
         #[arg(long)]
@@ -403,7 +410,8 @@ fn run_eval(a: EvalArgs) -> Result<()> {
     let named = |p: PathBuf| (p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(), Some(p));
     let checkpoints: Vec<(String, Option<PathBuf>)> = if a.checkpoint.is_empty() {
         match (uniworld::pipeline::shipped_checkpoint(&a.preset, true)?, uniworld::pipeline::shipped_checkpoint(&a.preset, false)?) {
-            (Some(d), Some(n)) => vec![named(d), named(n)],
+            // The depth and no-depth models, then the no-depth scheme ablation A–E.
+            (Some(d), Some(n)) => [d, n].into_iter().chain(uniworld::pipeline::shipped_scheme_checkpoints(&a.preset)?).map(named).collect(),
             _ => vec![random()],
         }
     } else {
@@ -505,21 +513,25 @@ impl ModelArgs {
 }
 
 fn config_of(m: &ModelArgs) -> Result<Config> {
-    match &m.config {
+    let cfg = match &m.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             Config::from_json(&text).with_context(|| format!("{}: not a model config", p.display()))
         }
         None => Config::preset(&m.preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{}` (known: {:?})", m.preset, Config::PRESETS)),
-    }
+    }?;
+    Ok(match m.scheme {
+        Some(s) => cfg.with_scheme(s),
+        None => cfg,
+    })
 }
 
 fn print_step(r: &uniworld::recorder::StepRecord) {
-    let w = r.out.waypoints[0];
+    let w = r.out.waypoint_at_frame(0);
     println!(
-        "pair {}/8  t+{:.1}s  waypoint ({:6.2}, {:6.2}, {:6.3})  GT ({:6.2}, {:6.2})  L2 {:5.2} m  PSNR {:5.1} dB  codes changed {:2}/{}  frame {:6.1} ms  action {:6.1} ms",
+        "step {}  t+{:.1}s  waypoint ({:6.2}, {:6.2}, {:6.3})  GT ({:6.2}, {:6.2})  L2 {:5.2} m  PSNR {:5.1} dB  codes changed {:2}/{}  frame {:6.1} ms  action {:6.1} ms",
         r.out.step,
-        0.5 * r.out.step as f64,
+        r.out.frame_tenths as f64 / 10.0,
         w[0], w[1], w[2], r.gt_waypoint.x, r.gt_waypoint.y, r.l2, r.psnr,
         r.changed.iter().filter(|&&c| c).count(), r.changed.len(),
         r.out.frame_pass.as_secs_f64() * 1e3, r.out.action_pass.as_secs_f64() * 1e3
@@ -733,8 +745,8 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
-        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, zero_head_bias, seed, tokenizer, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init, refit_head } => {
-            let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?;
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, zero_head_bias, seed, tokenizer, scheme, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init, refit_head } => {
+            let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?.with_scheme(scheme);
             let range = |s: &str, what: &str| -> Result<(u64, u64)> {
                 let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
                 let r = (a.parse().with_context(|| format!("--{what} start"))?, b.parse().with_context(|| format!("--{what} end"))?);

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use uniworld_model::depth::DepthMode;
 use uniworld_model::tokenizer::history::HistoryCodes;
 use uniworld_model::vla::checkpoint::{expected_depth_tensors, expected_tensors, load_model, load_model_from};
-use uniworld_model::vla::sequence::{Sequence, SequenceBuilder, SequenceInputs};
+use uniworld_model::vla::sequence::{Scheme, Sequence, SequenceBuilder, SequenceInputs};
 use uniworld_model::vla::rollout::{FrameDecode, Rollout, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::weights::{self, Expected};
@@ -73,10 +73,15 @@ pub fn random_tensors(cfg: &Config, seed: u64) -> Result<HashMap<String, Tensor>
     Ok(weights::random_tensors(&expected, seed)?)
 }
 
-/// Loads `checkpoint`, or builds random weights when `None`.
+/// Loads `checkpoint`, or builds random weights when `None`. A checkpoint laid out in another
+/// scheme than `cfg`'s (recorded in its config) loads as `cfg` in that scheme.
 pub fn load(cfg: &Config, checkpoint: Option<&Path>, seed: u64, dtype: DType) -> Result<(UniWorldVla, Provenance)> {
     match checkpoint {
         Some(p) => {
+            let cfg = &match uniworld_model::vla::checkpoint::recorded_scheme(p)? {
+                Some(s) if s != cfg.scheme => cfg.clone().with_scheme(s),
+                _ => cfg.clone(),
+            };
             let model = load_model(p, cfg, dtype, &Device::Cpu)?;
             let sha = sha256_file(p)?;
             Ok((model, Provenance { checkpoint: p.display().to_string(), sha256: sha, random_init: false }))
@@ -108,6 +113,8 @@ pub fn placeholder_prompts(cfg: &Config) -> (Vec<u32>, Vec<u32>) {
 /// Everything a rollout of one scene needs.
 #[derive(Clone)]
 pub struct Prepared {
+    /// The layout `sequence` follows.
+    pub scheme: Scheme,
     pub sequence: Sequence,
     pub ids: Tensor,
     pub ego: Tensor,
@@ -157,18 +164,19 @@ pub fn depth_tensor(scene: &Scene, frames: &[usize]) -> Result<Tensor> {
 pub fn prepare(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth: DepthMode) -> Result<Prepared> {
     let l = &cfg.layout;
     let now = scene.meta.current_frame;
-    let needed = now + 5 * l.actions;
-    if now < 19 || scene.frames.len() <= needed {
-        bail!("scene `{}`: needs 20 history frames and {} future frames (current frame {now}, {} frames)", scene.meta.name, 5 * l.actions, scene.frames.len());
+    let plan = cfg.plan();
+    let horizon = plan.iter().map(|p| p.frame).max().unwrap_or(0) as usize;
+    if now < 19 || scene.frames.len() <= now + horizon {
+        bail!("scene `{}`: needs 20 history frames and {horizon} future frames (current frame {now}, {} frames)", scene.meta.name, scene.frames.len());
     }
     let dynamic_frames: Vec<RenderedFrame> = (0..scene.frames.len()).map(|i| scene.dynamic_frame(i)).collect();
     let rgb: Vec<image::RgbImage> = dynamic_frames.iter().map(|f| f.rgb.clone()).collect();
     let history = codec.tokenize(scene, &rgb, cfg)?;
     let (sys, usr) = placeholder_prompts(cfg);
-    let mut slots = vec![vec![0u32; l.dynamic_tokens]; l.actions];
+    let mut slots = vec![vec![0u32; l.dynamic_tokens]; plan.len()];
     slots[0] = history.current_dynamic.clone();
     let seq = SequenceBuilder::new(cfg.tokens(), l)
-        .scheme_e(&SequenceInputs {
+        .build(cfg.scheme, &SequenceInputs {
             system_prompt: &sys,
             user_prompt: &usr,
             prev_1s_dynamic: &history.prev_1s_dynamic,
@@ -183,7 +191,7 @@ pub fn prepare(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth: Depth
     let ego = Tensor::new(&ego_feature, &Device::Cpu)?.unsqueeze(0)?;
     // The sequence's two context intervals hold frames now-8 and now (spec §8.3).
     let context_depth = if depth.needs_depth() { Some(depth_tensor(scene, &[now - 8, now])?) } else { None };
-    Ok(Prepared { sequence: seq, ids, ego, ego_feature, dynamic_frames: Arc::new(dynamic_frames), history, context_depth })
+    Ok(Prepared { scheme: cfg.scheme, sequence: seq, ids, ego, ego_feature, dynamic_frames: Arc::new(dynamic_frames), history, context_depth })
 }
 
 /// Starts the rollout: prefix embeddings, depth fused in as `depth` says, then the prefill.
@@ -212,6 +220,21 @@ pub fn shipped_checkpoint(preset: &str, depth: bool) -> Result<Option<PathBuf>> 
         anyhow::bail!("{}: the shipped checkpoint is not there (this binary was built from that checkout); give --checkpoint FILE, or --checkpoint random for random weights", p.display());
     }
     Ok(Some(p))
+}
+
+/// The shipped scheme ablation (preset `small`, no depth): `checkpoints/schemes/small-nodepth-X`
+/// for X in A–E, each fine-tuned from the no-depth model with one recipe (README, Training).
+pub fn shipped_scheme_checkpoints(preset: &str) -> Result<Vec<PathBuf>> {
+    if preset != "small" {
+        return Ok(Vec::new());
+    }
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints").join("schemes");
+    let files: Vec<PathBuf> = Scheme::ALL.iter().map(|s| dir.join(format!("small-nodepth-{s}.safetensors"))).collect();
+    match files.iter().filter(|p| !p.exists()).count() {
+        0 => Ok(files),
+        n if n == files.len() => Ok(Vec::new()),
+        _ => anyhow::bail!("{}: some of the scheme checkpoints A–E are missing ({}); restore them or pass --checkpoint", dir.display(), files.iter().filter(|p| !p.exists()).map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")),
+    }
 }
 
 pub const SHIPPED_DEPTH: &str = "small-depth.safetensors";

@@ -74,6 +74,8 @@ pub struct StepRecord {
 /// How far two branches are apart after one pair (`compare`).
 pub struct Divergence {
     pub step: usize,
+    /// Time of the frame both branches predicted (tenths after t).
+    pub tenths: u32,
     /// Distance between the branches' waypoints (m).
     pub waypoint_distance: f64,
     /// Fraction of the predicted frame's codes that differ.
@@ -82,10 +84,11 @@ pub struct Divergence {
 
 impl Divergence {
     pub fn between(a: &StepRecord, b: &StepRecord) -> Divergence {
-        let (wa, wb) = (a.out.waypoints[0], b.out.waypoints[0]);
+        let (wa, wb) = (a.out.waypoint_at_frame(0), b.out.waypoint_at_frame(0));
         let differ = a.codes.iter().zip(&b.codes).filter(|(x, y)| x != y).count();
         Divergence {
             step: a.out.step,
+            tenths: a.out.frame_tenths,
             waypoint_distance: ((wa[0] - wb[0]) as f64).hypot((wa[1] - wb[1]) as f64),
             codes_differ: differ as f64 / a.codes.len().max(1) as f64,
         }
@@ -140,7 +143,7 @@ pub fn segment_group(s: &Segment, prefix_len: usize) -> &'static str {
         SegmentKind::Sot | SegmentKind::UserPrompt => "user prompt",
         SegmentKind::FrameSlot if s.end() <= prefix_len => "current frame",
         SegmentKind::FrameSlot => "imagined frames",
-        SegmentKind::ActionTriple => "actions",
+        SegmentKind::ActionGroup => "actions",
     }
 }
 
@@ -294,19 +297,23 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
     let (pred_path, pred_px) = (&mut branch.pred_path, &mut branch.pred_px);
     let k = s.out.step;
     rec.set_time_sequence("step", k as i64);
-    set_sim_time(rec, 0.5 * k as f64);
+    set_sim_time(rec, s.out.frame_tenths as f64 / 10.0);
     rec.log(at(root, "prediction/frame"), &rerun::EncodedImage::from_file_contents(jpeg(&s.predicted)?).with_media_type(rerun::MediaType::JPEG))?;
     rec.log(at(root, "prediction/ground_truth"), &rerun::EncodedImage::from_file_contents(jpeg(&s.ground_truth)?).with_media_type(rerun::MediaType::JPEG))?;
     let (rows, cols) = dynamic_grid;
     rec.log(at(root, "prediction/codes"), &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.codes, &s.changed, rows, cols, 24))?).with_media_type(rerun::MediaType::PNG))?;
-    let w = s.out.waypoints[0];
-    pred_path.push(bev(w[0] as f64, w[1] as f64));
-    rec.log(at(root, "bev/waypoints/predicted"), &rerun::Points2D::new(pred_path.clone()).with_colors([PRED_COLOR]).with_radii([0.5]))?;
+    // Each time's latest prediction (scheme D predicts every time twice).
     let meta = &scene.meta;
-    if let Some((u, v, _)) = meta.camera.project_world_point(&meta.ego_states[CURRENT].pose(), w[0] as f64, w[1] as f64, 0.0) {
-        pred_px.push([u as f32, v as f32]);
+    for (&t, w) in s.out.waypoint_tenths.iter().zip(&s.out.waypoints[0]) {
+        pred_path.insert(t, bev(w[0] as f64, w[1] as f64));
+        match meta.camera.project_world_point(&meta.ego_states[CURRENT].pose(), w[0] as f64, w[1] as f64, 0.0) {
+            Some((u, v, _)) => pred_px.insert(t, [u as f32, v as f32]),
+            None => pred_px.remove(&t),
+        };
     }
-    rec.log(at(root, "camera/context/image/waypoints/predicted"), &rerun::Points2D::new(pred_px.clone()).with_colors([PRED_COLOR]).with_radii([3.0]))?;
+    rec.log(at(root, "bev/waypoints/predicted"), &rerun::Points2D::new(pred_path.values().copied()).with_colors([PRED_COLOR]).with_radii([0.5]))?;
+    rec.log(at(root, "camera/context/image/waypoints/predicted"), &rerun::Points2D::new(pred_px.values().copied()).with_colors([PRED_COLOR]).with_radii([3.0]))?;
+    let w = s.out.waypoint_at_frame(0);
     rec.log(at(root, "metrics/waypoint_l2"), &rerun::Scalars::single(s.l2))?;
     rec.log(at(root, "metrics/frame_psnr"), &rerun::Scalars::single(s.psnr))?;
     let frac = s.changed.iter().filter(|&&c| c).count() as f64 / s.changed.len().max(1) as f64;
@@ -320,8 +327,8 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
         rec.log(at(root, &format!("attention/action_query/{}", g.replace(' ', "_"))), &rerun::Scalars::single(*share as f64))?;
     }
     let line = format!(
-        "step {k}: waypoint ({:.2}, {:.2}, {:.3}) vs GT ({:.2}, {:.2}), L2 {:.2} m; frame PSNR {:.1} dB, {:.0}% codes changed, entropy {:.2}; frame pass {:.1} ms, action pass {:.1} ms",
-        w[0], w[1], w[2], s.gt_waypoint.x, s.gt_waypoint.y, s.l2, s.psnr, frac * 100.0, mean_entropy,
+        "step {k} (t+{:.1} s): waypoint ({:.2}, {:.2}, {:.3}) vs GT ({:.2}, {:.2}), L2 {:.2} m; frame PSNR {:.1} dB, {:.0}% codes changed, entropy {:.2}; frame pass {:.1} ms, action pass {:.1} ms",
+        s.out.frame_tenths as f64 / 10.0, w[0], w[1], w[2], s.gt_waypoint.x, s.gt_waypoint.y, s.l2, s.psnr, frac * 100.0, mean_entropy,
         s.out.frame_pass.as_secs_f64() * 1e3, s.out.action_pass.as_secs_f64() * 1e3
     );
     rec.log(at(root, "log"), &rerun::TextLog::new(line).with_level(rerun::TextLogLevel::INFO))?;
@@ -331,14 +338,17 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
 /// What the recorder keeps per branch between steps.
 struct BranchState {
     setup: Box<Setup>,
-    pred_path: Vec<[f32; 2]>,
-    pred_px: Vec<[f32; 2]>,
+    /// Predicted waypoints by time (tenths), BEV and projected into the camera.
+    pred_path: std::collections::BTreeMap<u32, [f32; 2]>,
+    pred_px: std::collections::BTreeMap<u32, [f32; 2]>,
+    /// The last step logged (the PDM score lands there).
+    last_step: usize,
 }
 
 /// Sub-scores at the last step, and the tracker's simulated paths (model and PDM-Closed) in BEV.
-fn log_pdm(rec: &RecordingStream, root: &str, s: &uniworld_model::metrics::pdm::SceneScore) -> Result<()> {
+fn log_pdm(rec: &RecordingStream, root: &str, last_step: usize, s: &uniworld_model::metrics::pdm::SceneScore) -> Result<()> {
     let r = s.model();
-    rec.set_time_sequence("step", 8);
+    rec.set_time_sequence("step", last_step as i64);
     set_sim_time(rec, 4.0);
     for (name, v) in [("pdms", r.score), ("nc", r.nc), ("dac", r.dac), ("ep", r.ep), ("ttc", r.ttc), ("comfort", r.comfort), ("ddc", r.ddc)] {
         rec.log(at(root, &format!("metrics/pdm/{name}")), &rerun::Scalars::single(v))?;
@@ -358,7 +368,7 @@ fn log_pdm(rec: &RecordingStream, root: &str, s: &uniworld_model::metrics::pdm::
 
 fn log_divergence(rec: &RecordingStream, d: &Divergence) -> Result<()> {
     rec.set_time_sequence("step", d.step as i64);
-    set_sim_time(rec, 0.5 * d.step as f64);
+    set_sim_time(rec, d.tenths as f64 / 10.0);
     rec.log("compare/waypoint_distance", &rerun::Scalars::single(d.waypoint_distance))?;
     rec.log("compare/codes_differ", &rerun::Scalars::single(d.codes_differ))?;
     Ok(())
@@ -376,11 +386,12 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
                     rec.log_static("compare/waypoint_distance", &rerun::SeriesLines::new().with_names(["distance between the branches' waypoints (m)"]))?;
                     rec.log_static("compare/codes_differ", &rerun::SeriesLines::new().with_names(["fraction of predicted codes that differ"]))?;
                 }
-                branches.push(BranchState { setup: s, pred_path: Vec::new(), pred_px: Vec::new() });
+                branches.push(BranchState { setup: s, pred_path: Default::default(), pred_px: Default::default(), last_step: 0 });
             }
             RecordMsg::Step { branch, record } => {
                 let st = branches.get_mut(branch).ok_or_else(|| anyhow::anyhow!("step for branch {branch} before its setup"))?;
                 log_step(rec, &record, st)?;
+                st.last_step = record.out.step;
                 steps += 1;
             }
             RecordMsg::Divergence(d) => log_divergence(rec, &d)?,
@@ -394,7 +405,7 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
             }
             RecordMsg::Pdm { branch, score } => {
                 let st = branches.get(branch).ok_or_else(|| anyhow::anyhow!("PDM score for branch {branch} before its setup"))?;
-                log_pdm(rec, &st.setup.root, &score)?;
+                log_pdm(rec, &st.setup.root, st.last_step, &score)?;
             }
             RecordMsg::Finished { note } => {
                 for b in &branches {

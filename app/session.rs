@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use uniworld_model::depth::DepthMode;
-use uniworld_model::vla::rollout::{FrameDecode, Rollout, RolloutOptions};
+use uniworld_model::vla::rollout::{scored_from_queries, FrameDecode, Rollout, RolloutOptions};
 use uniworld_model::vla::{Config, UniWorldVla};
 use uniworld_model::world::scene::{Command, Scene};
 
@@ -141,12 +141,12 @@ impl Branch {
             (p("depth_mode"), depth_note(self.depth)),
             (p("frame_codes"), self.frame_decode.describe()),
             (p("driving_command"), command),
+            (p("scheme"), { let sc = self.model.config.scheme; format!("{sc} ({}): {}", sc.paper_name(), sc.reading()) }),
         ];
         if self.spec.root.is_empty() || spec.branches.first().is_some_and(|b| b.root == self.spec.root) {
             v.extend([
                 ("config".into(), serde_json::to_string(&spec.config).unwrap_or_default()),
                 ("seed".into(), spec.seed.to_string()),
-                ("scheme".into(), "E (2 Hz aligned interleaving)".into()),
                 ("frame_decoding".into(), decoding),
                 ("tokenizer".into(), tokenizer),
                 ("scene".into(), spec.scene_source.clone()),
@@ -212,8 +212,8 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
         };
         let depth = resolve_depth(b.depth, &model, &spec.scene)?;
         let base = match &shared {
-            Some(p) if depth.needs_depth() == p.context_depth.is_some() => p.clone(),
-            _ => pipeline::prepare(&spec.scene, &spec.config, &mut codec, depth)?,
+            Some(p) if depth.needs_depth() == p.context_depth.is_some() && p.scheme == model.config.scheme => p.clone(),
+            _ => pipeline::prepare(&spec.scene, &model.config, &mut codec, depth)?,
         };
         shared.get_or_insert_with(|| base.clone());
         let prepared = match b.command {
@@ -271,7 +271,7 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
         let t0 = std::time::Instant::now();
         let (steps, stopped) = step_loop(&branches, &spec.scene, &mut codec, &mut spec.pace, spec.progress, &send)?;
         let rollout_seconds = t0.elapsed().as_secs_f64();
-        let note = if stopped { format!("stopped after {steps} of {} pairs", spec.config.layout.actions) } else { format!("rollout complete: {steps} pairs") };
+        let note = if stopped { format!("stopped after {steps} steps") } else { format!("rollout complete: {steps} steps") };
         send(RecordMsg::Finished { note })?;
         drop(tx);
         let rec = match recorder_thread {
@@ -306,28 +306,27 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
     }
 }
 
-/// One branch's next pair, decoded and measured against the ground truth.
+/// One branch's next step, decoded and measured against the ground truth at its frame's time.
 fn next_record(roll: &mut Rollout, b: &Branch, scene: &Scene, codec: &mut FrameCodec, prev_codes: &[u32]) -> Result<StepRecord> {
     let cfg = &b.model.config;
     let t = cfg.tokens();
     let out = roll.step()?;
-    let k = out.step;
     let codes: Vec<u32> = out.frame_ids[0][1..out.frame_ids[0].len() - 1].iter().map(|&id| t.dynamic_code(id)).collect();
     let changed: Vec<bool> = codes.iter().zip(prev_codes).map(|(a, b)| a != b).collect();
     let decode_start = std::time::Instant::now();
-    let predicted = codec.decode(scene, k, &codes, cfg)?;
+    let predicted = codec.decode(scene, out.frame_tenths, &codes, cfg)?;
     let decode_time = decode_start.elapsed();
-    let ground_truth = b.prepared.dynamic_frames[scene.meta.current_frame + 5 * k].rgb.clone();
-    let gt_waypoint = scene.meta.waypoints[k - 1];
-    let wp = out.waypoints[0];
+    let ground_truth = b.prepared.dynamic_frames[scene.meta.current_frame + out.frame_tenths as usize].rgb.clone();
+    let gt_waypoint = scene.meta.future_trajectory[out.frame_tenths as usize - 1];
+    let wp = out.waypoint_at_frame(0);
     let l2 = ((wp[0] as f64 - gt_waypoint.x).powi(2) + (wp[1] as f64 - gt_waypoint.y).powi(2)).sqrt();
     let attention_groups = out.attention.as_ref().map(|a| recorder::attention_by_group(a, &b.prepared.sequence.segments, b.prepared.sequence.prefix_len())).unwrap_or_default();
     Ok(StepRecord { psnr: uniworld_model::metrics::video::psnr(&predicted, &ground_truth), decode_time, predicted, ground_truth, codes, changed, gt_waypoint, l2, attention_groups, out })
 }
 
 fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &mut Pace, progress: bool, send: &dyn Fn(RecordMsg) -> Result<()>) -> Result<(usize, bool)> {
-    let actions = branches[0].model.config.layout.actions;
-    let bar = if progress { indicatif::ProgressBar::new((actions * branches.len()) as u64) } else { indicatif::ProgressBar::hidden() };
+    let total: usize = branches.iter().map(|b| b.model.config.plan().len()).sum();
+    let bar = if progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} passes  {elapsed_precise}").expect("valid template").progress_chars("=> "));
     bar.set_message("prefill");
     // Wall-clock phase lanes (prefill / frame pass / action pass / decode) per branch.
@@ -340,16 +339,22 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
         send(RecordMsg::Phases { branch: i, phases: vec![("prefill + frame pass 1".into(), start), ("idle".into(), clock.elapsed().as_secs_f64())] })?;
     }
     let mut prev: Vec<Vec<u32>> = branches.iter().map(|b| b.prepared.history.current_dynamic.clone()).collect();
-    let mut waypoints: Vec<Vec<[f64; 3]>> = vec![Vec::new(); branches.len()];
+    // Every query's waypoint per branch, in order (the scored trajectory is picked at the end).
+    let mut queries: Vec<Vec<[f32; 3]>> = vec![Vec::new(); branches.len()];
     let mut steps = 0;
-    while !rolls[0].is_done() {
+    // Branches advance together in time: each round steps every branch whose next frame is the
+    // earliest (same scheme: all of them; scheme B beside E: B's 10 Hz steps in between).
+    while let Some(now) = rolls.iter().filter_map(|r| r.next_frame_tenths()).min() {
         if STOP.load(Ordering::SeqCst) {
             bar.abandon_with_message("stopped");
             return Ok((steps, true));
         }
         let mut records = Vec::with_capacity(branches.len());
         for (i, (roll, b)) in rolls.iter_mut().zip(branches).enumerate() {
-            bar.set_message(format!("pair {}", steps + 1));
+            if roll.next_frame_tenths() != Some(now) {
+                continue;
+            }
+            bar.set_message(format!("t+{:.1} s", now as f64 / 10.0));
             let start = clock.elapsed().as_secs_f64();
             let r = next_record(roll, b, scene, codec, &prev[i])?;
             let end = clock.elapsed().as_secs_f64();
@@ -357,39 +362,39 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
             let k = r.out.step;
             let (action, decode) = (r.out.action_pass.as_secs_f64(), r.decode_time.as_secs_f64());
             let mut phases = vec![(format!("action pass {k}"), start)];
-            if k < actions {
+            if !roll.is_done() {
                 phases.push((format!("frame pass {}", k + 1), start + action));
             }
             phases.push((format!("decode frame {k}"), end - decode));
             phases.push(("idle".into(), end));
             send(RecordMsg::Phases { branch: i, phases })?;
             prev[i] = r.codes.clone();
-            let w = r.out.waypoints[0];
-            waypoints[i].push([w[0] as f64, w[1] as f64, w[2] as f64]);
+            queries[i].extend(r.out.waypoints[0].iter().copied());
             bar.inc(1);
-            records.push(r);
+            records.push((i, r));
         }
         steps += 1;
         let go_on = match pace {
             Pace::Run => true,
-            Pace::Interactive(f) => f(&records[0]),
+            Pace::Interactive(f) => f(&records[0].1),
         };
-        if records.len() >= 2 {
-            send(RecordMsg::Divergence(Divergence::between(&records[0], &records[1])))?;
+        if let [(0, a), (1, b), ..] = records.as_slice() {
+            send(RecordMsg::Divergence(Divergence::between(a, b)))?;
         }
-        for (i, r) in records.into_iter().enumerate() {
+        for (i, r) in records {
             send(RecordMsg::Step { branch: i, record: Box::new(r) })?;
         }
         if !go_on {
             bar.abandon_with_message("stopped");
-            return Ok((steps, steps < actions));
+            return Ok((steps, rolls.iter().any(|r| !r.is_done())));
         }
     }
     // The whole trajectory is known: its PDM score (NAVSIM v1.1) per branch.
     bar.set_message("PDM score");
     let scorer = uniworld_model::metrics::pdm::ScenePdm::new(&scene.meta);
-    for (i, w) in waypoints.iter().enumerate() {
-        send(RecordMsg::Pdm { branch: i, score: Box::new(scorer.score(w)) })?;
+    for (i, (q, b)) in queries.iter().zip(branches).enumerate() {
+        let w: Vec<[f64; 3]> = scored_from_queries(&b.model.config, q).into_iter().map(|w| [w[0] as f64, w[1] as f64, w[2] as f64]).collect();
+        send(RecordMsg::Pdm { branch: i, score: Box::new(scorer.score(&w)) })?;
     }
     bar.finish_with_message("done");
     Ok((steps, false))

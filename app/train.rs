@@ -21,19 +21,21 @@ pub fn build_example(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth:
     let mode = if depth { DepthMode::Paper } else { DepthMode::Off };
     let prep = pipeline::prepare(scene, cfg, codec, mode)?;
     let rgb: Vec<image::RgbImage> = prep.dynamic_frames.iter().map(|f| f.rgb.clone()).collect();
-    // Slot k holds frame t+0.5k (slot 0 = t) and is labelled with frame t+0.5(k+1); both are
-    // tokenised with context pair floor(k/2) (spec §3.1).
-    let n = l.actions;
-    let future = codec.future_codes(scene, &rgb, cfg, &(0..n).map(|k| (k + 1, k / 2)).collect::<Vec<_>>())?;
+    // Slot k holds the frame at its step's input time (slot 0 = t) and is labelled with the
+    // step's frame; both are tokenised with the context pair of the input's second (spec §3.1,
+    // scheme E: pair floor(k/2)).
+    let plan = cfg.plan();
+    let second = |input: u32| (input / 10) as usize;
+    let future = codec.future_codes(scene, &rgb, cfg, &plan.iter().map(|p| (p.frame, second(p.input))).collect::<Vec<_>>())?;
     let mut slots = vec![prep.history.current_dynamic.clone()];
-    slots.extend(codec.future_codes(scene, &rgb, cfg, &(1..n).map(|k| (k, k / 2)).collect::<Vec<_>>())?);
+    slots.extend(codec.future_codes(scene, &rgb, cfg, &plan[1..].iter().map(|p| (p.input, second(p.input))).collect::<Vec<_>>())?);
     let (sys, usr) = placeholder_prompts(cfg);
     let h = &prep.history;
     let seq = SequenceBuilder::new(cfg.tokens(), l)
-        .scheme_e(&SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &h.prev_1s_dynamic, prev_2s_context: &h.prev_2s_context, prev_2s_dynamic: &h.prev_2s_dynamic, current_context: &h.current_context, frame_slots: &slots })
+        .build(cfg.scheme, &SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &h.prev_1s_dynamic, prev_2s_context: &h.prev_2s_context, prev_2s_dynamic: &h.prev_2s_dynamic, current_context: &h.current_context, frame_slots: &slots })
         .map_err(|e| anyhow::anyhow!("building the sequence: {e}"))?;
     let target = SequenceBuilder::new(cfg.tokens(), l)
-        .scheme_e(&SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &h.prev_1s_dynamic, prev_2s_context: &h.prev_2s_context, prev_2s_dynamic: &h.prev_2s_dynamic, current_context: &h.current_context, frame_slots: &future })
+        .build(cfg.scheme, &SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &h.prev_1s_dynamic, prev_2s_context: &h.prev_2s_context, prev_2s_dynamic: &h.prev_2s_dynamic, current_context: &h.current_context, frame_slots: &future })
         .map_err(|e| anyhow::anyhow!("building the target sequence: {e}"))?;
     let frame_slot_rows: Vec<bool> = {
         let mut v = vec![false; seq.len()];
@@ -43,10 +45,15 @@ pub fn build_example(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth:
         v
     };
     let labels = target.ids.iter().zip(&frame_slot_rows).map(|(&id, &slot)| if slot { id as i64 } else { -100 }).collect();
-    let waypoints = std::array::from_fn(|k| {
-        let w = scene.meta.waypoints[k];
-        [w.x as f32, w.y as f32, w.heading as f32]
-    });
+    // The ground-truth pose at each action query's time (scheme E: the 8 NAVSIM waypoints).
+    let waypoints = plan
+        .iter()
+        .flat_map(|p| p.waypoints.iter())
+        .map(|&t| {
+            let w = scene.meta.future_trajectory.get(t as usize - 1).with_context(|| format!("scene `{}`: no ground-truth pose at t+{:.1} s", scene.meta.name, t as f64 / 10.0))?;
+            Ok([w.x as f32, w.y as f32, w.heading as f32])
+        })
+        .collect::<Result<Vec<_>>>()?;
     Ok((Example { ids: seq.ids.clone(), labels, ego: prep.ego_feature, waypoints }, seq, prep.context_depth))
 }
 
@@ -54,6 +61,9 @@ pub fn build_example(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth:
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Card {
     pub preset: String,
+    /// The generation scheme the sequences were laid out in (cards before schemes: E).
+    #[serde(default)]
+    pub scheme: uniworld_model::vla::sequence::Scheme,
     pub tokenizer: String,
     pub depth: bool,
     pub train_seeds: String,
@@ -166,8 +176,23 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         let tensors = uniworld_model::vla::checkpoint::read_tensors(init)?;
         let data = varmap.data().lock().expect("varmap lock");
         let mut loaded = 0;
+        let init_scheme = uniworld_model::vla::checkpoint::recorded_scheme(init)?.unwrap_or_default();
         for (name, var) in data.iter() {
             if let Some(t) = tensors.get(name) {
+                if name == "action_queries.weight" && init_scheme != cfg.scheme && t.dims()[1..] == var.dims()[1..] {
+                    // Another scheme's queries: each of ours starts from the one that predicted
+                    // the nearest waypoint time there.
+                    let theirs: Vec<u32> = init_scheme.plan(cfg.layout.actions).iter().flat_map(|p| p.waypoints.clone()).collect();
+                    let mut rows: Vec<u32> = model.query_tenths().iter().map(|&ours| (0..theirs.len()).min_by_key(|&j| theirs[j].abs_diff(ours)).unwrap_or(0) as u32).collect();
+                    rows.resize(var.dims()[0], 0);
+                    if rows.iter().any(|&r| r as usize >= t.dims()[0]) {
+                        bail!("{}: `{name}` has {} rows, scheme {init_scheme} needs {}", init.display(), t.dims()[0], theirs.len());
+                    }
+                    var.set(&t.index_select(&Tensor::new(rows.as_slice(), t.device())?, 0)?.to_dtype(var.dtype())?)?;
+                    loaded += 1;
+                    tracing::info!("action queries mapped from scheme {init_scheme} to {} by nearest waypoint time", cfg.scheme);
+                    continue;
+                }
                 if t.dims() != var.dims() {
                     bail!("{}: `{name}` is {:?}, the model expects {:?}", init.display(), t.dims(), var.dims());
                 }
@@ -270,7 +295,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
 }
 
 /// Refits `pred_trajectory` (the action head's last, linear layer) by weighted ridge regression:
-/// the teacher-forced features it reads (`ActionHead::features`, all 8 queries of every training
+/// the teacher-forced features it reads (`ActionHead::features`, every query of every training
 /// scene) against the waypoint minus the prior, row k weighted 1/(k+1)^2. Adam moves each weight by about lr per step,
 /// so on a CPU budget the zero-initialised layer lags far behind what its input already holds
 /// (a probe after 100 steps: 0.16/0.59/1.59/3.28 m at 1-4 s vs the head's 0.29/0.99/2.30/4.41);
@@ -281,23 +306,25 @@ fn refit_head(varmap: &VarMap, model: &UniWorldVla, trainer: &Trainer, set: &[Ex
     let mut row_weights: Vec<f64> = Vec::new();
     let mut targets: Vec<[f64; 3]> = Vec::new();
     let mut before = 0.0;
+    let times = model.query_tenths();
     for (i, e) in set.iter().enumerate() {
         let hidden = trainer.query_hidden(&[e], &[i])?.detach();
         let feats = model.action_head.features(&hidden)?.squeeze(0)?.to_vec2::<f32>()?;
         let ego = Tensor::new(&e.ego, model.device())?.unsqueeze(0)?;
-        let prior = match model.waypoint_prior(&ego, 8)? {
+        let prior = match model.waypoint_prior(&ego, &times)? {
             Some(p) => p.squeeze(0)?.to_vec2::<f32>()?,
-            None => vec![vec![0.0; 3]; 8],
+            None => vec![vec![0.0; 3]; times.len()],
         };
         let head = model.action_head.forward(&hidden)?.squeeze(0)?.to_vec2::<f32>()?;
-        for k in 0..8 {
+        for (k, &t) in times.iter().enumerate() {
             let mut r: Vec<f64> = feats[k].iter().map(|&v| v as f64).collect();
             r.push(1.0);
             rows.push(r);
-            // Residuals grow ~quadratically with the horizon: weight 1/(k+1)^2 so every horizon's
-            // error counts relative to its own scale (unweighted, 4 s dominates and 0.5-1 s get
-            // worse than constant velocity on held-out scenes).
-            row_weights.push(1.0 / ((k + 1) * (k + 1)) as f64);
+            // Residuals grow ~quadratically with the horizon: weight (0.5 s / τ)^2 (scheme E's
+            // waypoint k: 1/(k+1)^2) so every horizon's error counts relative to its own scale
+            // (unweighted, 4 s dominates and 0.5-1 s get worse than constant velocity on
+            // held-out scenes).
+            row_weights.push((5.0 / t as f64).powi(2));
             targets.push(std::array::from_fn(|d| (e.waypoints[k][d] - prior[k][d]) as f64));
             before += (0..3).map(|d| (head[k][d] as f64 - targets.last().expect("pushed")[d]).abs()).sum::<f64>();
         }
@@ -328,17 +355,18 @@ fn refit_head(varmap: &VarMap, model: &UniWorldVla, trainer: &Trainer, set: &[Ex
 /// so the head starts at that average.
 fn set_mean_waypoint_bias(varmap: &VarMap, model: &UniWorldVla, set: &[Example]) -> Result<()> {
     let mut sum = [0f64; 3];
+    let times = model.query_tenths();
     for e in set {
         let ego = Tensor::new(&e.ego, model.device())?.unsqueeze(0)?;
-        let prior = match model.waypoint_prior(&ego, 8)? {
+        let prior = match model.waypoint_prior(&ego, &times)? {
             Some(p) => p.squeeze(0)?.to_vec2::<f32>()?,
-            None => vec![vec![0.0; 3]; 8],
+            None => vec![vec![0.0; 3]; times.len()],
         };
         for (w, p) in e.waypoints.iter().zip(&prior) {
             (0..3).for_each(|c| sum[c] += (w[c] - p[c]) as f64);
         }
     }
-    let n = (set.len() * 8).max(1) as f64;
+    let n = (set.len() * times.len()).max(1) as f64;
     let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
     let data = varmap.data().lock().expect("varmap lock");
     let bias = data.get("pred_trajectory.bias").context("the model has no `pred_trajectory.bias`")?;
@@ -357,6 +385,7 @@ fn partial_card(spec: &TrainSpec, codec: &FrameCodec, opt: &AdamW, curve: &[Step
 fn card(spec: &TrainSpec, preset: String, tokenizer: String, depth: bool, opt: &AdamW, curve: &[StepLog], t0: std::time::Instant) -> Card {
     Card {
         preset,
+        scheme: spec.config.scheme,
         tokenizer,
         depth,
         train_seeds: seeds_str(spec.train_seeds),

@@ -66,6 +66,10 @@ fn sharded_eval_merges_into_the_unsharded_table() {
     for row in ["depth paper", "depth off", "constant velocity", "expert"] {
         assert!(all.contains(row), "row {row} missing:\n{all}");
     }
+    // The shipped scheme ablation: a row per scheme, each loaded in its own layout.
+    for s in ["A", "B", "C", "D", "E"] {
+        assert!(all.contains(&format!("| small-nodepth-{s} depth off |")), "scheme {s} row missing:\n{all}");
+    }
     let o = uniworld().args(["eval", "merge", &p("s0.json"), &p("s0.json")]).output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("appears in two shards"));
 }

@@ -229,3 +229,30 @@ fn bad_input_gives_clear_errors_and_leaves_no_partial_recording() {
     #[cfg(target_os = "linux")]
     fails_without_partial(&["demo", "--out", "/proc/uniworld-test.rrd"], d, "not writable");
 }
+
+#[test]
+fn compare_steps_two_schemes_side_by_side_aligned_in_time() {
+    // A scheme-B checkpoint (tiny preset, one training step) beside scheme-E random weights.
+    let dir = tempfile::tempdir().unwrap();
+    let b = dir.path().join("tenhz.safetensors");
+    let o = uniworld()
+        .args(["train", "--preset", "tiny", "--scheme", "B", "--steps", "1", "--warmup", "1", "--train-seeds", "0..2", "--val-seeds", "1000..1001", "--out"])
+        .arg(&b)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(b.with_extension("card.json")).unwrap()).unwrap();
+    assert_eq!(card["scheme"], "b", "the card names the scheme");
+    let out = dir.path().join("schemes.rrd");
+    let o = uniworld().args(["compare", "--preset", "tiny", "--checkpoint", "random", "--b-checkpoint"]).arg(&b).arg("--out").arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = read_back(&out);
+    let steps = |p: &str| e.get(p).map(|x| x.steps.iter().copied().collect::<Vec<_>>()).unwrap_or_default();
+    assert_eq!(steps("/ckpt_random/prediction/frame"), (1..=8).collect::<Vec<_>>(), "scheme E: 8 steps at 2 Hz");
+    assert_eq!(steps("/ckpt_tenhz/prediction/frame"), (1..=40).collect::<Vec<_>>(), "scheme B: 40 steps at 10 Hz");
+    assert_eq!(steps("/compare/waypoint_distance"), (1..=8).collect::<Vec<_>>(), "divergence where both predict the same time");
+    assert!(e.contains_key("/ckpt_tenhz/metrics/pdm/pdms"), "B's 2 Hz waypoints are scored");
+    for (root, letter) in [("ckpt_random", "E"), ("ckpt_tenhz", "B")] {
+        assert!(e.contains_key(&format!("/__properties/{root}.scheme")), "{root} says its scheme ({letter})");
+    }
+}

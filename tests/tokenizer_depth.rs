@@ -21,7 +21,7 @@ fn rollout(model: &uniworld_model::vla::UniWorldVla, scene: &uniworld_model::wor
     while !roll.is_done() {
         let s = roll.step().unwrap();
         frames.push(s.frame_ids[0].clone());
-        wps.push(s.waypoints[0]);
+        wps.push(s.waypoint_at_frame(0));
     }
     (frames, wps)
 }

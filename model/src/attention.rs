@@ -275,7 +275,6 @@ mod tests {
         if !crate::small_m::kernel_is_fast() {
             return;
         }
-        let dev = Device::Cpu;
         for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16)] {
             let q = values((b, h, t, d), 1);
             // K and V as the KV cache returns them: the first `len` rows of a longer buffer.

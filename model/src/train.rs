@@ -15,15 +15,15 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
 
-/// One training sample: a full scheme-E sequence and its targets.
+/// One training sample: a full sequence (its scheme's layout) and its targets.
 #[derive(Debug, Clone)]
 pub struct Example {
     pub ids: Vec<u32>,
     /// Position-aligned labels (-100 where no loss).
     pub labels: Vec<i64>,
     pub ego: [f32; 8],
-    /// GT (x, y, heading) of the 8 waypoints.
-    pub waypoints: [[f32; 3]; 8],
+    /// GT (x, y, heading) at each action query's time, in order (scheme E: the 8 waypoints).
+    pub waypoints: Vec<[f32; 3]>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -212,12 +212,12 @@ impl<'m> Trainer<'m> {
         Ok(self.model.forward(&embeds, Some(&self.mask), None, Capture::None)?.hidden)
     }
 
-    /// Teacher-forced waypoints (B, 8, 3): every frame slot holds the ground-truth frame.
+    /// Teacher-forced waypoints (B, queries, 3): every frame slot holds the ground-truth frame.
     pub fn teacher_forced_waypoints(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
         self.waypoints(&self.hidden(batch, indices)?, batch)
     }
 
-    /// Teacher-forced hidden states at the 8 action-query rows, (B, 8, H).
+    /// Teacher-forced hidden states at the action-query rows, (B, queries, H).
     pub fn query_hidden(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
         self.hidden(batch, indices)?.index_select(&self.action_index, 1)
     }
@@ -226,7 +226,7 @@ impl<'m> Trainer<'m> {
     fn waypoints(&self, hidden: &Tensor, batch: &[&Example]) -> Result<Tensor> {
         let wp = self.model.action_head.forward(&hidden.index_select(&self.action_index, 1)?)?;
         let ego = Tensor::from_vec(batch.iter().flat_map(|e| e.ego).collect::<Vec<_>>(), (batch.len(), 8), self.model.device())?;
-        match self.model.waypoint_prior(&ego, wp.dim(1)?)? {
+        match self.model.waypoint_prior(&ego, &self.model.query_tenths())? {
             Some(p) => wp + p,
             None => Ok(wp),
         }
@@ -243,7 +243,11 @@ impl<'m> Trainer<'m> {
         let (lab, w) = frame_labels(&labels, &inputs, &self.frame_positions, cfg.alpha, cfg.beta);
         let frame = weighted_frame_ce(&frame_logits, &lab, &w)?;
         let wp = self.waypoints(&hidden, batch)?;
-        let gt = Tensor::from_vec(batch.iter().flat_map(|e| e.waypoints.iter().flatten().copied()).collect::<Vec<_>>(), (b, 8, 3), dev)?;
+        let q = self.action_index.dim(0)?;
+        if let Some(e) = batch.iter().find(|e| e.waypoints.len() != q) {
+            candle_core::bail!("an example has {} waypoint targets, the sequence has {q} action queries", e.waypoints.len());
+        }
+        let gt = Tensor::from_vec(batch.iter().flat_map(|e| e.waypoints.iter().flatten().copied()).collect::<Vec<_>>(), (b, q, 3), dev)?;
         let traj = trajectory_l1(&wp, &gt)?;
         let total = ((&frame * cfg.video_coeff)? + (&traj * cfg.traj_coeff)?)?;
         Ok((total, frame, traj))

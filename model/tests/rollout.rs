@@ -3,8 +3,8 @@
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use uniworld_model::vla::checkpoint::{expected_tensors, load_model, load_model_from, save_safetensors};
-use uniworld_model::vla::rollout::{FrameDecode, Rollout, RolloutOptions};
-use uniworld_model::vla::sequence::{SequenceBuilder, SequenceInputs};
+use uniworld_model::vla::rollout::{scored_waypoints, FrameDecode, Rollout, RolloutOptions};
+use uniworld_model::vla::sequence::{Scheme, SequenceBuilder, SequenceInputs};
 use uniworld_model::vla::Config;
 
 fn random_weights(cfg: &Config) -> HashMap<String, Tensor> {
@@ -27,9 +27,9 @@ fn tiny_inputs(cfg: &Config) -> (uniworld_model::vla::sequence::Sequence, Tensor
     let p1: Vec<_> = (0..l.prev_1s_dynamic_frames).map(code).collect();
     let p2: Vec<_> = (0..l.prev_2s_dynamic_frames).map(|i| code(i + 10)).collect();
     let ctx: Vec<u32> = (0..l.context_tokens as u32).map(|i| i % 64).collect();
-    let slots: Vec<_> = (0..l.actions).map(|i| code(i + 20)).collect();
+    let slots: Vec<_> = (0..cfg.plan().len()).map(|i| code(i + 20)).collect();
     let seq = SequenceBuilder::new(cfg.tokens(), l)
-        .scheme_e(&SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &p1, prev_2s_context: &ctx, prev_2s_dynamic: &p2, current_context: &ctx, frame_slots: &slots })
+        .build(cfg.scheme, &SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &p1, prev_2s_context: &ctx, prev_2s_dynamic: &p2, current_context: &ctx, frame_slots: &slots })
         .unwrap();
     let ids = Tensor::new(seq.ids.as_slice(), &Device::Cpu).unwrap().unsqueeze(0).unwrap();
     let ego = Tensor::new(&[3.0f32, 0.1, 0.2, 0.0, 0.0, 1.0, 0.0, 0.0], &Device::Cpu).unwrap().unsqueeze(0).unwrap();
@@ -48,21 +48,30 @@ fn all_steps(model: &uniworld_model::vla::UniWorldVla, seq: &uniworld_model::vla
 
 #[test]
 fn kv_cache_rollout_equals_full_recompute() {
-    let cfg = Config::tiny();
-    let model = load_model_from(random_weights(&cfg), "mem".as_ref(), &cfg, DType::F32, &Device::Cpu).unwrap();
-    let (seq, ids, ego) = tiny_inputs(&cfg);
-    let run = |no_cache: bool| all_steps(&model, &seq, &ids, &ego, RolloutOptions { no_cache, ..Default::default() });
-    let (cached, full) = (run(false), run(true));
-    assert_eq!(cached.len(), 8);
-    let distinct: std::collections::HashSet<_> = cached.iter().map(|s| s.waypoints[0][0].to_bits()).collect();
-    assert!(distinct.len() > 1, "waypoints should vary across steps");
-    for (a, b) in cached.iter().zip(&full) {
-        assert_eq!(a.frame_ids, b.frame_ids, "step {}", a.step);
-        for (x, y) in a.waypoints[0].iter().zip(&b.waypoints[0]) {
-            assert!((x - y).abs() < 1e-4, "step {}: {x} vs {y}", a.step);
+    // Every scheme: its frame slots and action groups through the cache give what recomputing
+    // the whole sequence gives.
+    for scheme in Scheme::ALL {
+        let cfg = Config::tiny().with_scheme(scheme);
+        let model = load_model_from(random_weights(&cfg), "mem".as_ref(), &cfg, DType::F32, &Device::Cpu).unwrap();
+        let (seq, ids, ego) = tiny_inputs(&cfg);
+        let run = |no_cache: bool| all_steps(&model, &seq, &ids, &ego, RolloutOptions { no_cache, ..Default::default() });
+        let (cached, full) = (run(false), run(true));
+        let plan = cfg.plan();
+        assert_eq!(cached.len(), plan.len(), "scheme {scheme}");
+        let distinct: std::collections::HashSet<_> = cached.iter().map(|s| s.waypoints[0][0][0].to_bits()).collect();
+        assert!(distinct.len() > 1, "scheme {scheme}: waypoints should vary across steps");
+        for ((a, b), p) in cached.iter().zip(&full).zip(&plan) {
+            assert_eq!(a.frame_ids, b.frame_ids, "scheme {scheme} step {}", a.step);
+            assert_eq!((a.frame_tenths, &a.waypoint_tenths), (p.frame, &p.waypoints), "scheme {scheme} step {}", a.step);
+            assert_eq!(a.waypoints[0].len(), p.waypoints.len(), "scheme {scheme}: one waypoint per query of the step");
+            for (x, y) in a.waypoints[0].iter().flatten().zip(b.waypoints[0].iter().flatten()) {
+                assert!((x - y).abs() < 1e-4, "scheme {scheme} step {}: {x} vs {y}", a.step);
+            }
         }
+        assert_eq!(cached.last().unwrap().kv_len, seq.len(), "scheme {scheme}: the final KV cache covers the whole sequence (E: 1755 at real size)");
+        assert_eq!(seq.len(), cfg.sequence_len(), "scheme {scheme}: Config::sequence_len");
+        assert_eq!(scored_waypoints(&cfg, &cached)[0].len(), 8, "scheme {scheme}: 8 scored waypoints");
     }
-    assert_eq!(cached.last().unwrap().kv_len, seq.len(), "the final KV cache covers the whole scheme-E sequence (1755 at real size)");
 }
 
 #[test]
@@ -165,12 +174,25 @@ fn the_constant_velocity_prior_is_added_to_the_head_and_absent_upstream() {
     let rollout = |cfg: &Config| {
         let model = load_model_from(w.clone(), "mem".as_ref(), cfg, DType::F32, &Device::Cpu).unwrap();
         let mut r = Rollout::prefill(&model, &seq, &ids, &ego, RolloutOptions::default()).unwrap();
-        (0..8).map(|_| r.step().unwrap().waypoints[0]).collect::<Vec<_>>()
+        (0..8).map(|_| r.step().unwrap().waypoints[0][0]).collect::<Vec<_>>()
     };
     assert_eq!(cfg.waypoint_prior, uniworld_model::vla::config::WaypointPrior::ConstantVelocity);
     for (k, wp) in rollout(&cfg).iter().enumerate() {
         let want = [speed * 0.5 * (k + 1) as f32, 0.0, 0.0];
         assert!(wp.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5), "waypoint {k}: {wp:?} vs {want:?}");
+    }
+    // Scheme B's queries stand at 0.1 s steps: the prior follows their times.
+    let b = cfg.clone().with_scheme(Scheme::B);
+    let mut wb = random_weights(&b);
+    for k in ["pred_trajectory.weight", "pred_trajectory.bias"] {
+        wb.insert(k.into(), wb[k].zeros_like().unwrap());
+    }
+    let model = load_model_from(wb, "mem".as_ref(), &b, DType::F32, &Device::Cpu).unwrap();
+    let (seq_b, ids_b, _) = tiny_inputs(&b);
+    let mut r = Rollout::prefill(&model, &seq_b, &ids_b, &ego, RolloutOptions::default()).unwrap();
+    for k in 0..40 {
+        let wp = r.step().unwrap().waypoints[0][0];
+        assert!((wp[0] - speed * 0.1 * (k + 1) as f32).abs() < 1e-5, "scheme B query {k}: {wp:?}");
     }
     cfg.waypoint_prior = uniworld_model::vla::config::WaypointPrior::None;
     assert!(rollout(&cfg).iter().all(|wp| wp == &[0.0; 3]), "no prior: the head alone");

@@ -151,7 +151,7 @@ pub fn run_dir(dir: &Path, only: Option<&[String]>) -> Result<Vec<FixtureReport>
 
 /// Layout + vocabulary from a fixture's counts.
 fn fixture_config(text_vocab: u32, endoftext: u32, codebook: u32, dynamic: u32, layout: LayoutConfig, phi: PhiConfig) -> Config {
-    Config { name: "fixture".into(), phi, vocab: VocabConfig { text_vocab, endoftext_id: endoftext, codebook_size: codebook, dynamic_size: dynamic }, layout, ego_dim: 8, waypoint_dim: 3, action_queries: 8, depth: None, waypoint_prior: crate::vla::config::WaypointPrior::None, ego_in_action_queries: false }
+    Config { name: "fixture".into(), phi, vocab: VocabConfig { text_vocab, endoftext_id: endoftext, codebook_size: codebook, dynamic_size: dynamic }, layout, ego_dim: 8, waypoint_dim: 3, action_queries: 8, depth: None, waypoint_prior: crate::vla::config::WaypointPrior::None, ego_in_action_queries: false, scheme: crate::vla::sequence::Scheme::E }
 }
 
 /// Reads the codes and prompt ids of a fixture row back out of its ids, using our layout's
@@ -330,7 +330,7 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
         let got: Vec<i64> = steps.iter().flat_map(|s| s.frame_ids[r].iter().map(|&v| v as i64)).collect();
         rec.exact(&format!("gen.frames[{r}]"), &got, &frames_want[r]);
     }
-    let wps: Vec<f32> = (0..b).flat_map(|r| steps.iter().flat_map(move |s| s.waypoints[r])).collect();
+    let wps: Vec<f32> = (0..b).flat_map(|r| steps.iter().flat_map(move |s| s.waypoints[r].iter().flatten().copied())).collect();
     let wps = Tensor::from_vec(wps, (b, actions, 3), &dev)?;
     rec.close("gen.waypoints", &wps, get(&io, "gen.waypoints", &iofile)?, F32_TOL)?;
     Ok(FixtureReport { kind: "backbone".into(), file: json_path.to_path_buf(), checks: rec.checks })

@@ -32,10 +32,11 @@ pub fn context_pair(now: usize, s: usize) -> [usize; 2] {
     [t - 1, t]
 }
 
-/// The context pair upstream's evaluation decodes predicted frame k (1-based step, time
-/// t+0.5k) with: second floor((k-1)/2), i.e. ground truth from the future for k >= 3.
-pub fn decode_pair_second(step: usize) -> usize {
-    (step - 1) / 2
+/// The context pair upstream's evaluation decodes the frame predicted for `tenths` after t
+/// with: the second of the slot input that predicted it, ceil(τ) - 1 s (scheme E's frame k at
+/// t+0.5k: floor((k-1)/2)), i.e. ground truth from the future for τ > 1 s.
+pub fn decode_pair_second(tenths: u32) -> usize {
+    tenths.div_ceil(10).saturating_sub(1) as usize
 }
 
 /// Tokenises the history as upstream's dataset lists do. `context` / `dynamic` are the frames

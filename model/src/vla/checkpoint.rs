@@ -233,6 +233,16 @@ pub fn recorded_config(path: &Path) -> Result<Option<serde_json::Value>, Checkpo
     serde_json::from_str(text).map(Some).map_err(|e| unreadable(format!("metadata `{CONFIG_METADATA_KEY}` is not JSON: {e}")))
 }
 
+/// The scheme a checkpoint recorded in its config (`None`: no recorded config, or one from
+/// before schemes, i.e. E).
+pub fn recorded_scheme(path: &Path) -> Result<Option<super::sequence::Scheme>, CheckpointError> {
+    let Some(saved) = recorded_config(path)? else { return Ok(None) };
+    match saved.get("scheme") {
+        None => Ok(None),
+        Some(v) => serde_json::from_value(v.clone()).map(Some).map_err(|e| CheckpointError::NotACheckpoint { path: path.to_path_buf(), message: format!("recorded config field `scheme` is {v}, expected one of \"a\"..\"e\": {e}") }),
+    }
+}
+
 /// The config fields (dotted paths) where `saved` and `cfg` differ, each with both values;
 /// the preset's `name` is not compared, nor its `depth` when the checkpoint has none.
 pub fn config_differences(saved: &serde_json::Value, cfg: &Config) -> Vec<String> {
@@ -251,17 +261,13 @@ pub fn config_differences(saved: &serde_json::Value, cfg: &Config) -> Vec<String
         }
     }
     let mut ours = serde_json::to_value(cfg).expect("Config serialises");
-    let mut saved = saved.clone();
+    // A field the checkpoint predates reads as its serde default (the round trip needs `name`).
+    let mut saved = serde_json::from_value::<Config>(saved.clone()).ok().and_then(|c| serde_json::to_value(c).ok()).unwrap_or_else(|| saved.clone());
     for v in [&mut ours, &mut saved] {
         if let Some(o) = v.as_object_mut() {
             o.remove("name");
         }
     }
-    // A field the checkpoint predates reads as its serde default.
-    let saved = serde_json::from_value::<Config>(saved.clone()).ok().and_then(|c| serde_json::to_value(c).ok()).map(|mut v| {
-        v.as_object_mut().map(|o| o.remove("name"));
-        v
-    }).unwrap_or(saved);
     // A model saved without depth loads into a depth preset as a depth-free model (its file has
     // no `depth_encoder.*`), so the preset's depth config is not a difference.
     let (mut saved, mut ours) = (saved, ours);

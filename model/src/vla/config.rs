@@ -1,6 +1,7 @@
 //! Model configuration: Phi backbone, unified vocabulary and sequence layout, as one plain
 //! struct with presets (upstream: Showo + microsoft/phi-1_5 config, configs/sft_navsim).
 
+use super::sequence::{Scheme, StepPlan};
 use serde::{Deserialize, Serialize};
 
 /// Phi decoder hyper-parameters (HF `PhiConfig` names).
@@ -49,7 +50,7 @@ pub struct LayoutConfig {
     pub prev_2s_dynamic_frames: usize,
     pub context_tokens: usize,
     pub dynamic_tokens: usize,
-    /// Frame-action pairs in the rollout (8 = 4 s at 2 Hz).
+    /// 2 Hz waypoints of the rollout (8 = 4 s); scheme E has one frame-action pair per waypoint.
     pub actions: usize,
     /// Contextual latent grid (rows, cols) and dynamic grid after patch compression.
     pub context_grid: (usize, usize),
@@ -83,6 +84,9 @@ pub struct Config {
     /// query's own residual stream the head reads it from step one.
     #[serde(default)]
     pub ego_in_action_queries: bool,
+    /// The order of future frames and actions (upstream: E).
+    #[serde(default)]
+    pub scheme: Scheme,
 }
 
 /// A fixed trajectory the action head predicts the residual to. Upstream regresses absolute
@@ -135,6 +139,7 @@ impl Config {
             depth: Some(crate::depth::DepthConfig::released()),
             waypoint_prior: WaypointPrior::None,
             ego_in_action_queries: false,
+            scheme: Scheme::E,
         }
     }
 
@@ -177,6 +182,28 @@ impl Config {
     }
 
     pub const PRESETS: [&'static str; 3] = ["uniworld_vla", "small", "tiny"];
+
+    /// The same model laid out in another scheme: one action query per predicted waypoint (at
+    /// least upstream's 8), and RoPE positions for the whole sequence.
+    pub fn with_scheme(mut self, scheme: Scheme) -> Config {
+        self.scheme = scheme;
+        self.action_queries = scheme.queries(self.layout.actions).max(8);
+        self.phi.max_position_embeddings = self.phi.max_position_embeddings.max(self.sequence_len());
+        self
+    }
+
+    /// The steps of this model's rollout.
+    pub fn plan(&self) -> Vec<StepPlan> {
+        self.scheme.plan(self.layout.actions)
+    }
+
+    /// Tokens of the full (training-form) sequence: prompt and history, then per step a frame
+    /// slot and an action group.
+    pub fn sequence_len(&self) -> usize {
+        let l = &self.layout;
+        let prefix = 2 + l.system_prompt_len + (l.dynamic_tokens + 2) * (l.prev_1s_dynamic_frames + l.prev_2s_dynamic_frames) + 2 * (l.context_tokens + 2) + 3 + l.user_prompt_len;
+        prefix + self.plan().iter().map(|s| l.dynamic_tokens + 2 + s.waypoints.len() + 2).sum::<usize>()
+    }
 
     pub fn tokens(&self) -> super::tokens::TokenSpace {
         super::tokens::TokenSpace::new(self.vocab)

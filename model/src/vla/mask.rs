@@ -32,7 +32,7 @@ impl AllowedMask {
         let mut last = vec![0usize; len];
         for s in segments {
             let bidirectional = s.kind.is_image_block()
-                || matches!(variant, MaskVariant::Inference { prefix_len } if s.start >= prefix_len && s.kind == SegmentKind::ActionTriple);
+                || matches!(variant, MaskVariant::Inference { prefix_len } if s.start >= prefix_len && s.kind == SegmentKind::ActionGroup);
             for p in s.start..s.end() {
                 last[p] = if bidirectional { s.end() - 1 } else { p };
             }

@@ -181,13 +181,14 @@ impl UniWorldVla {
         self.depth_encoder.as_ref().ok_or_else(|| candle_core::Error::Msg("this model has no depth encoder (no `depth_encoder.*` tensors in the checkpoint)".into()))
     }
 
-    /// Embeddings of action pass k: [E(<|act|>), query_k, E(<|act|>)], (B, 3, H), from the
-    /// rollout's `action_query_embeddings` (B, action_queries, H).
-    pub fn action_pass_embeddings(&self, k: usize, queries: &Tensor) -> Result<Tensor> {
+    /// Embeddings of an action pass over queries `first..first + n`: [E(<|act|>), query…,
+    /// E(<|act|>)], (B, n + 2, H), from the rollout's `action_query_embeddings` (B, action_queries,
+    /// H). Scheme E: n = 1, the triple of upstream's action pass k.
+    pub fn action_pass_embeddings(&self, first: usize, n: usize, queries: &Tensor) -> Result<Tensor> {
         let b = queries.dim(0)?;
         let act = self.config.tokens().special(Special::Act);
         let e = self.embed(&Tensor::new(&[act], self.device())?)?.unsqueeze(0)?.broadcast_as((b, 1, self.config.phi.hidden_size))?; // (B, 1, H)
-        Tensor::cat(&[&e, &queries.narrow(1, k, 1)?, &e], 1)
+        Tensor::cat(&[&e, &queries.narrow(1, first, n)?, &e], 1)
     }
 
     pub fn forward(&self, embeds: &Tensor, mask: Option<&Tensor>, cache: Option<&mut Cache>, capture: Capture) -> Result<PassOutput> {
@@ -200,18 +201,24 @@ impl UniWorldVla {
     }
 
     /// The trajectory the action head's output is added to (`Config::waypoint_prior`): (B, n, 3)
-    /// f32 for waypoints 0..n from the ego status (B, 8), or None.
-    pub fn waypoint_prior(&self, ego: &Tensor, n: usize) -> Result<Option<Tensor>> {
+    /// f32 at the `tenths` (n times, tenths of a second after t) from the ego status (B, 8), or None.
+    pub fn waypoint_prior(&self, ego: &Tensor, tenths: &[u32]) -> Result<Option<Tensor>> {
         match self.config.waypoint_prior {
             WaypointPrior::None => Ok(None),
             WaypointPrior::ConstantVelocity => {
+                let n = tenths.len();
                 let speed = ego.to_dtype(DType::F32)?.narrow(1, 0, 2)?.sqr()?.sum_keepdim(1)?.sqrt()?; // (B, 1)
-                let times = Tensor::from_vec((1..=n).map(|k| 0.5 * k as f32).collect::<Vec<_>>(), (1, n), ego.device())?;
+                let times = Tensor::from_vec(tenths.iter().map(|&t| t as f32 / 10.0).collect::<Vec<_>>(), (1, n), ego.device())?;
                 let x = speed.broadcast_mul(&times)?;
                 let zero = x.zeros_like()?;
                 Ok(Some(Tensor::stack(&[&x, &zero, &zero], 2)?))
             }
         }
+    }
+
+    /// The waypoint times of every action query of this model's rollout, in order (tenths).
+    pub fn query_tenths(&self) -> Vec<u32> {
+        self.config.plan().iter().flat_map(|s| s.waypoints.iter().copied()).collect()
     }
 
     /// Waypoints (…, 3) from hidden states at action-query positions, f32 (the head alone,

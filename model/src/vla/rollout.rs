@@ -1,6 +1,7 @@
 //! The interleaved rollout (upstream models/modeling_showo.py `navsim_alt_gen`): a prefill over
 //! the prompt and the current frame, then per step one frame pass (28 greedy codes in one
-//! pass) and one action pass (waypoint), over a KV cache.
+//! pass) and one action pass (scheme E: one waypoint; other schemes: the step's group of
+//! waypoints, `Config::plan`), over a KV cache.
 
 use super::mask::{AllowedMask, MaskVariant};
 use super::model::UniWorldVla;
@@ -92,15 +93,21 @@ pub struct LogitSummary {
     pub entropy: Vec<f32>,
 }
 
-/// One frame-action pair.
+/// One frame-action step.
 #[derive(Debug, Clone)]
 pub struct StepOutput {
-    /// 1..=actions: frame t+0.5k and waypoint k.
+    /// 1..=steps (scheme E: frame t+0.5k and waypoint k).
     pub step: usize,
-    /// Per batch row, the 30 ids `<|sod|> 28 <|eod|>` of frame t+0.5k.
+    /// Time of the predicted frame, tenths of a second after t.
+    pub frame_tenths: u32,
+    /// Per batch row, the 30 ids `<|sod|> 28 <|eod|>` of the predicted frame.
     pub frame_ids: Vec<Vec<u32>>,
-    /// Per batch row, (x, y, heading) of waypoint k.
-    pub waypoints: Vec<[f32; 3]>,
+    /// Times of the step's waypoints (tenths; scheme E: one, t+0.5k).
+    pub waypoint_tenths: Vec<u32>,
+    /// Index of the step's first action query (its waypoints are queries first.. in order).
+    pub first_query: usize,
+    /// Per batch row, (x, y, heading) of each of the step's waypoints.
+    pub waypoints: Vec<Vec<[f32; 3]>>,
     pub logits: LogitSummary,
     /// Time of the frame pass (for step 1 this was the prefill).
     pub frame_pass: Duration,
@@ -125,8 +132,12 @@ pub struct Rollout<'m> {
     pub traces: Vec<PassTrace>,
     pub prefill_duration: Duration,
     pub prefix_len: usize,
-    /// `waypoint_prior` of the ego status, (B, actions, 3), added to the head's output.
+    /// `waypoint_prior` of the ego status, (B, queries, 3), added to the head's output.
     prior: Option<Tensor>,
+    /// The scheme's steps (`Config::plan`).
+    plan: Vec<super::sequence::StepPlan>,
+    /// Action queries used by the steps done.
+    queries_done: usize,
     /// `action_query_embeddings` of the ego status, (B, action_queries, H), built once.
     queries: Tensor,
     /// Per batch row, the 30 ids the pending frame pass ran over (`<|sod|>` 28 `<|eod|>`).
@@ -177,7 +188,9 @@ impl<'m> Rollout<'m> {
             traces,
             prefill_duration,
             prefix_len,
-            prior: model.waypoint_prior(ego, model.config.layout.actions)?,
+            prior: model.waypoint_prior(ego, &model.query_tenths())?,
+            plan: model.config.plan(),
+            queries_done: 0,
             queries: model.action_query_embeddings(ego)?,
             frame_input,
         })
@@ -193,7 +206,15 @@ impl<'m> Rollout<'m> {
         }
     }
     pub fn is_done(&self) -> bool {
-        self.steps_done >= self.model.config.layout.actions
+        self.steps_done >= self.plan.len()
+    }
+    /// Steps of the whole rollout.
+    pub fn steps_total(&self) -> usize {
+        self.plan.len()
+    }
+    /// Time (tenths after t) of the frame the next step yields; None when done.
+    pub fn next_frame_tenths(&self) -> Option<u32> {
+        self.plan.get(self.steps_done).map(|p| p.frame)
     }
 
     /// One incremental pass over `embeds` (B, n, H): all-zero mask over cache + new tokens.
@@ -223,45 +244,47 @@ impl<'m> Rollout<'m> {
         }
     }
 
-    /// The next frame-action pair.
+    /// The next frame-action step.
     pub fn step(&mut self) -> Result<StepOutput> {
         let model = self.model;
         let k = self.steps_done;
-        if k >= model.config.layout.actions {
-            candle_core::bail!("rollout already finished after {k} frame-action pairs");
-        }
-        // Frame t+0.5(k+1) from the pending frame-pass logits (the prefill or the last step's
-        // frame pass always leaves one while pairs remain).
-        let Some(logits) = self.pending.take() else { candle_core::bail!("no frame pass pending before pair {}", k + 1) };
+        let Some(plan) = self.plan.get(k).cloned() else { candle_core::bail!("rollout already finished after {k} frame-action steps") };
+        // The step's frame from the pending frame-pass logits (the prefill or the last step's
+        // frame pass always leaves one while steps remain).
+        let Some(logits) = self.pending.take() else { candle_core::bail!("no frame pass pending before step {}", k + 1) };
         let frame_pass = self.pending_duration;
         let frame_ids = model.greedy_frame(&logits, &self.frame_input, self.opts.frame_decode.copy_bonus())?;
         let summary = summarize(&logits, model, self.opts.top_k)?;
 
-        // Action pass k.
+        // Action pass k: the step's queries between two `<|act|>`s.
         let start = Instant::now();
-        let act = model.action_pass_embeddings(k, &self.queries)?;
-        let rows = [1usize];
+        let (first, n) = (self.queries_done, plan.waypoints.len());
+        let act = model.action_pass_embeddings(first, n, &self.queries)?;
+        let rows: Vec<usize> = (1..=n).collect();
         let capture = if self.opts.capture_attention { Capture::Rows(&rows) } else { Capture::None };
         let (hidden, attention) = self.pass(&act, capture)?;
+        let q_hidden = hidden.narrow(1, 1, n)?;
         let wp = match &self.prior {
-            Some(p) => (model.waypoints(&hidden.i((.., 1))?)? + p.i((.., k))?)?,
-            None => model.waypoints(&hidden.i((.., 1))?)?,
+            Some(p) => (model.waypoints(&q_hidden)? + p.narrow(1, first, n)?)?,
+            None => model.waypoints(&q_hidden)?,
         };
         let action_pass = start.elapsed();
-        let waypoints: Vec<[f32; 3]> = wp.to_vec2::<f32>()?.into_iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let waypoints: Vec<Vec<[f32; 3]>> = wp.to_vec3::<f32>()?.into_iter().map(|row| row.into_iter().map(|r| [r[0], r[1], r[2]]).collect()).collect();
         if self.opts.trace {
             let logits = model.logits(&hidden)?;
             self.traces.push(PassTrace { kind: PassKind::Action, embeds: act, hidden, logits });
         }
+        // Per layer, the attention of the step's last query (scheme E: its only one).
         let attention = if attention.is_empty() {
             None
         } else {
-            Some(attention.iter().map(|a| a.i((0, 0))?.to_dtype(DType::F32)?.to_vec1::<f32>()).collect::<Result<Vec<_>>>()?)
+            Some(attention.iter().map(|a| a.i((0, n - 1))?.to_dtype(DType::F32)?.to_vec1::<f32>()).collect::<Result<Vec<_>>>()?)
         };
         self.steps_done += 1;
+        self.queries_done += n;
 
         // Frame pass for the next step (not after the last action).
-        if self.steps_done < model.config.layout.actions {
+        if self.steps_done < self.plan.len() {
             let start = Instant::now();
             let ids = Tensor::new(frame_ids.clone(), model.device())?;
             let embeds = model.embed(&ids)?;
@@ -272,9 +295,31 @@ impl<'m> Rollout<'m> {
                 self.traces.push(PassTrace { kind: PassKind::Frame, embeds, hidden, logits: logits.clone() });
             }
             self.pending = Some(logits);
-            self.frame_input = frame_ids.clone();
+            self.frame_input.clone_from(&frame_ids);
         }
-        Ok(StepOutput { step: k + 1, frame_ids, waypoints, logits: summary, frame_pass, action_pass, kv_len: self.kv_len(), attention })
+        Ok(StepOutput { step: k + 1, frame_tenths: plan.frame, frame_ids, waypoint_tenths: plan.waypoints, first_query: first, waypoints, logits: summary, frame_pass, action_pass, kv_len: self.kv_len(), attention })
+    }
+}
+
+/// The trajectory a rollout's steps predicted at the 2 Hz waypoint times (per batch row, in
+/// order), each time's latest prediction (`Scheme::scored_queries`).
+pub fn scored_waypoints(config: &super::Config, steps: &[StepOutput]) -> Vec<Vec<[f32; 3]>> {
+    let rows = steps.first().map(|s| s.waypoints.len()).unwrap_or(0);
+    (0..rows).map(|r| scored_from_queries(config, &steps.iter().flat_map(|s| s.waypoints[r].iter().copied()).collect::<Vec<_>>())).collect()
+}
+
+/// The scored 2 Hz waypoints out of every query's prediction of one row, in query order (as
+/// many as were predicted so far).
+pub fn scored_from_queries(config: &super::Config, queries: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    config.scheme.scored_queries(config.layout.actions).iter().filter_map(|&q| queries.get(q).copied()).collect()
+}
+
+impl StepOutput {
+    /// Row `row`'s waypoint at the step's frame time (every scheme predicts one there), else
+    /// its last.
+    pub fn waypoint_at_frame(&self, row: usize) -> [f32; 3] {
+        let i = self.waypoint_tenths.iter().position(|&t| t == self.frame_tenths).unwrap_or(self.waypoint_tenths.len() - 1);
+        self.waypoints[row][i]
     }
 }
 
