@@ -243,6 +243,9 @@ fn compare_steps_two_schemes_side_by_side_aligned_in_time() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(b.with_extension("card.json")).unwrap()).unwrap();
     assert_eq!(card["scheme"], "b", "the card names the scheme");
+    let o = uniworld().args(["checkpoint", "inspect"]).arg(&b).output().unwrap();
+    let listing = String::from_utf8_lossy(&o.stdout);
+    assert!(listing.contains("laid out in scheme B") && listing.contains("matches preset `tiny`"), "{listing}");
     let out = dir.path().join("schemes.rrd");
     let o = uniworld().args(["compare", "--preset", "tiny", "--checkpoint", "random", "--b-checkpoint"]).arg(&b).arg("--out").arg(&out).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

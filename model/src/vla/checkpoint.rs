@@ -187,8 +187,16 @@ pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
     if let Some(c) = &recorded {
         out.push_str(&format!("records the model config it was trained with (`{}`)\n", c.get("name").and_then(|n| n.as_str()).unwrap_or("?")));
     }
+    let scheme = recorded_scheme(path)?;
+    if let Some(s) = scheme {
+        out.push_str(&format!("laid out in scheme {s} ({}); compared below with each preset in that scheme\n", s.paper_name()));
+    }
     for name in Config::PRESETS {
         let cfg = Config::preset(name).expect("listed preset");
+        let cfg = match scheme {
+            Some(s) => cfg.with_scheme(s),
+            None => cfg,
+        };
         let differences = recorded.as_ref().map(|c| config_differences(c, &cfg)).unwrap_or_default();
         match check_against(&tensors, &cfg) {
             None if differences.is_empty() => out.push_str(&format!("matches preset `{name}`\n")),
