@@ -529,8 +529,9 @@ fn config_of(m: &ModelArgs) -> Result<Config> {
 fn print_step(r: &uniworld::recorder::StepRecord) {
     let w = r.out.waypoint_at_frame(0);
     println!(
-        "step {}  t+{:.1}s  waypoint ({:6.2}, {:6.2}, {:6.3})  GT ({:6.2}, {:6.2})  L2 {:5.2} m  PSNR {:5.1} dB  codes changed {:2}/{}  frame {:6.1} ms  action {:6.1} ms",
+        "step {}/{}  t+{:.1}s  waypoint ({:6.2}, {:6.2}, {:6.3})  GT ({:6.2}, {:6.2})  L2 {:5.2} m  PSNR {:5.1} dB  codes changed {:2}/{}  frame {:6.1} ms  action {:6.1} ms",
         r.out.step,
+        r.out.steps_total,
         r.out.frame_tenths as f64 / 10.0,
         w[0], w[1], w[2], r.gt_waypoint.x, r.gt_waypoint.y, r.l2, r.psnr,
         r.changed.iter().filter(|&&c| c).count(), r.changed.len(),
@@ -574,7 +575,7 @@ fn run_session(model: &ModelArgs, r: Run) -> Result<()> {
     let res = session::run(spec)?;
     let out = res.out.expect("recording written");
     println!(
-        "wrote {} ({} pairs{}, {:.1} KiB, rollout {:.2} s)",
+        "wrote {} ({} steps{}, {:.1} KiB, rollout {:.2} s)",
         out.display(), res.steps, if res.stopped_early { ", stopped early" } else { "" }, res.bytes as f64 / 1024.0, res.rollout_seconds
     );
     Ok(())
@@ -661,7 +662,7 @@ fn main() -> Result<()> {
                 if run_to_end || r.out.step == 8 {
                     return true;
                 }
-                eprint!("[Enter] next pair, [c] run to the end, [q] stop and keep the file > ");
+                eprint!("[Enter] next step, [c] run to the end, [q] stop and keep the file > ");
                 let mut line = String::new();
                 match std::io::stdin().lock().read_line(&mut line) {
                     Ok(0) | Err(_) => {

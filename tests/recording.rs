@@ -140,7 +140,7 @@ fn ctrl_c_mid_rollout_still_leaves_a_valid_recording() {
     let stdout = child.stdout.take().unwrap();
     let mut lines = std::io::BufReader::new(stdout).lines();
     let first = lines.next().unwrap().unwrap();
-    assert!(first.starts_with("pair 1/8"), "{first}");
+    assert!(first.starts_with("step 1/8"), "{first}");
     // Paused at the prompt after pair 1: interrupt, then let it go on to finish the pair.
     interrupt(&child);
     drop(child.stdin.take());
@@ -184,7 +184,7 @@ fn same_seed_gives_the_same_rollout() {
         let o = uniworld().args(["step", "--seed", "5", "--out"]).arg(&out).stdin(std::process::Stdio::null()).output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         // Keep the model's numbers (waypoints, L2, PSNR, codes), not the timings.
-        String::from_utf8(o.stdout).unwrap().lines().filter(|l| l.starts_with("pair")).map(|l| l.split("frame ").next().unwrap().to_string()).collect::<Vec<_>>()
+        String::from_utf8(o.stdout).unwrap().lines().filter(|l| l.starts_with("step")).map(|l| l.split("frame ").next().unwrap().to_string()).collect::<Vec<_>>()
     };
     let (a, b) = (run("a.rrd"), run("b.rrd"));
     assert_eq!(a.len(), 8, "stdin closed: runs to the end");

@@ -98,6 +98,8 @@ pub struct LogitSummary {
 pub struct StepOutput {
     /// 1..=steps (scheme E: frame t+0.5k and waypoint k).
     pub step: usize,
+    /// Steps of the whole rollout (scheme E: 8).
+    pub steps_total: usize,
     /// Time of the predicted frame, tenths of a second after t.
     pub frame_tenths: u32,
     /// Per batch row, the 30 ids `<|sod|> 28 <|eod|>` of the predicted frame.
@@ -297,7 +299,7 @@ impl<'m> Rollout<'m> {
             self.pending = Some(logits);
             self.frame_input.clone_from(&frame_ids);
         }
-        Ok(StepOutput { step: k + 1, frame_tenths: plan.frame, frame_ids, waypoint_tenths: plan.waypoints, first_query: first, waypoints, logits: summary, frame_pass, action_pass, kv_len: self.kv_len(), attention })
+        Ok(StepOutput { step: k + 1, steps_total: self.plan.len(), frame_tenths: plan.frame, frame_ids, waypoint_tenths: plan.waypoints, first_query: first, waypoints, logits: summary, frame_pass, action_pass, kv_len: self.kv_len(), attention })
     }
 }
 
