@@ -92,3 +92,29 @@ fn refitting_the_head_lowers_its_training_error_and_the_card_keeps_every_stage()
     assert_ne!(w(&before), w(&after));
     assert_eq!(before["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(), after["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(), "only the output layer moves");
 }
+
+#[test]
+fn scheme_examples_target_each_query_time_and_label_every_frame_slot() {
+    use uniworld::codec::{DecodeContext, FrameCodec};
+    use uniworld_model::vla::sequence::Scheme;
+    let scene = uniworld_model::world::generate(0);
+    let meta = &scene.meta;
+    for scheme in [Scheme::E, Scheme::B, Scheme::D] {
+        let cfg = Config::tiny().with_scheme(scheme);
+        let mut codec = FrameCodec::load(&TokenizerChoice::Placeholder, &cfg, 0, DecodeContext::Causal).unwrap();
+        let (ex, seq, _) = uniworld::train::build_example(&scene, &cfg, &mut codec, false).unwrap();
+        let times: Vec<u32> = cfg.plan().iter().flat_map(|p| p.waypoints.clone()).collect();
+        assert_eq!(ex.waypoints.len(), times.len(), "scheme {scheme}: one target per query");
+        for (w, &t) in ex.waypoints.iter().zip(&times) {
+            let gt = meta.future_trajectory[t as usize - 1];
+            assert_eq!(*w, [gt.x as f32, gt.y as f32, gt.heading as f32], "scheme {scheme}: target at t+{t}/10 s");
+        }
+        if scheme == Scheme::E {
+            let navsim: Vec<[f32; 3]> = meta.waypoints.iter().map(|w| [w.x as f32, w.y as f32, w.heading as f32]).collect();
+            assert_eq!(ex.waypoints, navsim, "E's targets are the 8 NAVSIM waypoints");
+        }
+        let labelled = ex.labels.iter().filter(|&&l| l >= 0).count();
+        assert_eq!(labelled, cfg.plan().len() * (cfg.layout.dynamic_tokens + 2), "scheme {scheme}: every frame slot is labelled");
+        assert_eq!(ex.ids.len(), seq.len());
+    }
+}
