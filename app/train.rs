@@ -46,10 +46,11 @@ pub fn build_example(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth:
     };
     let labels = target.ids.iter().zip(&frame_slot_rows).map(|(&id, &slot)| if slot { id as i64 } else { -100 }).collect();
     // The ground-truth pose at each action query's time (scheme E: the 8 NAVSIM waypoints).
-    let waypoints = plan
-        .iter()
-        .flat_map(|p| p.waypoints.iter())
-        .map(|&t| {
+    let waypoints = cfg
+        .scheme
+        .query_tenths(cfg.layout.actions)
+        .into_iter()
+        .map(|t| {
             let w = scene.meta.future_trajectory.get(t as usize - 1).with_context(|| format!("scene `{}`: no ground-truth pose at t+{:.1} s", scene.meta.name, t as f64 / 10.0))?;
             Ok([w.x as f32, w.y as f32, w.heading as f32])
         })
@@ -182,7 +183,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
                 if name == "action_queries.weight" && init_scheme != cfg.scheme && t.dims()[1..] == var.dims()[1..] {
                     // Another scheme's queries: each of ours starts from the one that predicted
                     // the nearest waypoint time there.
-                    let theirs: Vec<u32> = init_scheme.plan(cfg.layout.actions).iter().flat_map(|p| p.waypoints.clone()).collect();
+                    let theirs = init_scheme.query_tenths(cfg.layout.actions);
                     let mut rows: Vec<u32> = model.query_tenths().iter().map(|&ours| (0..theirs.len()).min_by_key(|&j| theirs[j].abs_diff(ours)).unwrap_or(0) as u32).collect();
                     rows.resize(var.dims()[0], 0);
                     if rows.iter().any(|&r| r as usize >= t.dims()[0]) {
@@ -311,10 +312,7 @@ fn refit_head(varmap: &VarMap, model: &UniWorldVla, trainer: &Trainer, set: &[Ex
         let hidden = trainer.query_hidden(&[e], &[i])?.detach();
         let feats = model.action_head.features(&hidden)?.squeeze(0)?.to_vec2::<f32>()?;
         let ego = Tensor::new(&e.ego, model.device())?.unsqueeze(0)?;
-        let prior = match model.waypoint_prior(&ego, &times)? {
-            Some(p) => p.squeeze(0)?.to_vec2::<f32>()?,
-            None => vec![vec![0.0; 3]; times.len()],
-        };
+        let prior = prior_rows(model, &ego, &times)?;
         let head = model.action_head.forward(&hidden)?.squeeze(0)?.to_vec2::<f32>()?;
         for (k, &t) in times.iter().enumerate() {
             let mut r: Vec<f64> = feats[k].iter().map(|&v| v as f64).collect();
@@ -350,6 +348,15 @@ fn refit_head(varmap: &VarMap, model: &UniWorldVla, trainer: &Trainer, set: &[Ex
     Ok(refit)
 }
 
+/// The model's waypoint prior at `times` for one ego status (1, 8): a row per time, zeros
+/// where the model has none.
+fn prior_rows(model: &UniWorldVla, ego: &Tensor, times: &[u32]) -> Result<Vec<Vec<f32>>> {
+    Ok(match model.waypoint_prior(ego, times)? {
+        Some(p) => p.squeeze(0)?.to_vec2::<f32>()?,
+        None => vec![vec![0.0; 3]; times.len()],
+    })
+}
+
 /// `pred_trajectory.bias` = the mean (x, y, heading) of what the head must output over every
 /// training waypoint (the waypoint minus the model's prior), and a zero `pred_trajectory.weight`,
 /// so the head starts at that average.
@@ -358,10 +365,7 @@ fn set_mean_waypoint_bias(varmap: &VarMap, model: &UniWorldVla, set: &[Example])
     let times = model.query_tenths();
     for e in set {
         let ego = Tensor::new(&e.ego, model.device())?.unsqueeze(0)?;
-        let prior = match model.waypoint_prior(&ego, &times)? {
-            Some(p) => p.squeeze(0)?.to_vec2::<f32>()?,
-            None => vec![vec![0.0; 3]; times.len()],
-        };
+        let prior = prior_rows(model, &ego, &times)?;
         for (w, p) in e.waypoints.iter().zip(&prior) {
             (0..3).for_each(|c| sum[c] += (w[c] - p[c]) as f64);
         }

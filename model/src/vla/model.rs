@@ -218,7 +218,7 @@ impl UniWorldVla {
 
     /// The waypoint times of every action query of this model's rollout, in order (tenths).
     pub fn query_tenths(&self) -> Vec<u32> {
-        self.config.plan().iter().flat_map(|s| s.waypoints.iter().copied()).collect()
+        self.config.scheme.query_tenths(self.config.layout.actions)
     }
 
     /// Waypoints (…, 3) from hidden states at action-query positions, f32 (the head alone,

@@ -136,15 +136,20 @@ impl Scheme {
         }
     }
 
-    /// Action queries a rollout uses: one per predicted waypoint, in order of prediction.
+    /// The waypoint time (tenths) of each action query a rollout uses, in order of prediction.
+    pub fn query_tenths(self, waypoints: usize) -> Vec<u32> {
+        self.plan(waypoints).into_iter().flat_map(|s| s.waypoints).collect()
+    }
+
+    /// Action queries a rollout uses: one per predicted waypoint.
     pub fn queries(self, waypoints: usize) -> usize {
-        self.plan(waypoints).iter().map(|s| s.waypoints.len()).sum()
+        self.query_tenths(waypoints).len()
     }
 
     /// For each 2 Hz waypoint, the query whose prediction is scored: the latest one made for
     /// that time (it has seen the most frames).
     pub fn scored_queries(self, waypoints: usize) -> Vec<usize> {
-        let times: Vec<u32> = self.plan(waypoints).iter().flat_map(|s| s.waypoints.clone()).collect();
+        let times = self.query_tenths(waypoints);
         waypoint_tenths(waypoints).into_iter().map(|t| times.iter().rposition(|&w| w == t).expect("every scheme predicts each 2 Hz waypoint")).collect()
     }
 }
