@@ -132,7 +132,7 @@ fn mean_passes(steps: &[(f64, f64)]) -> (f64, f64) {
 }
 
 /// The backbone's linear shapes at step-loop row counts and the prefill's: candle's gemm, the
-/// AVX-512 small-M kernel and (bf16, where the CPU has it) the AMX path, per dtype, best of
+/// small-M kernel (AVX-512 or AVX2) and (bf16, where the CPU has it) the AMX path, per dtype, best of
 /// `reps` each, and which one the model uses there.
 pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<String> {
     use candle_core::{Device, Tensor};
@@ -141,8 +141,8 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
     let mut codec = crate::codec::FrameCodec::load(&crate::codec::TokenizerChoice::Placeholder, cfg, 0, crate::codec::DecodeContext::Causal)?;
     let prefill_rows = pipeline::prepare(&scene, cfg, &mut codec, uniworld_model::depth::DepthMode::Off)?.sequence.prefix_len();
     let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
-    let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}; AMX {}\n", cfg.name, rayon_threads(), if amx::available() { "available" } else { "not available" });
-    out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "avx512", "amx", "best/cnd"));
+    let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}; small-m kernel {}; AMX {}\n", cfg.name, rayon_threads(), small_m::kernel_isa(), if amx::available() { "available" } else { "not available" });
+    out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "amx", "best/cnd"));
     let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
         f()?;
         let mut t = f64::MAX;

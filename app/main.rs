@@ -288,6 +288,10 @@ enum Command {
         /// 1 = one group, as upstream; the shipped small models used 10).
         #[arg(long, default_value_t = 1.0)]
         head_lr_mult: f64,
+        /// Weight of the frame (video) cross-entropy in the loss; trajectory L1 weighs 1.0
+        /// (upstream: 0.3).
+        #[arg(long, default_value_t = 0.3)]
+        video_coeff: f64,
         /// Keep `pred_trajectory.bias` at 0 instead of the mean training waypoint.
         #[arg(long)]
         zero_head_bias: bool,
@@ -746,7 +750,7 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
-        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, zero_head_bias, seed, tokenizer, scheme, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init, refit_head } => {
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, video_coeff, zero_head_bias, seed, tokenizer, scheme, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init, refit_head } => {
             let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?.with_scheme(scheme);
             let range = |s: &str, what: &str| -> Result<(u64, u64)> {
                 let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
@@ -759,7 +763,7 @@ fn main() -> Result<()> {
             if out.extension().is_none_or(|e| e != "safetensors") {
                 bail!("{}: the checkpoint must end in .safetensors", out.display());
             }
-            let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, head_lr_mult, init_head_bias: !zero_head_bias, ..Default::default() };
+            let train = uniworld_model::train::TrainConfig { steps, batch, lr, warmup, seed, head_lr_mult, video_coeff, init_head_bias: !zero_head_bias, ..Default::default() };
             let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every, freeze_backbone, init, train_depth_tokenizer, refit_head };
             let card = match &tokenizer_stage {
                 Some(t) => uniworld::train::run_tokenizer(&spec, t)?,

@@ -27,7 +27,7 @@ pub fn set_enabled(on: bool) {
 /// 16/32/48/64, k/v rows not contiguous, limits not one per query in 1..=L).
 pub fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
     let applies = ENABLED.load(std::sync::atomic::Ordering::Relaxed)
-        && crate::small_m::kernel_is_fast() // AVX-512F here
+        && crate::simd::avx512_available()
         && [q, k, v].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.rank() == 4)
         && matches!(q.dim(3)?, 16 | 32 | 48 | 64)
         && k.dims() == v.dims()
@@ -272,7 +272,7 @@ mod tests {
 
     #[test]
     fn matches_candle_on_strided_cache_views_and_edge_shapes() {
-        if !crate::small_m::kernel_is_fast() {
+        if !crate::simd::avx512_available() {
             return;
         }
         for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16)] {
@@ -291,7 +291,7 @@ mod tests {
 
     #[test]
     fn huge_scores_stay_finite_and_other_shapes_fall_back() {
-        if !crate::small_m::kernel_is_fast() {
+        if !crate::simd::avx512_available() {
             return;
         }
         let dev = Device::Cpu;
@@ -328,7 +328,7 @@ mod tests {
         assert!(key_limits(&Tensor::from_vec(holed, (1, 1, 40, len), &dev).unwrap()).unwrap().is_none());
         assert!(key_limits(&mask_of(&[3, 0], len)).unwrap().is_none());
         assert!(key_limits(&(mask.clone() * 0.5).unwrap().affine(1.0, -1.0).unwrap()).unwrap().is_none());
-        if !crate::small_m::kernel_is_fast() {
+        if !crate::simd::avx512_available() {
             return;
         }
         for d in [16, 64] {

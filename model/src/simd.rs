@@ -1,5 +1,138 @@
-//! AVX-512 elementwise functions the kernels share: e^x for x <= 0 (the softmax's numerators)
-//! and candle's tanh-approximation gelu; and the FMA peak probe the benchmark reports.
+//! What the vector kernels share: the x86 ISAs they are written over (`isa`), AVX-512
+//! elementwise functions (e^x for x <= 0, the softmax's numerators, and candle's
+//! tanh-approximation gelu), and the FMA peak probe the benchmark reports.
+
+/// Whether this CPU has AVX-512F, which the fused attention and `x86`'s functions need.
+pub fn avx512_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        isa::Avx512::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The x86 vector ISAs the kernels are written over, behind one trait so that a kernel is
+/// written once and compiled per ISA: its body and these methods are `#[inline(always)]` and
+/// inline into a `#[target_feature]` entry point, where the intrinsics compile for its features.
+#[cfg(target_arch = "x86_64")]
+pub mod isa {
+    use std::arch::x86_64::*;
+
+    /// One register of f32 lanes and the operations on it.
+    pub trait Isa {
+        type V: Copy;
+        const LANES: usize;
+        unsafe fn zero() -> Self::V;
+        unsafe fn splat(v: f32) -> Self::V;
+        unsafe fn load(p: *const f32) -> Self::V;
+        /// a·b + c
+        unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        /// The sum of the lanes.
+        unsafe fn sum(v: Self::V) -> f32;
+    }
+
+    /// AVX-512F: 16 lanes, 32 zmm registers.
+    pub struct Avx512;
+    impl Avx512 {
+        pub fn available() -> bool {
+            is_x86_feature_detected!("avx512f")
+        }
+    }
+    impl Isa for Avx512 {
+        type V = __m512;
+        const LANES: usize = 16;
+        #[inline(always)]
+        unsafe fn zero() -> __m512 {
+            _mm512_setzero_ps()
+        }
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> __m512 {
+            _mm512_set1_ps(v)
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m512 {
+            _mm512_loadu_ps(p)
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
+            _mm512_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn sum(v: __m512) -> f32 {
+            _mm512_reduce_add_ps(v)
+        }
+    }
+
+    /// AVX2 with FMA: 8 lanes, 16 ymm registers.
+    pub struct Avx2;
+    impl Avx2 {
+        pub fn available() -> bool {
+            is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+        }
+    }
+    impl Isa for Avx2 {
+        type V = __m256;
+        const LANES: usize = 8;
+        #[inline(always)]
+        unsafe fn zero() -> __m256 {
+            _mm256_setzero_ps()
+        }
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> __m256 {
+            _mm256_set1_ps(v)
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m256 {
+            _mm256_loadu_ps(p)
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
+            _mm256_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn sum(v: __m256) -> f32 {
+            let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+            let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+            _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
+        }
+    }
+
+    /// Sustained f32 FMA throughput of the calling thread over `iters` rounds of 12 independent
+    /// accumulators (enough to cover the FMA latency on two ports), in GFLOP/s.
+    #[inline(always)]
+    unsafe fn fma_gflops<I: Isa>(iters: usize) -> f64 {
+        let mut acc = [I::zero(); 12];
+        let (a, b) = (I::splat(1.000001), I::splat(0.999999));
+        let start = std::time::Instant::now();
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = I::fmadd(*v, a, b);
+            }
+        }
+        let secs = start.elapsed().as_secs_f64();
+        // Keep the sums alive.
+        let sink: f32 = acc.iter().map(|v| I::sum(*v)).sum();
+        std::hint::black_box(sink);
+        iters as f64 * 12.0 * 2.0 * I::LANES as f64 / secs / 1e9
+    }
+
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn fma_gflops_avx512(iters: usize) -> f64 {
+        fma_gflops::<Avx512>(iters)
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn fma_gflops_avx2(iters: usize) -> f64 {
+        fma_gflops::<Avx2>(iters)
+    }
+}
 
 #[cfg(target_arch = "x86_64")]
 pub mod x86 {
@@ -41,25 +174,6 @@ pub mod x86 {
     pub fn gelu(v: __m512) -> __m512 {
         let inner = _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.79788456080286535587989211986876373), v), _mm512_fmadd_ps(_mm512_mul_ps(v, v), _mm512_set1_ps(0.044715), _mm512_set1_ps(1.0)));
         _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), v), _mm512_add_ps(_mm512_set1_ps(1.0), tanh(inner)))
-    }
-
-    /// Sustained f32 FMA throughput of the calling thread over `iters` rounds of 12 independent
-    /// zmm accumulators (enough to cover the FMA latency on two ports), in GFLOP/s.
-    #[target_feature(enable = "avx512f")]
-    pub fn fma_gflops(iters: usize) -> f64 {
-        let mut acc = [_mm512_set1_ps(0.0); 12];
-        let (a, b) = (_mm512_set1_ps(1.000001), _mm512_set1_ps(0.999999));
-        let start = std::time::Instant::now();
-        for _ in 0..iters {
-            for v in acc.iter_mut() {
-                *v = _mm512_fmadd_ps(*v, a, b);
-            }
-        }
-        let secs = start.elapsed().as_secs_f64();
-        // Keep the sums alive.
-        let sink: f32 = acc.iter().map(|v| _mm512_reduce_add_ps(*v)).sum();
-        std::hint::black_box(sink);
-        iters as f64 * 12.0 * 32.0 / secs / 1e9
     }
 
     #[cfg(test)]
@@ -110,17 +224,22 @@ pub mod x86 {
     }
 }
 
-/// The f32 FMA peak of `threads` threads running at once (AVX-512; `None` without it), GFLOP/s:
-/// the compute ceiling a CPU kernel cannot pass. Two vCPUs may share one core's FMA units.
+/// The f32 FMA peak of `threads` threads running at once (AVX-512, else AVX2 with FMA; `None`
+/// without either), GFLOP/s: the compute ceiling a CPU kernel cannot pass. Two vCPUs may share
+/// one core's FMA units.
 pub fn fma_peak_gflops(threads: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
-        if !crate::small_m::kernel_is_fast() {
-            return None; // no AVX-512F
-        }
-        // SAFETY (in each thread): AVX-512F checked above.
+        // SAFETY (in each thread): the probe runs on an ISA this CPU has.
+        let probe: unsafe fn(usize) -> f64 = if isa::Avx512::available() {
+            isa::fma_gflops_avx512
+        } else if isa::Avx2::available() {
+            isa::fma_gflops_avx2
+        } else {
+            return None;
+        };
         let per_thread: Vec<f64> = std::thread::scope(|s| {
-            let handles: Vec<_> = (0..threads.max(1)).map(|_| s.spawn(|| unsafe { x86::fma_gflops(25_000_000) })).collect();
+            let handles: Vec<_> = (0..threads.max(1)).map(|_| s.spawn(move || unsafe { probe(25_000_000) })).collect();
             handles.into_iter().map(|h| h.join().expect("the FMA probe does not panic")).collect()
         });
         Some(per_thread.iter().sum())

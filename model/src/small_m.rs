@@ -32,12 +32,10 @@ pub fn set_enabled(on: bool) {
     ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// Rows of `x` and of `W` per register block: 6 x 4 zmm accumulators, 10 loads per 24 FMAs, and
-/// M = 30 (a frame pass) splits into five full blocks.
+/// The largest register block any ISA uses (rows of `x` x rows of `W`); each ISA's own is in
+/// `vector::Isa`.
 const MR: usize = 6;
 const NR: usize = 4;
-/// Columns of K per tile: 30 rows x 256 f32 of `x` (30 KiB) + 4 rows of `w` fit a 48 KiB L1.
-const KC: usize = 256;
 
 /// `candle_nn::Linear` whose forward takes the small-M kernel when it applies.
 #[derive(Debug, Clone)]
@@ -76,7 +74,7 @@ impl Linear {
     }
 }
 
-/// Whether the kernel takes `x · Wᵀ` (else: switched off, no AVX-512, gradients tracked, not
+/// Whether the kernel takes `x · Wᵀ` (else: switched off, no AVX-512 or AVX2, gradients tracked, not
 /// CPU, other dtypes, non-contiguous, more rows than the dtype's `SMALL_M_MAX_*`, a weight
 /// under `MIN_WEIGHT_ELEMS`).
 fn kernel_applies(x: &Tensor, w: &Tensor) -> Result<bool> {
@@ -116,7 +114,7 @@ pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
 /// it cannot run at all.
 pub fn force_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     if !kernel_is_fast() {
-        candle_core::bail!("the small-m kernel needs AVX-512F");
+        candle_core::bail!("the small-m kernel needs AVX-512F or AVX2 with FMA");
     }
     apply(&x.contiguous()?, &w.contiguous()?, None, false)
 }
@@ -226,13 +224,17 @@ impl CustomOp3 for SmallM {
     }
 }
 
-/// A weight element: widened to f32 (and, on x86_64, 16 of them loaded as f32 lanes).
+/// A weight element: widened to f32 (and, on x86_64, 16 or 8 of them loaded as f32 lanes).
 pub trait Weight: Copy + Send + Sync {
     fn f32(self) -> f32;
     #[cfg(target_arch = "x86_64")]
     /// # Safety
     /// 16 elements must be readable at `p`, and the CPU must have AVX-512F.
     unsafe fn load16(p: *const Self) -> std::arch::x86_64::__m512;
+    #[cfg(target_arch = "x86_64")]
+    /// # Safety
+    /// 8 elements must be readable at `p`, and the CPU must have AVX2.
+    unsafe fn load8(p: *const Self) -> std::arch::x86_64::__m256;
 }
 impl Weight for f32 {
     #[inline(always)]
@@ -244,6 +246,12 @@ impl Weight for f32 {
     #[target_feature(enable = "avx512f")]
     unsafe fn load16(p: *const f32) -> std::arch::x86_64::__m512 {
         std::arch::x86_64::_mm512_loadu_ps(p)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn load8(p: *const f32) -> std::arch::x86_64::__m256 {
+        std::arch::x86_64::_mm256_loadu_ps(p)
     }
 }
 impl Weight for bf16 {
@@ -259,21 +267,31 @@ impl Weight for bf16 {
         use std::arch::x86_64::*;
         _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(_mm256_loadu_si256(p as *const __m256i))))
     }
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn load8(p: *const bf16) -> std::arch::x86_64::__m256 {
+        use std::arch::x86_64::*;
+        _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(_mm_loadu_si128(p as *const __m128i))))
+    }
 }
 
 /// `y (m, n) = epi(x (m, k) · w (n, k)ᵀ)`, rows of `w` split across rayon's threads.
 pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<f32> {
+    matmul_t_with(select_kernel::<W>(), x, w, m, k, n, epi)
+}
+
+fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<f32> {
     assert_eq!(x.len(), m * k, "x is not (m, k)");
     assert_eq!(w.len(), n * k, "w is not (n, k)");
     // Transposed output (n, m): each task owns whole rows of it.
     let mut yt = vec![0f32; n * m];
     let threads = rayon::current_num_threads().max(1);
     let rows_per_task = (n.div_ceil(threads * 4)).next_multiple_of(NR).max(NR);
-    let kernel = select_kernel::<W>();
     yt.par_chunks_mut(rows_per_task * m).enumerate().for_each(|(t, chunk)| {
         let n0 = t * rows_per_task;
-        // SAFETY: `select_kernel` returns the AVX-512 variant only on a CPU that has it; the
-        // slices' lengths are checked inside.
+        // SAFETY: callers pass a vector variant only on a CPU that has its ISA
+        // (`available_kernels`); the slices' lengths are checked inside.
         unsafe { kernel(x, m, k, &w[n0 * k..(n0 + chunk.len() / m) * k], chunk) };
     });
     let mut y = vec![0f32; m * n];
@@ -285,12 +303,12 @@ pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usi
     y
 }
 
-/// Whether this CPU has AVX-512F, which the vector kernels (this one, `attention`, `simd`) need;
+/// Whether this CPU has a vector ISA the kernel is written for (AVX-512F, or AVX2 with FMA);
 /// elsewhere candle's gemm is faster than the portable loops.
 pub fn kernel_is_fast() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        avx512::available()
+        crate::simd::isa::Avx512::available() || crate::simd::isa::Avx2::available()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -298,18 +316,32 @@ pub fn kernel_is_fast() -> bool {
     }
 }
 
+/// Which vector ISA the kernel runs on here ("avx512", "avx2" or "portable").
+pub fn kernel_isa() -> &'static str {
+    available_kernels::<f32>()[0].0
+}
+
 type Kernel<W> = unsafe fn(&[f32], usize, usize, &[W], &mut [f32]);
 
-/// The AVX-512 kernel where this CPU has it, else the portable loops (which the compiler
-/// vectorises for the build's baseline target only).
-fn select_kernel<W: Weight>() -> Kernel<W> {
+/// The kernels this CPU runs, widest first, named; the portable loops (which the compiler
+/// vectorises for the build's baseline target only) last.
+fn available_kernels<W: Weight>() -> Vec<(&'static str, Kernel<W>)> {
+    let mut out: Vec<(&'static str, Kernel<W>)> = Vec::new();
     #[cfg(target_arch = "x86_64")]
     {
-        if avx512::available() {
-            return avx512::rows::<W>;
+        if crate::simd::isa::Avx512::available() {
+            out.push(("avx512", vector::rows_avx512::<W>));
+        }
+        if crate::simd::isa::Avx2::available() {
+            out.push(("avx2", vector::rows_avx2::<W>));
         }
     }
-    portable_rows::<W>
+    out.push(("portable", portable_rows::<W>));
+    out
+}
+
+fn select_kernel<W: Weight>() -> Kernel<W> {
+    available_kernels::<W>()[0].1
 }
 
 /// `yt (n_local, m)` for the rows of `w` given, one dot product at a time (the reference path).
@@ -323,70 +355,118 @@ unsafe fn portable_rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &
     }
 }
 
+/// The kernel, written once over a vector ISA (`crate::simd::isa`) and compiled for each behind
+/// its `#[target_feature]` entry point.
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use super::{Weight, KC, MR, NR};
-    use std::arch::x86_64::*;
+mod vector {
+    use super::{Weight, MR, NR};
+    use crate::simd::isa::{Avx2, Avx512, Isa};
 
-    pub fn available() -> bool {
-        is_x86_feature_detected!("avx512f")
+    /// The kernel's blocking per ISA, and how it loads `Weight`s into lanes.
+    pub trait Blocking: Isa {
+        /// Rows of `x` and of `w` per register block (at most `MR` x `NR`), sized to the
+        /// register file: the block's accumulators plus `w`'s vectors and one of `x`.
+        const ROWS_X: usize;
+        const ROWS_W: usize;
+        /// Columns of K per tile: the tile of up to 32 rows of `x` and `ROWS_W` rows of `w`
+        /// stay in L1 while every row block passes over it.
+        const KC: usize;
+        unsafe fn load_w<W: Weight>(p: *const W) -> Self::V;
     }
 
-    /// `yt (n_local, m)`: NR rows of `w` at a time against every MR-row block of `x`, over K in
-    /// tiles of `KC` so that the tile of every row of `x` (30 x 256 f32 = 30 KiB at a frame
-    /// pass) and of the NR rows of `w` stay in L1 while all row blocks pass; W streams from
-    /// memory once. The MR x NR vector accumulators of each row block are parked between tiles.
+    /// 6 x 4 zmm accumulators, 10 loads per 24 FMAs, and M = 30 (a frame pass) splits into
+    /// five full blocks; 30 x 256 f32 of `x` (30 KiB) fit a 48 KiB L1.
+    impl Blocking for Avx512 {
+        const ROWS_X: usize = 6;
+        const ROWS_W: usize = 4;
+        const KC: usize = 256;
+        #[inline(always)]
+        unsafe fn load_w<W: Weight>(p: *const W) -> Self::V {
+            W::load16(p)
+        }
+    }
+
+    /// 16 ymm registers: 3 x 4 accumulators + 4 of `w` + 1 of `x` would need 17, so 2 x 4
+    /// (13 live, 6 loads per 8 FMAs); 30 x 128 f32 of `x` (15 KiB) fit a 32 KiB L1.
+    impl Blocking for Avx2 {
+        const ROWS_X: usize = 2;
+        const ROWS_W: usize = 4;
+        const KC: usize = 128;
+        #[inline(always)]
+        unsafe fn load_w<W: Weight>(p: *const W) -> Self::V {
+            W::load8(p)
+        }
+    }
+
+    /// # Safety
+    /// The CPU must have AVX-512F (`Avx512::available`).
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
+    pub unsafe fn rows_avx512<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
+        rows::<Avx512, W>(x, m, k, w, yt)
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA (`Avx2::available`).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn rows_avx2<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
+        rows::<Avx2, W>(x, m, k, w, yt)
+    }
+
+    /// `yt (n_local, m)`: `ROWS_W` rows of `w` at a time against every `ROWS_X`-row block of
+    /// `x`, over K in tiles of `KC` so that the tile of every row of `x` and of the rows of `w`
+    /// stay in L1 while all row blocks pass; W streams from memory once. Each row block's
+    /// vector accumulators are parked between tiles.
+    #[inline(always)]
+    unsafe fn rows<I: Blocking, W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
         let n = w.len() / k;
-        let full = k - k % 16;
-        let mut acc = vec![[[_mm512_setzero_ps(); NR]; MR]; m.div_ceil(MR)];
+        let full = k - k % I::LANES;
+        let mut acc = vec![[[I::zero(); NR]; MR]; m.div_ceil(I::ROWS_X)];
         let mut j = 0;
         while j < n {
-            let nr = NR.min(n - j);
-            acc.iter_mut().for_each(|a| *a = [[_mm512_setzero_ps(); NR]; MR]);
+            let nr = I::ROWS_W.min(n - j);
+            acc.iter_mut().for_each(|a| *a = [[I::zero(); NR]; MR]);
             let mut c0 = 0;
             while c0 < full {
-                let c1 = (c0 + KC).min(full);
+                let c1 = (c0 + I::KC).min(full);
                 for (ib, acc_block) in acc.iter_mut().enumerate() {
-                    let i = ib * MR;
-                    let p = Block { i, j, k };
-                    match (MR.min(m - i), nr) {
-                    (1, 1) => tile::<W, 1, 1>(x, w, p, c0, c1, acc_block),
-                    (1, 2) => tile::<W, 1, 2>(x, w, p, c0, c1, acc_block),
-                    (1, 3) => tile::<W, 1, 3>(x, w, p, c0, c1, acc_block),
-                    (1, 4) => tile::<W, 1, 4>(x, w, p, c0, c1, acc_block),
-                    (2, 1) => tile::<W, 2, 1>(x, w, p, c0, c1, acc_block),
-                    (2, 2) => tile::<W, 2, 2>(x, w, p, c0, c1, acc_block),
-                    (2, 3) => tile::<W, 2, 3>(x, w, p, c0, c1, acc_block),
-                    (2, 4) => tile::<W, 2, 4>(x, w, p, c0, c1, acc_block),
-                    (3, 1) => tile::<W, 3, 1>(x, w, p, c0, c1, acc_block),
-                    (3, 2) => tile::<W, 3, 2>(x, w, p, c0, c1, acc_block),
-                    (3, 3) => tile::<W, 3, 3>(x, w, p, c0, c1, acc_block),
-                    (3, 4) => tile::<W, 3, 4>(x, w, p, c0, c1, acc_block),
-                    (4, 1) => tile::<W, 4, 1>(x, w, p, c0, c1, acc_block),
-                    (4, 2) => tile::<W, 4, 2>(x, w, p, c0, c1, acc_block),
-                    (4, 3) => tile::<W, 4, 3>(x, w, p, c0, c1, acc_block),
-                    (4, 4) => tile::<W, 4, 4>(x, w, p, c0, c1, acc_block),
-                    (5, 1) => tile::<W, 5, 1>(x, w, p, c0, c1, acc_block),
-                    (5, 2) => tile::<W, 5, 2>(x, w, p, c0, c1, acc_block),
-                    (5, 3) => tile::<W, 5, 3>(x, w, p, c0, c1, acc_block),
-                    (5, 4) => tile::<W, 5, 4>(x, w, p, c0, c1, acc_block),
-                    (6, 1) => tile::<W, 6, 1>(x, w, p, c0, c1, acc_block),
-                    (6, 2) => tile::<W, 6, 2>(x, w, p, c0, c1, acc_block),
-                    (6, 3) => tile::<W, 6, 3>(x, w, p, c0, c1, acc_block),
-                    (6, 4) => tile::<W, 6, 4>(x, w, p, c0, c1, acc_block),
+                    let i = ib * I::ROWS_X;
+                    let p = Block { i, j, k, c0, c1 };
+                    match (I::ROWS_X.min(m - i), nr) {
+                        (1, 1) => tile::<I, W, 1, 1>(x, w, p, acc_block),
+                        (1, 2) => tile::<I, W, 1, 2>(x, w, p, acc_block),
+                        (1, 3) => tile::<I, W, 1, 3>(x, w, p, acc_block),
+                        (1, 4) => tile::<I, W, 1, 4>(x, w, p, acc_block),
+                        (2, 1) => tile::<I, W, 2, 1>(x, w, p, acc_block),
+                        (2, 2) => tile::<I, W, 2, 2>(x, w, p, acc_block),
+                        (2, 3) => tile::<I, W, 2, 3>(x, w, p, acc_block),
+                        (2, 4) => tile::<I, W, 2, 4>(x, w, p, acc_block),
+                        (3, 1) => tile::<I, W, 3, 1>(x, w, p, acc_block),
+                        (3, 2) => tile::<I, W, 3, 2>(x, w, p, acc_block),
+                        (3, 3) => tile::<I, W, 3, 3>(x, w, p, acc_block),
+                        (3, 4) => tile::<I, W, 3, 4>(x, w, p, acc_block),
+                        (4, 1) => tile::<I, W, 4, 1>(x, w, p, acc_block),
+                        (4, 2) => tile::<I, W, 4, 2>(x, w, p, acc_block),
+                        (4, 3) => tile::<I, W, 4, 3>(x, w, p, acc_block),
+                        (4, 4) => tile::<I, W, 4, 4>(x, w, p, acc_block),
+                        (5, 1) => tile::<I, W, 5, 1>(x, w, p, acc_block),
+                        (5, 2) => tile::<I, W, 5, 2>(x, w, p, acc_block),
+                        (5, 3) => tile::<I, W, 5, 3>(x, w, p, acc_block),
+                        (5, 4) => tile::<I, W, 5, 4>(x, w, p, acc_block),
+                        (6, 1) => tile::<I, W, 6, 1>(x, w, p, acc_block),
+                        (6, 2) => tile::<I, W, 6, 2>(x, w, p, acc_block),
+                        (6, 3) => tile::<I, W, 6, 3>(x, w, p, acc_block),
+                        (6, 4) => tile::<I, W, 6, 4>(x, w, p, acc_block),
                         _ => unreachable!("block sizes are at most MR x NR"),
                     }
                 }
                 c0 = c1;
             }
-            // Horizontal sums, plus the K tail past the last multiple of 16.
+            // Horizontal sums, plus the K tail past the last whole vector.
             for (ib, acc_block) in acc.iter().enumerate() {
-                let i = ib * MR;
-                for a in 0..MR.min(m - i) {
+                let i = ib * I::ROWS_X;
+                for a in 0..I::ROWS_X.min(m - i) {
                     for b in 0..nr {
-                        let mut s = _mm512_reduce_add_ps(acc_block[a][b]);
+                        let mut s = I::sum(acc_block[a][b]);
                         for t in full..k {
                             s += x[(i + a) * k + t] * w[(j + b) * k + t].f32();
                         }
@@ -398,23 +478,25 @@ mod avx512 {
         }
     }
 
-    /// Where a register block sits: rows `i..` of x, rows `j..` of w (row length `k`).
+    /// Where a register block sits: rows `i..` of x, rows `j..` of w (row length `k`), over
+    /// columns `c0..c1` (multiples of the lane count).
     #[derive(Clone, Copy)]
     struct Block {
         i: usize,
         j: usize,
         k: usize,
+        c0: usize,
+        c1: usize,
     }
 
-    /// `A` rows of `x` times `B` rows of `w` over columns `c0..c1` (multiples of 16): the A·B
-    /// accumulators come in from `parked`, live in zmm registers over the tile, and go back.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn tile<W: Weight, const A: usize, const B: usize>(x: &[f32], w: &[W], p: Block, c0: usize, c1: usize, parked: &mut [[__m512; NR]; MR]) {
-        let Block { i, j, k, .. } = p;
-        assert!((i + A) * k <= x.len() && (j + B) * k <= w.len() && c1 <= k && c0 % 16 == 0 && (c1 - c0) % 16 == 0);
+    /// `A` rows of `x` times `B` rows of `w` over the block's columns: the A·B accumulators
+    /// come in from `parked`, live in registers over the tile, and go back.
+    #[inline(always)]
+    unsafe fn tile<I: Blocking, W: Weight, const A: usize, const B: usize>(x: &[f32], w: &[W], p: Block, parked: &mut [[I::V; NR]; MR]) {
+        let Block { i, j, k, c0, c1 } = p;
+        assert!((i + A) * k <= x.len() && (j + B) * k <= w.len() && c1 <= k && c0 % I::LANES == 0 && (c1 - c0) % I::LANES == 0);
         let (xp, wp) = (x.as_ptr(), w.as_ptr());
-        let mut acc = [[_mm512_setzero_ps(); B]; A];
+        let mut acc = [[I::zero(); B]; A];
         for a in 0..A {
             for b in 0..B {
                 acc[a][b] = parked[a][b];
@@ -422,17 +504,17 @@ mod avx512 {
         }
         let mut c = c0;
         while c < c1 {
-            let mut wv = [_mm512_setzero_ps(); B];
+            let mut wv = [I::zero(); B];
             for b in 0..B {
-                wv[b] = W::load16(wp.add((j + b) * k + c));
+                wv[b] = I::load_w(wp.add((j + b) * k + c));
             }
             for a in 0..A {
-                let xv = _mm512_loadu_ps(xp.add((i + a) * k + c));
+                let xv = I::load(xp.add((i + a) * k + c));
                 for b in 0..B {
-                    acc[a][b] = _mm512_fmadd_ps(xv, wv[b], acc[a][b]);
+                    acc[a][b] = I::fmadd(xv, wv[b], acc[a][b]);
                 }
             }
-            c += 16;
+            c += I::LANES;
         }
         for a in 0..A {
             for b in 0..B {
@@ -463,18 +545,22 @@ mod tests {
     #[test]
     fn matches_a_plain_dot_product_on_edge_shapes() {
         // Row counts and widths that leave partial MR/NR blocks and a K tail.
-        for &(m, k, n) in &[(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9)] {
+        for &(m, k, n) in &[(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9), (7, 8, 3), (30, 300, 13)] {
             let (x, w) = (values(m * k, 1), values(n * k, 7));
             let want = reference(&x, &w, m, k, n);
-            let got = matmul_t_slices(&x, &w, m, k, n, &Epilogue::NONE);
-            for (a, b) in got.iter().zip(&want) {
-                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "({m},{k},{n}): {a} vs {b}");
+            // Every kernel this CPU runs (an AVX-512 machine checks its AVX2 variant too).
+            for (isa, kernel) in available_kernels::<f32>() {
+                for (a, b) in matmul_t_with(kernel, &x, &w, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa} ({m},{k},{n}): {a} vs {b}");
+                }
             }
             let wb: Vec<bf16> = w.iter().map(|v| bf16::from_f32(*v)).collect();
             let wr: Vec<f32> = wb.iter().map(|v| v.to_f32()).collect();
             let want = reference(&x, &wr, m, k, n);
-            for (a, b) in matmul_t_slices(&x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
-                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "bf16 ({m},{k},{n}): {a} vs {b}");
+            for (isa, kernel) in available_kernels::<bf16>() {
+                for (a, b) in matmul_t_with(kernel, &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa} bf16 ({m},{k},{n}): {a} vs {b}");
+                }
             }
         }
     }
