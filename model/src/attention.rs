@@ -7,9 +7,9 @@
 //! products (30x64·64x1700 and 30x1700·1700x64). Through candle each is a packed gemm call plus
 //! a scalar-`exp` softmax over a materialised score tensor; profiled, that was ~18 % (gemm) +
 //! ~7 % (`expf`) of a bf16 step. Here one task per head keeps its scores in a reused buffer
-//! (key-major, 16 queries per vector), exponentiates 16 lanes at once and accumulates `p·v`
-//! with 6 queries x (head_dim / 16) accumulators, reading K and V in place from the cache's
-//! strided view.
+//! (key-major, a vector of queries per lane group), exponentiates a vector at once and
+//! accumulates `p·v` in registers (AVX-512: 6 queries x head_dim/16 zmm; AVX2: 1 query x
+//! head_dim/8 ymm), reading K and V in place from the cache's strided view.
 
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -23,11 +23,42 @@ pub fn set_enabled(on: bool) {
 
 /// `softmax(q·kᵀ·scale + mask)·v` for q (B, H, T, D) and k, v (B, H, L, D) in f32, where query
 /// i sees keys `0..limits[i]` (`None`: every key), or `None` where the kernel does not apply
-/// (switched off, no AVX-512F, gradients tracked, not CPU/f32, head_dim not one of
+/// (switched off, no AVX-512F or AVX2, gradients tracked, not CPU/f32, head_dim not one of
 /// 16/32/48/64, k/v rows not contiguous, limits not one per query in 1..=L).
 pub fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
+    match isas().first() {
+        Some(&isa) => fused_attention_on(isa, q, k, v, scale, limits),
+        None => Ok(None),
+    }
+}
+
+/// The vector ISAs the kernel is compiled for, widest first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+}
+
+/// Those of the ISAs this CPU has, widest first (empty: the kernel never applies).
+pub fn isas() -> Vec<Isa> {
+    let mut out = Vec::new();
+    #[cfg(target_arch = "x86_64")]
+    {
+        use crate::simd::isa::{Avx2, Avx512};
+        if Avx512::available() {
+            out.push(Isa::Avx512);
+        }
+        if Avx2::available() {
+            out.push(Isa::Avx2);
+        }
+    }
+    out
+}
+
+/// `fused_attention` on a given ISA, which must be one of `isas()` (the tests run each).
+fn fused_attention_on(isa: Isa, q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
     let applies = ENABLED.load(std::sync::atomic::Ordering::Relaxed)
-        && crate::simd::avx512_available()
+        && isas().contains(&isa)
         && [q, k, v].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.rank() == 4)
         && matches!(q.dim(3)?, 16 | 32 | 48 | 64)
         && k.dims() == v.dims()
@@ -41,7 +72,7 @@ pub fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: O
         return Ok(None);
     }
     let q = q.contiguous()?;
-    q.apply_op3_no_bwd(k, v, &FusedAttention { scale, limits: limits.map(|l| l.to_vec()) }).map(Some)
+    q.apply_op3_no_bwd(k, v, &FusedAttention { isa, scale, limits: limits.map(|l| l.to_vec()) }).map(Some)
 }
 
 /// The additive mask (…, T, L) as per-query key limits, when every row allows exactly a prefix
@@ -65,7 +96,13 @@ pub fn key_limits(mask: &Tensor) -> Result<Option<Vec<u32>>> {
     Ok(Some(limits))
 }
 
+/// Whether this CPU has an ISA the kernel is written for (AVX-512F, or AVX2 with FMA).
+pub fn available() -> bool {
+    !isas().is_empty()
+}
+
 struct FusedAttention {
+    isa: Isa,
     scale: f32,
     limits: Option<Vec<u32>>,
 }
@@ -94,11 +131,12 @@ impl CustomOp3 for FusedAttention {
             let (k0, ks) = head_view(kl, bi, hi);
             let (v0, vs) = head_view(vl, bi, hi);
             let head = Head { q: &q[bh * t * d..(bh + 1) * t * d], k: &k[k0..], k_stride: ks, v: &v[v0..], v_stride: vs, t, len, d, scale: self.scale, limits: self.limits.as_deref() };
-            // SAFETY: `fused_attention` checked AVX-512F and d in {16, 32, 48, 64}; every index
-            // is within the (t, d) query block and the (len, d) strided key/value views.
+            // SAFETY: `fused_attention_on` checked the ISA is this CPU's and d in
+            // {16, 32, 48, 64}; every index is within the (t, d) query block and the (len, d)
+            // strided key/value views.
             #[cfg(target_arch = "x86_64")]
             unsafe {
-                x86::head(&head, scores, o)
+                vector::head(self.isa, &head, scores, o)
             };
         });
         Ok((CpuStorage::F32(out), Shape::from((b, h, t, d))))
@@ -121,42 +159,83 @@ struct Head<'a> {
     limits: Option<&'a [u32]>,
 }
 
+/// The kernel, written once over a vector ISA (`crate::simd::isa`) and compiled for each behind
+/// its `#[target_feature]` entry point.
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+mod vector {
     use super::Head;
-    use crate::simd::x86::exp_nonpositive;
-    use std::arch::x86_64::*;
+    use crate::simd::isa::{exp_nonpositive, Avx2, Avx512, Isa};
 
-    /// Keys per score block (4 keys x `QV` query vectors of accumulators) and queries per
-    /// output block (6 x d/16 accumulators).
-    const KB: usize = 4;
-    const QO: usize = 6;
+    pub use super::Isa as Which;
 
-    /// Scores are kept transposed, sᵀ[j][i] (key-major, queries padded to `lanes`): a key's
-    /// score against 16 queries is one FMA per channel with the key's channel broadcast against
-    /// the pre-scaled, transposed queries, so no key is ever transposed, and the softmax runs
-    /// down the key axis with each lane a query (no horizontal reductions).
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn head(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
-        match hd.t.div_ceil(16) {
-            1 => head_for::<1>(hd, scores, out),
-            _ => {
-                // Query groups of 32: scores and outputs per group.
-                for i0 in (0..hd.t).step_by(32) {
-                    let t = (hd.t - i0).min(32);
-                    let sub = Head { q: &hd.q[i0 * hd.d..(i0 + t) * hd.d], t, limits: hd.limits.map(|l| &l[i0..i0 + t]), ..*hd };
-                    head_for::<2>(&sub, scores, &mut out[i0 * hd.d..(i0 + t) * hd.d]);
-                }
-            }
+    /// Queries per group: scores of up to 32 queries live side by side in the buffer.
+    const GROUP: usize = 32;
+
+    /// The kernel's blocking per ISA, sized to its register file.
+    pub trait Blocking: Isa {
+        /// Keys per score block: `KB` x (query vectors) accumulators (at most 4).
+        const KB: usize;
+        /// Queries per output block: `QO` x (head_dim / LANES) accumulators (at most 6).
+        const QO: usize;
+    }
+    /// 4 keys x 2 query vectors; 6 queries x 4 vectors of a 64-wide head.
+    impl Blocking for Avx512 {
+        const KB: usize = 4;
+        const QO: usize = 6;
+    }
+    /// 2 keys x 4 query vectors (8 + 4 + 1 of 16 ymm); 1 query x 8 vectors of a 64-wide head.
+    impl Blocking for Avx2 {
+        const KB: usize = 2;
+        const QO: usize = 1;
+    }
+
+    /// One head on `isa`.
+    ///
+    /// # Safety
+    /// The CPU has `isa`; `hd.d` a multiple of 16 up to 64; indices as `Head` describes.
+    pub unsafe fn head(isa: Which, hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
+        match isa {
+            Which::Avx512 => head_avx512(hd, scores, out),
+            Which::Avx2 => head_avx2(hd, scores, out),
         }
     }
 
     #[target_feature(enable = "avx512f")]
-    unsafe fn head_for<const QV: usize>(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
+    unsafe fn head_avx512(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
+        head_groups::<Avx512>(hd, scores, out)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn head_avx2(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
+        head_groups::<Avx2>(hd, scores, out)
+    }
+
+    /// Scores are kept transposed, sᵀ[j][i] (key-major, queries padded to whole vectors): a
+    /// key's score against a vector of queries is one FMA per channel with the key's channel
+    /// broadcast against the pre-scaled, transposed queries, so no key is ever transposed, and
+    /// the softmax runs down the key axis with each lane a query (no horizontal reductions).
+    #[inline(always)]
+    unsafe fn head_groups<I: Blocking>(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
+        for i0 in (0..hd.t).step_by(GROUP) {
+            let t = (hd.t - i0).min(GROUP);
+            let sub = Head { q: &hd.q[i0 * hd.d..(i0 + t) * hd.d], t, limits: hd.limits.map(|l| &l[i0..i0 + t]), ..*hd };
+            let o = &mut out[i0 * hd.d..(i0 + t) * hd.d];
+            match t.div_ceil(I::LANES) {
+                1 => head_for::<I, 1>(&sub, scores, o),
+                2 => head_for::<I, 2>(&sub, scores, o),
+                3 => head_for::<I, 3>(&sub, scores, o),
+                _ => head_for::<I, 4>(&sub, scores, o),
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn head_for<I: Blocking, const QV: usize>(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
         let (t, len, d) = (hd.t, hd.len, hd.d);
-        let lanes = QV * 16;
+        let lanes = QV * I::LANES;
+        assert!(t <= lanes && lanes <= GROUP && d <= 64 && I::KB <= 4 && I::QO <= 6);
         // qt[c][i] = q[i][c] · scale, zero for padding queries.
-        let mut qt = [0f32; 64 * 32];
+        let mut qt = [0f32; 64 * GROUP];
         for i in 0..t {
             for c in 0..d {
                 qt[c * lanes + i] = hd.q[i * d + c] * hd.scale;
@@ -164,15 +243,16 @@ mod x86 {
         }
         // Keys any query of this group sees; past a query's own limit its scores are -inf.
         let seen = hd.limits.map_or(len, |l| l.iter().max().map_or(len, |&m| m as usize));
-        let lane_limits: Option<[__m512i; QV]> = hd.limits.map(|l| {
-            let mut padded = [len as i32; 32];
+        let lane_limits: Option<[I::I; QV]> = hd.limits.map(|l| {
+            let mut padded = [len as i32; GROUP];
             for (p, &n) in padded.iter_mut().zip(l) {
                 *p = n as i32;
             }
-            std::array::from_fn(|v| _mm512_loadu_si512(padded.as_ptr().add(v * 16) as *const _))
+            std::array::from_fn(|v| I::load_i32(padded.as_ptr().add(v * I::LANES)))
         });
-        let masked = |j: usize, v: usize, x: __m512| match &lane_limits {
-            Some(lim) => _mm512_mask_mov_ps(_mm512_set1_ps(f32::NEG_INFINITY), _mm512_cmplt_epi32_mask(_mm512_set1_epi32(j as i32), lim[v]), x),
+        let neg_inf = I::splat(f32::NEG_INFINITY);
+        let masked = |j: usize, v: usize, x: I::V| match &lane_limits {
+            Some(lim) => I::keep_before(j as i32, lim[v], x, neg_inf),
             None => x,
         };
         scores.clear();
@@ -180,72 +260,75 @@ mod x86 {
         let s = scores.as_mut_ptr();
         let mut j = 0;
         while j < seen {
-            let n = (seen - j).min(KB);
-            let mut acc = [[_mm512_setzero_ps(); QV]; KB];
+            let n = (seen - j).min(I::KB);
+            let mut acc = [[I::zero(); QV]; 4];
             for c in 0..d {
-                let qv: [__m512; QV] = std::array::from_fn(|v| _mm512_loadu_ps(qt.as_ptr().add(c * lanes + v * 16)));
+                let qv: [I::V; QV] = std::array::from_fn(|v| I::load(qt.as_ptr().add(c * lanes + v * I::LANES)));
                 for (u, a) in acc.iter_mut().enumerate().take(n) {
-                    let kc = _mm512_set1_ps(*hd.k.get_unchecked((j + u) * hd.k_stride + c));
+                    let kc = I::splat(*hd.k.get_unchecked((j + u) * hd.k_stride + c));
                     for v in 0..QV {
-                        a[v] = _mm512_fmadd_ps(qv[v], kc, a[v]);
+                        a[v] = I::fmadd(qv[v], kc, a[v]);
                     }
                 }
             }
             for (u, a) in acc.iter().enumerate().take(n) {
                 for (v, av) in a.iter().enumerate() {
-                    _mm512_storeu_ps(s.add((j + u) * lanes + v * 16), *av);
+                    I::store(s.add((j + u) * lanes + v * I::LANES), *av);
                 }
             }
             j += n;
         }
         // Softmax numerators down the key axis, each lane one query.
-        let mut mx = [_mm512_set1_ps(f32::NEG_INFINITY); QV];
+        let mut mx = [neg_inf; QV];
         for j in 0..seen {
             for (v, m) in mx.iter_mut().enumerate() {
-                *m = _mm512_max_ps(*m, masked(j, v, _mm512_loadu_ps(s.add(j * lanes + v * 16))));
+                *m = I::max(*m, masked(j, v, I::load(s.add(j * lanes + v * I::LANES))));
             }
         }
-        let mut sum = [_mm512_setzero_ps(); QV];
+        let mut sum = [I::zero(); QV];
         for j in 0..seen {
             for v in 0..QV {
-                let p = exp_nonpositive(_mm512_sub_ps(masked(j, v, _mm512_loadu_ps(s.add(j * lanes + v * 16))), mx[v]));
-                _mm512_storeu_ps(s.add(j * lanes + v * 16), p);
-                sum[v] = _mm512_add_ps(sum[v], p);
+                let p = exp_nonpositive::<I>(I::sub(masked(j, v, I::load(s.add(j * lanes + v * I::LANES))), mx[v]));
+                I::store(s.add(j * lanes + v * I::LANES), p);
+                sum[v] = I::add(sum[v], p);
             }
         }
-        let mut inv_sum = [0f32; 32];
+        let mut inv_sum = [0f32; GROUP];
         for (v, sv) in sum.iter().enumerate() {
-            _mm512_storeu_ps(inv_sum.as_mut_ptr().add(v * 16), _mm512_div_ps(_mm512_set1_ps(1.0), *sv));
+            I::store(inv_sum.as_mut_ptr().add(v * I::LANES), I::div(I::splat(1.0), *sv));
         }
-        match d / 16 {
-            1 => weighted_values::<1>(hd, scores, seen, lanes, &inv_sum, out),
-            2 => weighted_values::<2>(hd, scores, seen, lanes, &inv_sum, out),
-            3 => weighted_values::<3>(hd, scores, seen, lanes, &inv_sum, out),
-            _ => weighted_values::<4>(hd, scores, seen, lanes, &inv_sum, out),
+        match d / I::LANES {
+            1 => weighted_values::<I, 1>(hd, scores, seen, lanes, &inv_sum, out),
+            2 => weighted_values::<I, 2>(hd, scores, seen, lanes, &inv_sum, out),
+            3 => weighted_values::<I, 3>(hd, scores, seen, lanes, &inv_sum, out),
+            4 => weighted_values::<I, 4>(hd, scores, seen, lanes, &inv_sum, out),
+            6 => weighted_values::<I, 6>(hd, scores, seen, lanes, &inv_sum, out),
+            _ => weighted_values::<I, 8>(hd, scores, seen, lanes, &inv_sum, out),
         }
     }
 
-    /// out[i] = Σ_j p[j][i] · v[j] / Σ_j p[j][i], 6 queries at a time over keys 0..seen.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn weighted_values<const NV: usize>(hd: &Head, p: &[f32], seen: usize, lanes: usize, inv_sum: &[f32], out: &mut [f32]) {
-        let d = NV * 16;
-        for i0 in (0..hd.t).step_by(QO) {
-            let m = (hd.t - i0).min(QO);
-            let mut acc = [[_mm512_setzero_ps(); NV]; QO];
+    /// out[i] = Σ_j p[j][i] · v[j] / Σ_j p[j][i], `QO` queries at a time over keys 0..seen.
+    #[inline(always)]
+    unsafe fn weighted_values<I: Blocking, const NV: usize>(hd: &Head, p: &[f32], seen: usize, lanes: usize, inv_sum: &[f32], out: &mut [f32]) {
+        let d = NV * I::LANES;
+        assert_eq!(d, hd.d);
+        for i0 in (0..hd.t).step_by(I::QO) {
+            let m = (hd.t - i0).min(I::QO);
+            let mut acc = [[I::zero(); NV]; 6];
             for j in 0..seen {
                 let vr = hd.v.as_ptr().add(j * hd.v_stride);
-                let vv: [__m512; NV] = std::array::from_fn(|n| _mm512_loadu_ps(vr.add(n * 16)));
+                let vv: [I::V; NV] = std::array::from_fn(|n| I::load(vr.add(n * I::LANES)));
                 for (i, a) in acc.iter_mut().enumerate().take(m) {
-                    let w = _mm512_set1_ps(*p.get_unchecked(j * lanes + i0 + i));
+                    let w = I::splat(*p.get_unchecked(j * lanes + i0 + i));
                     for n in 0..NV {
-                        a[n] = _mm512_fmadd_ps(w, vv[n], a[n]);
+                        a[n] = I::fmadd(w, vv[n], a[n]);
                     }
                 }
             }
             for (i, a) in acc.iter().enumerate().take(m) {
-                let s = _mm512_set1_ps(inv_sum[i0 + i]);
+                let s = I::splat(inv_sum[i0 + i]);
                 for (n, an) in a.iter().enumerate() {
-                    _mm512_storeu_ps(out.as_mut_ptr().add((i0 + i) * d + n * 16), _mm512_mul_ps(*an, s));
+                    I::store(out.as_mut_ptr().add((i0 + i) * d + n * I::LANES), I::mul(*an, s));
                 }
             }
         }
@@ -272,36 +355,42 @@ mod tests {
 
     #[test]
     fn matches_candle_on_strided_cache_views_and_edge_shapes() {
-        if !crate::simd::avx512_available() {
-            return;
+        // Every ISA this CPU has (an AVX-512 machine checks the AVX2 variant too).
+        for isa in isas() {
+            matches_candle_on(isa);
         }
+    }
+
+    fn matches_candle_on(isa: Isa) {
         for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16)] {
             let q = values((b, h, t, d), 1);
             // K and V as the KV cache returns them: the first `len` rows of a longer buffer.
             let k = values((b, h, len + 5, d), 2).narrow(2, 0, len).unwrap();
             let v = values((b, h, len + 5, d), 3).narrow(2, 0, len).unwrap();
             let scale = 3.0 / (d as f64).sqrt(); // peaky rows too
-            let got = fused_attention(&q, &k, &v, scale as f32, None).unwrap().expect("the kernel applies");
+            let got = fused_attention_on(isa, &q, &k, &v, scale as f32, None).unwrap().expect("the kernel applies");
             let want = reference(&q, &k, &v, scale);
             let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
             // Sums over up to 1755 keys in another order: a few e-6 here; a wrong result is O(0.1).
-            assert!(err < 5e-5, "(b {b}, h {h}, t {t}, len {len}, d {d}): max |diff| {err}");
+            assert!(err < 5e-5, "{isa:?} (b {b}, h {h}, t {t}, len {len}, d {d}): max |diff| {err}");
         }
     }
 
     #[test]
     fn huge_scores_stay_finite_and_other_shapes_fall_back() {
-        if !crate::simd::avx512_available() {
+        if !available() {
             return;
         }
         let dev = Device::Cpu;
         let q = (values((1, 1, 4, 16), 4) * 1e3).unwrap();
         let k = values((1, 1, 40, 16), 5);
         let v = values((1, 1, 40, 16), 6);
-        let got = fused_attention(&q, &k, &v, 1.0, None).unwrap().unwrap();
         let want = reference(&q, &k, &v, 1.0);
-        let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
-        assert!(err < 1e-4, "one-hot rows: {err}");
+        for isa in isas() {
+            let got = fused_attention_on(isa, &q, &k, &v, 1.0, None).unwrap().unwrap();
+            let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-4, "{isa:?} one-hot rows: {err}");
+        }
         let odd = Tensor::zeros((1, 1, 2, 24), DType::F32, &dev).unwrap();
         assert!(fused_attention(&odd, &odd, &odd, 1.0, None).unwrap().is_none(), "head_dim 24 is left to candle");
         let half = q.to_dtype(DType::BF16).unwrap();
@@ -328,7 +417,7 @@ mod tests {
         assert!(key_limits(&Tensor::from_vec(holed, (1, 1, 40, len), &dev).unwrap()).unwrap().is_none());
         assert!(key_limits(&mask_of(&[3, 0], len)).unwrap().is_none());
         assert!(key_limits(&(mask.clone() * 0.5).unwrap().affine(1.0, -1.0).unwrap()).unwrap().is_none());
-        if !crate::simd::avx512_available() {
+        if !available() {
             return;
         }
         for d in [16, 64] {
@@ -336,11 +425,13 @@ mod tests {
             let k = values((2, 3, len, d), 8);
             let v = values((2, 3, len, d), 9);
             let scale = 2.0 / (d as f64).sqrt();
-            let fused = fused_attention(&q, &k, &v, scale as f32, Some(&got)).unwrap().expect("the kernel applies");
             let s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap().broadcast_add(&mask).unwrap();
             let want = candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(&v).unwrap();
-            let err = (fused - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
-            assert!(err < 5e-5, "d {d}: max |diff| {err}");
+            for isa in isas() {
+                let fused = fused_attention_on(isa, &q, &k, &v, scale as f32, Some(&got)).unwrap().expect("the kernel applies");
+                let err = (fused - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
+                assert!(err < 5e-5, "{isa:?} d {d}: max |diff| {err}");
+            }
         }
         assert!(fused_attention(&Tensor::zeros((1, 1, 2, 16), DType::F32, &dev).unwrap(), &Tensor::zeros((1, 1, 4, 16), DType::F32, &dev).unwrap(), &Tensor::zeros((1, 1, 4, 16), DType::F32, &dev).unwrap(), 1.0, Some(&[1, 5])).unwrap().is_none(), "a limit past the keys is refused");
     }

@@ -21,17 +21,52 @@ pub fn avx512_available() -> bool {
 pub mod isa {
     use std::arch::x86_64::*;
 
-    /// One register of f32 lanes and the operations on it.
+    /// One register of f32 lanes (and one of i32 lanes) and the operations on it.
     pub trait Isa {
         type V: Copy;
+        type I: Copy;
         const LANES: usize;
         unsafe fn zero() -> Self::V;
         unsafe fn splat(v: f32) -> Self::V;
         unsafe fn load(p: *const f32) -> Self::V;
+        unsafe fn store(p: *mut f32, v: Self::V);
+        unsafe fn load_i32(p: *const i32) -> Self::I;
         /// a·b + c
         unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        /// c - a·b
+        unsafe fn fnmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn mul(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn div(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn round(a: Self::V) -> Self::V;
+        /// 2^n for integral n in -126..=127 (a normal float).
+        unsafe fn pow2(n: Self::V) -> Self::V;
+        /// `x` where `a >= bound`, 0 where `a < bound`.
+        unsafe fn zero_below(a: Self::V, bound: Self::V, x: Self::V) -> Self::V;
+        /// `x` in the lanes where `j < limits`, `fill` in the others.
+        unsafe fn keep_before(j: i32, limits: Self::I, x: Self::V, fill: Self::V) -> Self::V;
         /// The sum of the lanes.
         unsafe fn sum(v: Self::V) -> f32;
+    }
+
+    /// e^x for x <= 0: x = n·ln2 + r, |r| <= ln2/2, e^r by Cephes' expf polynomial, scaled by
+    /// 2^n; below -87.3 it flushes to 0 (libm goes subnormal), else within 2 ulp.
+    #[inline(always)]
+    #[allow(clippy::excessive_precision)]
+    pub unsafe fn exp_nonpositive<I: Isa>(x: I::V) -> I::V {
+        let low = I::splat(-87.336_54);
+        let xc = I::max(x, low);
+        let n = I::round(I::mul(xc, I::splat(std::f32::consts::LOG2_E)));
+        let r = I::fnmadd(n, I::splat(0.693_359_375), xc);
+        let r = I::fnmadd(n, I::splat(-2.121_944_4e-4), r);
+        let mut y = I::splat(1.987_569_150_0e-4);
+        for c in [1.398_199_950_7e-3, 8.333_451_907_3e-3, 4.166_579_589_4e-2, 1.666_666_545_9e-1, 5.000_000_120_1e-1] {
+            y = I::fmadd(y, r, I::splat(c));
+        }
+        let y = I::fmadd(I::mul(y, r), r, I::add(r, I::splat(1.0)));
+        I::zero_below(x, low, I::mul(y, I::pow2(n)))
     }
 
     /// AVX-512F: 16 lanes, 32 zmm registers.
@@ -43,7 +78,56 @@ pub mod isa {
     }
     impl Isa for Avx512 {
         type V = __m512;
+        type I = __m512i;
         const LANES: usize = 16;
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m512) {
+            _mm512_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn load_i32(p: *const i32) -> __m512i {
+            _mm512_loadu_si512(p as *const _)
+        }
+        #[inline(always)]
+        unsafe fn fnmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
+            _mm512_fnmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m512, b: __m512) -> __m512 {
+            _mm512_add_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn sub(a: __m512, b: __m512) -> __m512 {
+            _mm512_sub_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn mul(a: __m512, b: __m512) -> __m512 {
+            _mm512_mul_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn div(a: __m512, b: __m512) -> __m512 {
+            _mm512_div_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m512, b: __m512) -> __m512 {
+            _mm512_max_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn round(a: __m512) -> __m512 {
+            _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(a)
+        }
+        #[inline(always)]
+        unsafe fn pow2(n: __m512) -> __m512 {
+            _mm512_scalef_ps(_mm512_set1_ps(1.0), n)
+        }
+        #[inline(always)]
+        unsafe fn zero_below(a: __m512, bound: __m512, x: __m512) -> __m512 {
+            _mm512_maskz_mov_ps(!_mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, bound), x)
+        }
+        #[inline(always)]
+        unsafe fn keep_before(j: i32, limits: __m512i, x: __m512, fill: __m512) -> __m512 {
+            _mm512_mask_mov_ps(fill, _mm512_cmplt_epi32_mask(_mm512_set1_epi32(j), limits), x)
+        }
         #[inline(always)]
         unsafe fn zero() -> __m512 {
             _mm512_setzero_ps()
@@ -75,7 +159,56 @@ pub mod isa {
     }
     impl Isa for Avx2 {
         type V = __m256;
+        type I = __m256i;
         const LANES: usize = 8;
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m256) {
+            _mm256_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn load_i32(p: *const i32) -> __m256i {
+            _mm256_loadu_si256(p as *const __m256i)
+        }
+        #[inline(always)]
+        unsafe fn fnmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
+            _mm256_fnmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m256, b: __m256) -> __m256 {
+            _mm256_add_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn sub(a: __m256, b: __m256) -> __m256 {
+            _mm256_sub_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn mul(a: __m256, b: __m256) -> __m256 {
+            _mm256_mul_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn div(a: __m256, b: __m256) -> __m256 {
+            _mm256_div_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m256, b: __m256) -> __m256 {
+            _mm256_max_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn round(a: __m256) -> __m256 {
+            _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(a)
+        }
+        #[inline(always)]
+        unsafe fn pow2(n: __m256) -> __m256 {
+            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127))))
+        }
+        #[inline(always)]
+        unsafe fn zero_below(a: __m256, bound: __m256, x: __m256) -> __m256 {
+            _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(a, bound), x)
+        }
+        #[inline(always)]
+        unsafe fn keep_before(j: i32, limits: __m256i, x: __m256, fill: __m256) -> __m256 {
+            _mm256_blendv_ps(fill, x, _mm256_castsi256_ps(_mm256_cmpgt_epi32(limits, _mm256_set1_epi32(j))))
+        }
         #[inline(always)]
         unsafe fn zero() -> __m256 {
             _mm256_setzero_ps()
@@ -138,22 +271,11 @@ pub mod isa {
 pub mod x86 {
     use std::arch::x86_64::*;
 
-    /// e^x for x <= 0 (16 lanes): x = n·ln2 + r, |r| <= ln2/2, e^r by Cephes' expf polynomial,
-    /// scaled by 2^n; below -87.3 it flushes to 0 (libm goes subnormal), else within 2 ulp.
+    /// e^x for x <= 0, 16 lanes (`isa::exp_nonpositive`).
     #[target_feature(enable = "avx512f")]
-    #[allow(clippy::excessive_precision)]
     pub fn exp_nonpositive(x: __m512) -> __m512 {
-        let underflow = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(-87.336_54));
-        let x = _mm512_max_ps(x, _mm512_set1_ps(-87.336_54));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_375), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
-        let mut y = _mm512_set1_ps(1.987_569_150_0e-4);
-        for c in [1.398_199_950_7e-3, 8.333_451_907_3e-3, 4.166_579_589_4e-2, 1.666_666_545_9e-1, 5.000_000_120_1e-1] {
-            y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(c));
-        }
-        let y = _mm512_fmadd_ps(_mm512_mul_ps(y, r), r, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
-        _mm512_maskz_mov_ps(!underflow, _mm512_scalef_ps(y, n))
+        // SAFETY: AVX-512F is enabled for this function.
+        unsafe { super::isa::exp_nonpositive::<super::isa::Avx512>(x) }
     }
 
     /// tanh through e^(-2|u|): (1 - e)/(1 + e) with u's sign; absolute error ~1e-7, which is
@@ -195,20 +317,6 @@ pub mod x86 {
         }
 
         #[test]
-        fn vector_exp_is_within_two_ulp_of_libm() {
-            if !std::is_x86_feature_detected!("avx512f") {
-                return;
-            }
-            let xs: Vec<f32> = (0..=20000).map(|i| -90.0 * i as f32 / 20000.0).chain([0.0, -1e-30, -0.5, -87.3, -88.0, f32::NEG_INFINITY]).collect();
-            // SAFETY (closure): AVX-512F checked above.
-            for (x, g) in xs.iter().zip(lanes(&xs, |v| unsafe { super::exp_nonpositive(v) })) {
-                let want = x.exp();
-                let ulp = (want.to_bits() as i64 - g.to_bits() as i64).abs();
-                assert!(ulp <= 2 || (want < 1e-37 && g < 1e-37), "exp({x}) = {g}, libm {want} ({ulp} ulp)");
-            }
-        }
-
-        #[test]
         fn vector_gelu_matches_the_scalar_formula() {
             if !std::is_x86_feature_detected!("avx512f") {
                 return;
@@ -219,6 +327,54 @@ pub mod x86 {
             for (x, g) in xs.iter().zip(lanes(&xs, |v| unsafe { super::gelu(v) })) {
                 let want = scalar(*x);
                 assert!((g - want).abs() <= 2e-7 * (1.0 + want.abs()), "gelu({x}) = {g}, scalar {want}");
+            }
+        }
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod isa_tests {
+    use super::isa::*;
+
+    /// e^x over `xs`, a vector at a time.
+    unsafe fn exp_lanes<I: Isa>(xs: &[f32]) -> Vec<f32> {
+        xs.chunks(I::LANES)
+            .flat_map(|chunk| {
+                let mut buf = [0f32; 16];
+                buf[..chunk.len()].copy_from_slice(chunk);
+                let mut got = [0f32; 16];
+                I::store(got.as_mut_ptr(), exp_nonpositive::<I>(I::load(buf.as_ptr())));
+                got[..chunk.len()].to_vec()
+            })
+            .collect()
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn exp_avx512(xs: &[f32]) -> Vec<f32> {
+        exp_lanes::<Avx512>(xs)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn exp_avx2(xs: &[f32]) -> Vec<f32> {
+        exp_lanes::<Avx2>(xs)
+    }
+
+    #[test]
+    fn vector_exp_is_within_two_ulp_of_libm_on_every_isa() {
+        let xs: Vec<f32> = (0..=20000).map(|i| -90.0 * i as f32 / 20000.0).chain([0.0, -1e-30, -0.5, -87.3, -88.0, f32::NEG_INFINITY]).collect();
+        let mut runs: Vec<(&str, Vec<f32>)> = Vec::new();
+        // SAFETY: each variant runs only where its ISA is present.
+        if Avx512::available() {
+            runs.push(("avx512", unsafe { exp_avx512(&xs) }));
+        }
+        if Avx2::available() {
+            runs.push(("avx2", unsafe { exp_avx2(&xs) }));
+        }
+        for (isa, got) in runs {
+            for (x, g) in xs.iter().zip(got) {
+                let want = x.exp();
+                let ulp = (want.to_bits() as i64 - g.to_bits() as i64).abs();
+                assert!(ulp <= 2 || (want < 1e-37 && g < 1e-37), "{isa}: exp({x}) = {g}, libm {want} ({ulp} ulp)");
             }
         }
     }

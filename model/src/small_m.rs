@@ -32,9 +32,8 @@ pub fn set_enabled(on: bool) {
     ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// The largest register block any ISA uses (rows of `x` x rows of `W`); each ISA's own is in
-/// `vector::Isa`.
-const MR: usize = 6;
+/// Rows of `W` per register block on every ISA (`vector::Blocking::ROWS_W`): a thread's share
+/// of `W` is a multiple of it.
 const NR: usize = 4;
 
 /// `candle_nn::Linear` whose forward takes the small-M kernel when it applies.
@@ -359,12 +358,12 @@ unsafe fn portable_rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &
 /// its `#[target_feature]` entry point.
 #[cfg(target_arch = "x86_64")]
 mod vector {
-    use super::{Weight, MR, NR};
+    use super::{Weight, NR};
     use crate::simd::isa::{Avx2, Avx512, Isa};
 
     /// The kernel's blocking per ISA, and how it loads `Weight`s into lanes.
     pub trait Blocking: Isa {
-        /// Rows of `x` and of `w` per register block (at most `MR` x `NR`), sized to the
+        /// Rows of `x` (at most 6) and of `w` (`NR`) per register block, sized to the
         /// register file: the block's accumulators plus `w`'s vectors and one of `x`.
         const ROWS_X: usize;
         const ROWS_W: usize;
@@ -378,7 +377,7 @@ mod vector {
     /// five full blocks; 30 x 256 f32 of `x` (30 KiB) fit a 48 KiB L1.
     impl Blocking for Avx512 {
         const ROWS_X: usize = 6;
-        const ROWS_W: usize = 4;
+        const ROWS_W: usize = NR;
         const KC: usize = 256;
         #[inline(always)]
         unsafe fn load_w<W: Weight>(p: *const W) -> Self::V {
@@ -390,7 +389,7 @@ mod vector {
     /// (13 live, 6 loads per 8 FMAs); 30 x 128 f32 of `x` (15 KiB) fit a 32 KiB L1.
     impl Blocking for Avx2 {
         const ROWS_X: usize = 2;
-        const ROWS_W: usize = 4;
+        const ROWS_W: usize = NR;
         const KC: usize = 128;
         #[inline(always)]
         unsafe fn load_w<W: Weight>(p: *const W) -> Self::V {
@@ -420,15 +419,18 @@ mod vector {
     unsafe fn rows<I: Blocking, W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
         let n = w.len() / k;
         let full = k - k % I::LANES;
-        let mut acc = vec![[[I::zero(); NR]; MR]; m.div_ceil(I::ROWS_X)];
+        // Parked accumulators, ROWS_X x ROWS_W per row block (row-major), kept small so
+        // that they share L1 with the tiles.
+        let block = I::ROWS_X * I::ROWS_W;
+        let mut acc = vec![I::zero(); m.div_ceil(I::ROWS_X) * block];
         let mut j = 0;
         while j < n {
             let nr = I::ROWS_W.min(n - j);
-            acc.iter_mut().for_each(|a| *a = [[I::zero(); NR]; MR]);
+            acc.iter_mut().for_each(|a| *a = I::zero());
             let mut c0 = 0;
             while c0 < full {
                 let c1 = (c0 + I::KC).min(full);
-                for (ib, acc_block) in acc.iter_mut().enumerate() {
+                for (ib, acc_block) in acc.chunks_exact_mut(block).enumerate() {
                     let i = ib * I::ROWS_X;
                     let p = Block { i, j, k, c0, c1 };
                     match (I::ROWS_X.min(m - i), nr) {
@@ -456,17 +458,17 @@ mod vector {
                         (6, 2) => tile::<I, W, 6, 2>(x, w, p, acc_block),
                         (6, 3) => tile::<I, W, 6, 3>(x, w, p, acc_block),
                         (6, 4) => tile::<I, W, 6, 4>(x, w, p, acc_block),
-                        _ => unreachable!("block sizes are at most MR x NR"),
+                        _ => unreachable!("register blocks are at most 6 x NR"),
                     }
                 }
                 c0 = c1;
             }
             // Horizontal sums, plus the K tail past the last whole vector.
-            for (ib, acc_block) in acc.iter().enumerate() {
+            for (ib, acc_block) in acc.chunks_exact(block).enumerate() {
                 let i = ib * I::ROWS_X;
                 for a in 0..I::ROWS_X.min(m - i) {
                     for b in 0..nr {
-                        let mut s = I::sum(acc_block[a][b]);
+                        let mut s = I::sum(acc_block[a * I::ROWS_W + b]);
                         for t in full..k {
                             s += x[(i + a) * k + t] * w[(j + b) * k + t].f32();
                         }
@@ -492,14 +494,15 @@ mod vector {
     /// `A` rows of `x` times `B` rows of `w` over the block's columns: the A·B accumulators
     /// come in from `parked`, live in registers over the tile, and go back.
     #[inline(always)]
-    unsafe fn tile<I: Blocking, W: Weight, const A: usize, const B: usize>(x: &[f32], w: &[W], p: Block, parked: &mut [[I::V; NR]; MR]) {
+    unsafe fn tile<I: Blocking, W: Weight, const A: usize, const B: usize>(x: &[f32], w: &[W], p: Block, parked: &mut [I::V]) {
         let Block { i, j, k, c0, c1 } = p;
         assert!((i + A) * k <= x.len() && (j + B) * k <= w.len() && c1 <= k && c0 % I::LANES == 0 && (c1 - c0) % I::LANES == 0);
+        assert!(A <= I::ROWS_X && B <= I::ROWS_W && parked.len() == I::ROWS_X * I::ROWS_W);
         let (xp, wp) = (x.as_ptr(), w.as_ptr());
         let mut acc = [[I::zero(); B]; A];
         for a in 0..A {
             for b in 0..B {
-                acc[a][b] = parked[a][b];
+                acc[a][b] = parked[a * I::ROWS_W + b];
             }
         }
         let mut c = c0;
@@ -518,7 +521,7 @@ mod vector {
         }
         for a in 0..A {
             for b in 0..B {
-                parked[a][b] = acc[a][b];
+                parked[a * I::ROWS_W + b] = acc[a][b];
             }
         }
     }
@@ -544,7 +547,7 @@ mod tests {
 
     #[test]
     fn matches_a_plain_dot_product_on_edge_shapes() {
-        // Row counts and widths that leave partial MR/NR blocks and a K tail.
+        // Row counts and widths that leave partial register blocks and a K tail.
         for &(m, k, n) in &[(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9), (7, 8, 3), (30, 300, 13)] {
             let (x, w) = (values(m * k, 1), values(n * k, 7));
             let want = reference(&x, &w, m, k, n);
