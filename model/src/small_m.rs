@@ -32,9 +32,9 @@ pub fn set_enabled(on: bool) {
     ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// Rows of `W` per register block on every ISA (`vector::Blocking::ROWS_W`): a thread's share
-/// of `W` is a multiple of it.
-const NR: usize = 4;
+/// A thread's share of `W`'s rows is a multiple of this, so that it splits into whole register
+/// blocks on every ISA (`vector::Blocking::ROWS_W` is 3 or 4).
+const TASK_ROWS: usize = 12;
 
 /// `candle_nn::Linear` whose forward takes the small-M kernel when it applies.
 #[derive(Debug, Clone)]
@@ -286,7 +286,7 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
     // Transposed output (n, m): each task owns whole rows of it.
     let mut yt = vec![0f32; n * m];
     let threads = rayon::current_num_threads().max(1);
-    let rows_per_task = (n.div_ceil(threads * 4)).next_multiple_of(NR).max(NR);
+    let rows_per_task = (n.div_ceil(threads * 4)).next_multiple_of(TASK_ROWS).max(TASK_ROWS);
     yt.par_chunks_mut(rows_per_task * m).enumerate().for_each(|(t, chunk)| {
         let n0 = t * rows_per_task;
         // SAFETY: callers pass a vector variant only on a CPU that has its ISA
@@ -358,12 +358,12 @@ unsafe fn portable_rows<W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &
 /// its `#[target_feature]` entry point.
 #[cfg(target_arch = "x86_64")]
 mod vector {
-    use super::{Weight, NR};
+    use super::Weight;
     use crate::simd::isa::{Avx2, Avx512, Isa};
 
     /// The kernel's blocking per ISA, and how it loads `Weight`s into lanes.
     pub trait Blocking: Isa {
-        /// Rows of `x` (at most 6) and of `w` (`NR`) per register block, sized to the
+        /// Rows of `x` (at most 6) and of `w` (at most 4, dividing `TASK_ROWS`) per register block, sized to the
         /// register file: the block's accumulators plus `w`'s vectors and one of `x`.
         const ROWS_X: usize;
         const ROWS_W: usize;
@@ -377,7 +377,7 @@ mod vector {
     /// five full blocks; 30 x 256 f32 of `x` (30 KiB) fit a 48 KiB L1.
     impl Blocking for Avx512 {
         const ROWS_X: usize = 6;
-        const ROWS_W: usize = NR;
+        const ROWS_W: usize = 4;
         const KC: usize = 256;
         #[inline(always)]
         unsafe fn load_w<W: Weight>(p: *const W) -> Self::V {
@@ -385,11 +385,12 @@ mod vector {
         }
     }
 
-    /// 16 ymm registers: 3 x 4 accumulators + 4 of `w` + 1 of `x` would need 17, so 2 x 4
-    /// (13 live, 6 loads per 8 FMAs); 30 x 128 f32 of `x` (15 KiB) fit a 32 KiB L1.
+    /// 16 ymm registers: 4 x 3 accumulators + 3 of `w` + 1 of `x` (7 loads per 12 FMAs; 2 x 4
+    /// measured the same on a Zen 3, within that box's noise); 30 x 128 f32 of `x` (15 KiB) fit
+    /// a 32 KiB L1.
     impl Blocking for Avx2 {
-        const ROWS_X: usize = 2;
-        const ROWS_W: usize = NR;
+        const ROWS_X: usize = 4;
+        const ROWS_W: usize = 3;
         const KC: usize = 128;
         #[inline(always)]
         unsafe fn load_w<W: Weight>(p: *const W) -> Self::V {
@@ -458,7 +459,7 @@ mod vector {
                         (6, 2) => tile::<I, W, 6, 2>(x, w, p, acc_block),
                         (6, 3) => tile::<I, W, 6, 3>(x, w, p, acc_block),
                         (6, 4) => tile::<I, W, 6, 4>(x, w, p, acc_block),
-                        _ => unreachable!("register blocks are at most 6 x NR"),
+                        _ => unreachable!("register blocks are at most 6 x 4"),
                     }
                 }
                 c0 = c1;
