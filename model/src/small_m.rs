@@ -386,12 +386,14 @@ mod vector {
     }
 
     /// 16 ymm registers: 4 x 3 accumulators + 3 of `w` + 1 of `x` (7 loads per 12 FMAs; 2 x 4
-    /// measured the same on a Zen 3, within that box's noise); 30 x 128 f32 of `x` (15 KiB) fit
-    /// a 32 KiB L1.
+    /// measured the same on a Zen 3, within that box's noise). K tiles of 512: `x`'s tile
+    /// (60 KiB at 30 rows) streams from L2, and on that Zen 3 the 30-row shapes ran ~1.25x
+    /// faster (best of 25) than with tiles of 128 that fit its 32 KiB L1, as the tile calls and
+    /// their parked accumulators are amortised over 4x the FMAs; 1024..8192 were no better.
     impl Blocking for Avx2 {
         const ROWS_X: usize = 4;
         const ROWS_W: usize = 3;
-        const KC: usize = 128;
+        const KC: usize = 512;
         #[inline(always)]
         unsafe fn load_w<W: Weight>(p: *const W) -> Self::V {
             W::load8(p)
