@@ -12,6 +12,7 @@
 //! head_dim/8 ymm), reading K and V in place from the cache's strided view.
 
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use crate::simd::{vector_isas, VectorIsa};
 use rayon::prelude::*;
 
 /// Process-wide switch, for benchmarking against candle's path in one run.
@@ -26,39 +27,16 @@ pub fn set_enabled(on: bool) {
 /// (switched off, no AVX-512F or AVX2, gradients tracked, not CPU/f32, head_dim not one of
 /// 16/32/48/64, k/v rows not contiguous, limits not one per query in 1..=L).
 pub fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
-    match isas().first() {
+    match vector_isas().first() {
         Some(&isa) => fused_attention_on(isa, q, k, v, scale, limits),
         None => Ok(None),
     }
 }
 
-/// The vector ISAs the kernel is compiled for, widest first.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Isa {
-    Avx512,
-    Avx2,
-}
-
-/// Those of the ISAs this CPU has, widest first (empty: the kernel never applies).
-pub fn isas() -> Vec<Isa> {
-    let mut out = Vec::new();
-    #[cfg(target_arch = "x86_64")]
-    {
-        use crate::simd::isa::{Avx2, Avx512};
-        if Avx512::available() {
-            out.push(Isa::Avx512);
-        }
-        if Avx2::available() {
-            out.push(Isa::Avx2);
-        }
-    }
-    out
-}
-
-/// `fused_attention` on a given ISA, which must be one of `isas()` (the tests run each).
-fn fused_attention_on(isa: Isa, q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
+/// `fused_attention` on a given ISA, which must be one of `vector_isas()` (the tests run each).
+fn fused_attention_on(isa: VectorIsa, q: &Tensor, k: &Tensor, v: &Tensor, scale: f32, limits: Option<&[u32]>) -> Result<Option<Tensor>> {
     let applies = ENABLED.load(std::sync::atomic::Ordering::Relaxed)
-        && isas().contains(&isa)
+        && vector_isas().contains(&isa)
         && [q, k, v].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.rank() == 4)
         && matches!(q.dim(3)?, 16 | 32 | 48 | 64)
         && k.dims() == v.dims()
@@ -98,11 +76,11 @@ pub fn key_limits(mask: &Tensor) -> Result<Option<Vec<u32>>> {
 
 /// Whether this CPU has an ISA the kernel is written for (AVX-512F, or AVX2 with FMA).
 pub fn available() -> bool {
-    !isas().is_empty()
+    !vector_isas().is_empty()
 }
 
 struct FusedAttention {
-    isa: Isa,
+    isa: VectorIsa,
     scale: f32,
     limits: Option<Vec<u32>>,
 }
@@ -165,8 +143,7 @@ struct Head<'a> {
 mod vector {
     use super::Head;
     use crate::simd::isa::{exp_nonpositive, Avx2, Avx512, Isa};
-
-    pub use super::Isa as Which;
+    use crate::simd::VectorIsa;
 
     /// Queries per group: scores of up to 32 queries live side by side in the buffer.
     const GROUP: usize = 32;
@@ -193,10 +170,10 @@ mod vector {
     ///
     /// # Safety
     /// The CPU has `isa`; `hd.d` a multiple of 16 up to 64; indices as `Head` describes.
-    pub unsafe fn head(isa: Which, hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
+    pub unsafe fn head(isa: VectorIsa, hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
         match isa {
-            Which::Avx512 => head_avx512(hd, scores, out),
-            Which::Avx2 => head_avx2(hd, scores, out),
+            VectorIsa::Avx512 => head_avx512(hd, scores, out),
+            VectorIsa::Avx2 => head_avx2(hd, scores, out),
         }
     }
 
@@ -356,12 +333,12 @@ mod tests {
     #[test]
     fn matches_candle_on_strided_cache_views_and_edge_shapes() {
         // Every ISA this CPU has (an AVX-512 machine checks the AVX2 variant too).
-        for isa in isas() {
+        for isa in vector_isas() {
             matches_candle_on(isa);
         }
     }
 
-    fn matches_candle_on(isa: Isa) {
+    fn matches_candle_on(isa: VectorIsa) {
         for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16)] {
             let q = values((b, h, t, d), 1);
             // K and V as the KV cache returns them: the first `len` rows of a longer buffer.
@@ -386,7 +363,7 @@ mod tests {
         let k = values((1, 1, 40, 16), 5);
         let v = values((1, 1, 40, 16), 6);
         let want = reference(&q, &k, &v, 1.0);
-        for isa in isas() {
+        for isa in vector_isas() {
             let got = fused_attention_on(isa, &q, &k, &v, 1.0, None).unwrap().unwrap();
             let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
             assert!(err < 1e-4, "{isa:?} one-hot rows: {err}");
@@ -427,7 +404,7 @@ mod tests {
             let scale = 2.0 / (d as f64).sqrt();
             let s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap().broadcast_add(&mask).unwrap();
             let want = candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(&v).unwrap();
-            for isa in isas() {
+            for isa in vector_isas() {
                 let fused = fused_attention_on(isa, &q, &k, &v, scale as f32, Some(&got)).unwrap().expect("the kernel applies");
                 let err = (fused - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
                 assert!(err < 5e-5, "{isa:?} d {d}: max |diff| {err}");

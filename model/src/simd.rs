@@ -2,16 +2,40 @@
 //! elementwise functions (e^x for x <= 0, the softmax's numerators, and candle's
 //! tanh-approximation gelu), and the FMA peak probe the benchmark reports.
 
-/// Whether this CPU has AVX-512F, which the fused attention and `x86`'s functions need.
+/// Whether this CPU has AVX-512F, which `x86`'s functions (and the AMX epilogue) need.
 pub fn avx512_available() -> bool {
+    vector_isas().contains(&VectorIsa::Avx512)
+}
+
+/// The vector ISAs the kernels are compiled for (`isa`'s implementations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VectorIsa {
+    Avx512,
+    Avx2,
+}
+
+impl VectorIsa {
+    pub fn name(self) -> &'static str {
+        match self {
+            VectorIsa::Avx512 => "avx512",
+            VectorIsa::Avx2 => "avx2",
+        }
+    }
+}
+
+/// Those of the ISAs this CPU has, widest first (empty: the vector kernels never run).
+pub fn vector_isas() -> Vec<VectorIsa> {
+    let mut out = Vec::new();
     #[cfg(target_arch = "x86_64")]
     {
-        isa::Avx512::available()
+        if isa::Avx512::available() {
+            out.push(VectorIsa::Avx512);
+        }
+        if isa::Avx2::available() {
+            out.push(VectorIsa::Avx2);
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    out
 }
 
 /// The x86 vector ISAs the kernels are written over, behind one trait so that a kernel is

@@ -305,14 +305,7 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
 /// Whether this CPU has a vector ISA the kernel is written for (AVX-512F, or AVX2 with FMA);
 /// elsewhere candle's gemm is faster than the portable loops.
 pub fn kernel_is_fast() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        crate::simd::isa::Avx512::available() || crate::simd::isa::Avx2::available()
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    kernel_isa() != "portable"
 }
 
 /// Which vector ISA the kernel runs on here ("avx512", "avx2" or "portable").
@@ -327,13 +320,12 @@ type Kernel<W> = unsafe fn(&[f32], usize, usize, &[W], &mut [f32]);
 fn available_kernels<W: Weight>() -> Vec<(&'static str, Kernel<W>)> {
     let mut out: Vec<(&'static str, Kernel<W>)> = Vec::new();
     #[cfg(target_arch = "x86_64")]
-    {
-        if crate::simd::isa::Avx512::available() {
-            out.push(("avx512", vector::rows_avx512::<W>));
-        }
-        if crate::simd::isa::Avx2::available() {
-            out.push(("avx2", vector::rows_avx2::<W>));
-        }
+    for isa in crate::simd::vector_isas() {
+        let kernel: Kernel<W> = match isa {
+            crate::simd::VectorIsa::Avx512 => vector::rows_avx512::<W>,
+            crate::simd::VectorIsa::Avx2 => vector::rows_avx2::<W>,
+        };
+        out.push((isa.name(), kernel));
     }
     out.push(("portable", portable_rows::<W>));
     out
@@ -363,12 +355,13 @@ mod vector {
 
     /// The kernel's blocking per ISA, and how it loads `Weight`s into lanes.
     pub trait Blocking: Isa {
-        /// Rows of `x` (at most 6) and of `w` (at most 4, dividing `TASK_ROWS`) per register block, sized to the
-        /// register file: the block's accumulators plus `w`'s vectors and one of `x`.
+        /// Rows of `x` (at most 6) and of `w` (at most 4, dividing `TASK_ROWS`) per register
+        /// block, sized to the register file: the block's accumulators plus `w`'s vectors and
+        /// one of `x`.
         const ROWS_X: usize;
         const ROWS_W: usize;
         /// Columns of K per tile: the tile of up to 32 rows of `x` and `ROWS_W` rows of `w`
-        /// stay in L1 while every row block passes over it.
+        /// stays in cache while every row block passes over it.
         const KC: usize;
         unsafe fn load_w<W: Weight>(p: *const W) -> Self::V;
     }
@@ -416,7 +409,7 @@ mod vector {
 
     /// `yt (n_local, m)`: `ROWS_W` rows of `w` at a time against every `ROWS_X`-row block of
     /// `x`, over K in tiles of `KC` so that the tile of every row of `x` and of the rows of `w`
-    /// stay in L1 while all row blocks pass; W streams from memory once. Each row block's
+    /// stay in cache while all row blocks pass; W streams from memory once. Each row block's
     /// vector accumulators are parked between tiles.
     #[inline(always)]
     unsafe fn rows<I: Blocking, W: Weight>(x: &[f32], m: usize, k: usize, w: &[W], yt: &mut [f32]) {
