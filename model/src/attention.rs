@@ -333,7 +333,7 @@ mod tests {
     #[test]
     fn matches_candle_on_strided_cache_views_and_edge_shapes() {
         // Every ISA this CPU has (an AVX-512 machine checks the AVX2 variant too).
-        for isa in vector_isas() {
+        for &isa in vector_isas() {
             matches_candle_on(isa);
         }
     }
@@ -363,7 +363,7 @@ mod tests {
         let k = values((1, 1, 40, 16), 5);
         let v = values((1, 1, 40, 16), 6);
         let want = reference(&q, &k, &v, 1.0);
-        for isa in vector_isas() {
+        for &isa in vector_isas() {
             let got = fused_attention_on(isa, &q, &k, &v, 1.0, None).unwrap().unwrap();
             let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
             assert!(err < 1e-4, "{isa:?} one-hot rows: {err}");
@@ -404,7 +404,7 @@ mod tests {
             let scale = 2.0 / (d as f64).sqrt();
             let s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap().broadcast_add(&mask).unwrap();
             let want = candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(&v).unwrap();
-            for isa in vector_isas() {
+            for &isa in vector_isas() {
                 let fused = fused_attention_on(isa, &q, &k, &v, scale as f32, Some(&got)).unwrap().expect("the kernel applies");
                 let err = (fused - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap().to_scalar::<f32>().unwrap();
                 assert!(err < 5e-5, "{isa:?} d {d}: max |diff| {err}");

@@ -2,11 +2,6 @@
 //! elementwise functions (e^x for x <= 0, the softmax's numerators, and candle's
 //! tanh-approximation gelu), and the FMA peak probe the benchmark reports.
 
-/// Whether this CPU has AVX-512F, which `x86`'s functions (and the AMX epilogue) need.
-pub fn avx512_available() -> bool {
-    vector_isas().contains(&VectorIsa::Avx512)
-}
-
 /// The vector ISAs the kernels are compiled for (`isa`'s implementations).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum VectorIsa {
@@ -23,19 +18,23 @@ impl VectorIsa {
     }
 }
 
-/// Those of the ISAs this CPU has, widest first (empty: the vector kernels never run).
-pub fn vector_isas() -> Vec<VectorIsa> {
-    let mut out = Vec::new();
-    #[cfg(target_arch = "x86_64")]
-    {
-        if isa::Avx512::available() {
-            out.push(VectorIsa::Avx512);
+/// Those of the ISAs this CPU has, widest first (empty: the vector kernels never run); detected
+/// once, since the kernels ask on every call.
+pub fn vector_isas() -> &'static [VectorIsa] {
+    static FOUND: std::sync::OnceLock<Vec<VectorIsa>> = std::sync::OnceLock::new();
+    FOUND.get_or_init(|| {
+        let mut out = Vec::new();
+        #[cfg(target_arch = "x86_64")]
+        {
+            if isa::Avx512::available() {
+                out.push(VectorIsa::Avx512);
+            }
+            if isa::Avx2::available() {
+                out.push(VectorIsa::Avx2);
+            }
         }
-        if isa::Avx2::available() {
-            out.push(VectorIsa::Avx2);
-        }
-    }
-    out
+        out
+    })
 }
 
 /// The x86 vector ISAs the kernels are written over, behind one trait so that a kernel is
@@ -386,19 +385,16 @@ mod isa_tests {
     #[test]
     fn vector_exp_is_within_two_ulp_of_libm_on_every_isa() {
         let xs: Vec<f32> = (0..=20000).map(|i| -90.0 * i as f32 / 20000.0).chain([0.0, -1e-30, -0.5, -87.3, -88.0, f32::NEG_INFINITY]).collect();
-        let mut runs: Vec<(&str, Vec<f32>)> = Vec::new();
-        // SAFETY: each variant runs only where its ISA is present.
-        if Avx512::available() {
-            runs.push(("avx512", unsafe { exp_avx512(&xs) }));
-        }
-        if Avx2::available() {
-            runs.push(("avx2", unsafe { exp_avx2(&xs) }));
-        }
-        for (isa, got) in runs {
+        for &isa in super::vector_isas() {
+            // SAFETY: each variant runs only where its ISA is present.
+            let got = match isa {
+                super::VectorIsa::Avx512 => unsafe { exp_avx512(&xs) },
+                super::VectorIsa::Avx2 => unsafe { exp_avx2(&xs) },
+            };
             for (x, g) in xs.iter().zip(got) {
                 let want = x.exp();
                 let ulp = (want.to_bits() as i64 - g.to_bits() as i64).abs();
-                assert!(ulp <= 2 || (want < 1e-37 && g < 1e-37), "{isa}: exp({x}) = {g}, libm {want} ({ulp} ulp)");
+                assert!(ulp <= 2 || (want < 1e-37 && g < 1e-37), "{isa:?}: exp({x}) = {g}, libm {want} ({ulp} ulp)");
             }
         }
     }
@@ -411,12 +407,9 @@ pub fn fma_peak_gflops(threads: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
         // SAFETY (in each thread): the probe runs on an ISA this CPU has.
-        let probe: unsafe fn(usize) -> f64 = if isa::Avx512::available() {
-            isa::fma_gflops_avx512
-        } else if isa::Avx2::available() {
-            isa::fma_gflops_avx2
-        } else {
-            return None;
+        let probe: unsafe fn(usize) -> f64 = match vector_isas().first()? {
+            VectorIsa::Avx512 => isa::fma_gflops_avx512,
+            VectorIsa::Avx2 => isa::fma_gflops_avx2,
         };
         let per_thread: Vec<f64> = std::thread::scope(|s| {
             let handles: Vec<_> = (0..threads.max(1)).map(|_| s.spawn(move || unsafe { probe(25_000_000) })).collect();

@@ -290,7 +290,7 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
     yt.par_chunks_mut(rows_per_task * m).enumerate().for_each(|(t, chunk)| {
         let n0 = t * rows_per_task;
         // SAFETY: callers pass a vector variant only on a CPU that has its ISA
-        // (`available_kernels`); the slices' lengths are checked inside.
+        // (`kernel_for` of one of `vector_isas`); the slices' lengths are checked inside.
         unsafe { kernel(x, m, k, &w[n0 * k..(n0 + chunk.len() / m) * k], chunk) };
     });
     let mut y = vec![0f32; m * n];
@@ -305,34 +305,31 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
 /// Whether this CPU has a vector ISA the kernel is written for (AVX-512F, or AVX2 with FMA);
 /// elsewhere candle's gemm is faster than the portable loops.
 pub fn kernel_is_fast() -> bool {
-    kernel_isa() != "portable"
+    !crate::simd::vector_isas().is_empty()
 }
 
 /// Which vector ISA the kernel runs on here ("avx512", "avx2" or "portable").
 pub fn kernel_isa() -> &'static str {
-    available_kernels::<f32>()[0].0
+    crate::simd::vector_isas().first().map_or("portable", |isa| isa.name())
 }
 
 type Kernel<W> = unsafe fn(&[f32], usize, usize, &[W], &mut [f32]);
 
-/// The kernels this CPU runs, widest first, named; the portable loops (which the compiler
-/// vectorises for the build's baseline target only) last.
-fn available_kernels<W: Weight>() -> Vec<(&'static str, Kernel<W>)> {
-    let mut out: Vec<(&'static str, Kernel<W>)> = Vec::new();
-    #[cfg(target_arch = "x86_64")]
-    for isa in crate::simd::vector_isas() {
-        let kernel: Kernel<W> = match isa {
-            crate::simd::VectorIsa::Avx512 => vector::rows_avx512::<W>,
-            crate::simd::VectorIsa::Avx2 => vector::rows_avx2::<W>,
-        };
-        out.push((isa.name(), kernel));
+/// The kernel compiled for `isa`, or (`None`) the portable loops, which the compiler
+/// vectorises for the build's baseline target only.
+fn kernel_for<W: Weight>(isa: Option<crate::simd::VectorIsa>) -> Kernel<W> {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Some(crate::simd::VectorIsa::Avx512) => vector::rows_avx512::<W>,
+        #[cfg(target_arch = "x86_64")]
+        Some(crate::simd::VectorIsa::Avx2) => vector::rows_avx2::<W>,
+        _ => portable_rows::<W>,
     }
-    out.push(("portable", portable_rows::<W>));
-    out
 }
 
+/// The widest kernel this CPU runs.
 fn select_kernel<W: Weight>() -> Kernel<W> {
-    available_kernels::<W>()[0].1
+    kernel_for(crate::simd::vector_isas().first().copied())
 }
 
 /// `yt (n_local, m)` for the rows of `w` given, one dot product at a time (the reference path).
@@ -547,18 +544,20 @@ mod tests {
         for &(m, k, n) in &[(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9), (7, 8, 3), (30, 300, 13)] {
             let (x, w) = (values(m * k, 1), values(n * k, 7));
             let want = reference(&x, &w, m, k, n);
-            // Every kernel this CPU runs (an AVX-512 machine checks its AVX2 variant too).
-            for (isa, kernel) in available_kernels::<f32>() {
-                for (a, b) in matmul_t_with(kernel, &x, &w, m, k, n, &Epilogue::NONE).iter().zip(&want) {
-                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa} ({m},{k},{n}): {a} vs {b}");
+            // Every kernel this CPU runs (an AVX-512 machine checks its AVX2 variant too) and the
+            // portable loops.
+            let isas = || crate::simd::vector_isas().iter().map(|&i| Some(i)).chain([None]);
+            for isa in isas() {
+                for (a, b) in matmul_t_with(kernel_for(isa), &x, &w, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} ({m},{k},{n}): {a} vs {b}");
                 }
             }
             let wb: Vec<bf16> = w.iter().map(|v| bf16::from_f32(*v)).collect();
             let wr: Vec<f32> = wb.iter().map(|v| v.to_f32()).collect();
             let want = reference(&x, &wr, m, k, n);
-            for (isa, kernel) in available_kernels::<bf16>() {
-                for (a, b) in matmul_t_with(kernel, &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
-                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa} bf16 ({m},{k},{n}): {a} vs {b}");
+            for isa in isas() {
+                for (a, b) in matmul_t_with(kernel_for(isa), &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} bf16 ({m},{k},{n}): {a} vs {b}");
                 }
             }
         }
