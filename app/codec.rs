@@ -12,6 +12,7 @@ use uniworld_model::tokenizer::history::{context_pair, decode_pair_second, token
 use uniworld_model::tokenizer::resize::{images_to_tensor, tensor_to_images};
 use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
 use uniworld_model::vla::patch_codes::{CodeColors, EncodedFrame, PatchCodes};
+use uniworld_model::vla::patch_decoder::PatchDecoder;
 use uniworld_model::vla::Config;
 use uniworld_model::weights;
 use uniworld_model::world::scene::Scene;
@@ -19,8 +20,11 @@ use uniworld_model::world::scene::Scene;
 /// Which tokenizer to run (CLI `--tokenizer`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum TokenizerChoice {
-    /// The stand-in patch quantiser (no MagVIT weights needed).
+    /// The stand-in patch quantiser, decoded by shifting cell colours (no weights needed).
     Placeholder,
+    /// The stand-in patch quantiser decoded by its trained conditional decoder: the shipped
+    /// `checkpoints/patch-decoder.safetensors`, or this file.
+    Patch(Option<PathBuf>),
     /// A MagVIT-v2 preset with seeded random weights.
     Random(String),
     /// A MagVIT-v2 safetensors file (`tokenizer/diffusion_pytorch_model.safetensors` layout).
@@ -32,10 +36,23 @@ impl std::str::FromStr for TokenizerChoice {
     fn from_str(s: &str) -> Result<Self, String> {
         Ok(match s {
             "placeholder" => TokenizerChoice::Placeholder,
+            "patch" => TokenizerChoice::Patch(None),
+            s if s.starts_with("patch:") => TokenizerChoice::Patch(Some(PathBuf::from(&s["patch:".len()..]))),
             s if s.starts_with("random") => TokenizerChoice::Random(s.strip_prefix("random:").unwrap_or("small").to_string()),
             s => TokenizerChoice::File(PathBuf::from(s)),
         })
     }
+}
+
+pub const SHIPPED_PATCH_DECODER: &str = "patch-decoder.safetensors";
+
+/// The trained patch decoder in the repository's `checkpoints/` (preset `small`'s codes).
+pub fn shipped_patch_decoder() -> Result<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints").join(SHIPPED_PATCH_DECODER);
+    if !p.exists() {
+        bail!("{}: the shipped patch decoder is not there (this binary was built from that checkout); give --tokenizer patch:FILE, or --tokenizer placeholder for the colour-shift decoding", p.display());
+    }
+    Ok(p)
 }
 
 /// Which context pair decodes predicted frame k (spec §7.6, §12).
@@ -101,7 +118,9 @@ impl<T> PairCache<T> {
 }
 
 pub enum FrameCodec {
-    Placeholder { dynamic: PatchCodes, context: PatchCodes, colors: CodeColors, decode: DecodeContext, bases: PairCache<(RgbImage, EncodedFrame)> },
+    /// The patch quantiser; `decoder`: its trained decoder and where it came from (else the
+    /// colour-shift decoding).
+    Placeholder { dynamic: PatchCodes, context: PatchCodes, colors: CodeColors, decoder: Option<(Box<PatchDecoder>, String)>, decode: DecodeContext, bases: PairCache<(RgbImage, EncodedFrame)> },
     Magvit { model: Box<CompressiveMagvit>, source: String, decode: DecodeContext, pair_cache: PairCache<Vec<Tensor>> },
 }
 
@@ -140,8 +159,18 @@ fn load_file(path: &Path) -> Result<CompressiveMagvit> {
 impl FrameCodec {
     pub fn load(choice: &TokenizerChoice, cfg: &Config, seed: u64, decode: DecodeContext) -> Result<Self> {
         let (model, source) = match choice {
-            TokenizerChoice::Placeholder => {
-                return Ok(FrameCodec::Placeholder { dynamic: PatchCodes::new(cfg.vocab.dynamic_size), context: PatchCodes::new(cfg.vocab.codebook_size), colors: CodeColors::default(), decode, bases: PairCache::default() })
+            TokenizerChoice::Placeholder | TokenizerChoice::Patch(_) => {
+                let decoder = match choice {
+                    TokenizerChoice::Patch(file) => {
+                        let path = match file {
+                            Some(p) => p.clone(),
+                            None => shipped_patch_decoder()?,
+                        };
+                        Some((Box::new(crate::train_decoder::load(&path, cfg)?), path.display().to_string()))
+                    }
+                    _ => None,
+                };
+                return Ok(FrameCodec::Placeholder { dynamic: PatchCodes::new(cfg.vocab.dynamic_size), context: PatchCodes::new(cfg.vocab.codebook_size), colors: CodeColors::default(), decoder, decode, bases: PairCache::default() });
             }
             TokenizerChoice::Random(preset) => {
                 let tc = MagvitConfig::preset(preset).with_context(|| format!("--tokenizer random:{preset}: unknown preset (known: {:?})", MagvitConfig::PRESETS))?;
@@ -158,7 +187,8 @@ impl FrameCodec {
     /// What the recording says about the tokenizer and frame decoding.
     pub fn describe(&self) -> (String, String) {
         match self {
-            FrameCodec::Placeholder { decode, .. } => (uniworld_model::vla::patch_codes::NAME.into(), format!("a changed code shifts its cell of the context frame by the mean colour of history patches with that code; {}", decode.describe())),
+            FrameCodec::Placeholder { decoder: None, decode, .. } => (uniworld_model::vla::patch_codes::NAME.into(), format!("a changed code shifts its cell of the context frame by the mean colour of history patches with that code; {}", decode.describe())),
+            FrameCodec::Placeholder { decoder: Some((_, source)), decode, .. } => (format!("{} from {source}", uniworld_model::vla::patch_decoder::NAME), format!("the trained decoder maps the codes, over the context frame and its codes, to the frame; {}", decode.describe())),
             FrameCodec::Magvit { model, source, decode, .. } => (format!("MagVIT-v2 dual-branch `{}` from {source}", model.config.name), decode.describe().into()),
         }
     }
@@ -219,8 +249,28 @@ impl FrameCodec {
     /// Decodes the codes of the frame predicted for `tenths` after t to an RGB image at the
     /// dynamic size.
     pub fn decode(&mut self, scene: &Scene, tenths: u32, codes: &[u32], cfg: &Config) -> Result<RgbImage> {
+        self.decode_codes(scene, tenths, Some(codes), cfg)
+    }
+
+    /// Whether decoding is learnt beyond the tokenizer's codes (the trained patch decoder), so
+    /// that "no predicted change" decodes to something other than the context frame.
+    pub fn has_trained_patch_decoder(&self) -> bool {
+        matches!(self, FrameCodec::Placeholder { decoder: Some(_), .. })
+    }
+
+    /// Decodes, for `tenths` after t, the context frame's own codes (no change predicted): what
+    /// the decoder adds without the model.
+    pub fn decode_unchanged(&mut self, scene: &Scene, tenths: u32, cfg: &Config) -> Result<RgbImage> {
         match self {
-            FrameCodec::Placeholder { dynamic, colors, decode, bases, .. } => {
+            FrameCodec::Placeholder { .. } => self.decode_codes(scene, tenths, None, cfg),
+            FrameCodec::Magvit { .. } => bail!("decoding the context's own codes is defined for the patch tokenizer only"),
+        }
+    }
+
+    /// `codes: None` = the context frame's own codes (patch tokenizer).
+    fn decode_codes(&mut self, scene: &Scene, tenths: u32, codes: Option<&[u32]>, cfg: &Config) -> Result<RgbImage> {
+        match self {
+            FrameCodec::Placeholder { dynamic, colors, decoder, decode, bases, .. } => {
                 let s = decode.pair_second(tenths);
                 let pair = checked_pair(scene, tenths, s)?;
                 let (rows, cols) = cfg.layout.dynamic_grid;
@@ -229,7 +279,15 @@ impl FrameCodec {
                     let enc = dynamic.encode(&rgb, rows, cols);
                     Ok((rgb, enc))
                 })?;
-                Ok(colors.decode_over(codes, base, enc, rows, cols))
+                let codes = codes.unwrap_or(&enc.codes);
+                match decoder {
+                    None => Ok(colors.decode_over(codes, base, enc, rows, cols)),
+                    Some((dec, _)) => {
+                        let planes = dec.code_planes(&[codes.to_vec()], std::slice::from_ref(&enc.codes), &Device::Cpu)?;
+                        let out = dec.forward(&images_to_tensor(&[base], dec.config.size, &Device::Cpu)?, &planes)?.clamp(-1f32, 1f32)?;
+                        Ok(tensor_to_images(&out)?.remove(0))
+                    }
+                }
             }
             FrameCodec::Magvit { model, decode, pair_cache, .. } => {
                 let s = decode.pair_second(tenths);
@@ -239,6 +297,7 @@ impl FrameCodec {
                     let codes = model.encode_context(&px)?.codes;
                     Ok(model.decode_context(&codes)?.cond_features)
                 })?;
+                let codes = codes.context("the MagVIT decoder needs codes")?;
                 let img = model.decode_dynamic(&[codes.to_vec()], cond)?;
                 Ok(tensor_to_images(&img)?.remove(0))
             }

@@ -229,6 +229,12 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
         let (psnr, ssim, feats) = frame_metrics(&copies, &gt, &fd, &real)?;
         let cv = constant_velocity_waypoints(meta);
         add("constant velocity + copy last frame".into(), "baseline: current speed along the current heading; frames: the last history frame repeated".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&cv).model()), l2: l2_at(&cv, meta), psnr, ssim, features: Some(feats) });
+        if codec.has_trained_patch_decoder() {
+            // The decoder's share: the context's own codes (no change predicted), decoded.
+            let unchanged = (1..=8u32).map(|k| codec.decode_unchanged(&scene, 5 * k, &spec.config)).collect::<Result<Vec<_>>>()?;
+            let (psnr, ssim, feats) = frame_metrics(&unchanged, &gt, &fd, &real)?;
+            add("constant velocity + unchanged codes decoded".into(), format!("baseline: constant-velocity waypoints; frames: the context frame's own codes (no change predicted) through the trained decoder of {codec_name}, {}", spec.decode.describe()), SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&cv).model()), l2: l2_at(&cv, meta), psnr, ssim, features: Some(feats) });
+        }
         let ex = expert_waypoints(meta);
         add("expert".into(), "the scene's own expert waypoints (upper bound)".into(), SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&ex).model()), l2: [0.0; 4], psnr: vec![], ssim: vec![], features: None });
         progress.inc(1);

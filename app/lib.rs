@@ -11,3 +11,4 @@ pub mod pipeline;
 pub mod recorder;
 pub mod session;
 pub mod train;
+pub mod train_decoder;

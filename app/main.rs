@@ -38,9 +38,11 @@ struct ModelArgs {
     /// brings the scheme it was trained in.
     #[arg(long)]
     scheme: Option<uniworld_model::vla::sequence::Scheme>,
-    /// Frame tokenizer: `placeholder` (no MagVIT weights), `random[:PRESET]` (MagVIT-v2 with
-    /// random weights; presets small, released) or a MagVIT-v2 .safetensors file.
-    #[arg(long, default_value = "placeholder")]
+    /// Frame tokenizer: `patch` (the placeholder patch codes with the shipped trained decoder),
+    /// `patch:FILE` (with that decoder), `placeholder` (the same codes, colour-shift decoding, no
+    /// weights), `random[:PRESET]` (MagVIT-v2 with random weights; presets small, released) or a
+    /// MagVIT-v2 .safetensors file.
+    #[arg(long, default_value = "patch")]
     tokenizer: uniworld::codec::TokenizerChoice,
     /// Which context pair decodes predicted frames: upstream-eval (ground-truth future pairs,
     /// as upstream's evaluation) or causal (only the observed pair).
@@ -332,6 +334,11 @@ enum Command {
         /// the card's val_loss is then the held-out round-trip PSNR (dB).
         #[arg(long)]
         tokenizer_stage: Option<String>,
+        /// Train the placeholder tokenizer's conditional decoder (`patch` tokenizer) for the
+        /// preset's codes instead of the VLA; the card's `decoder_val` holds the held-out PSNR
+        /// per horizon beside copying the context frame.
+        #[arg(long, conflicts_with_all = ["tokenizer_stage", "depth", "init"])]
+        patch_decoder: bool,
     },
     /// Checkpoint tools.
     Checkpoint {
@@ -366,7 +373,9 @@ struct EvalArgs {
     checkpoint: Vec<CheckpointArg>,
     #[arg(long, default_value = "small")]
     preset: String,
-    #[arg(long, default_value = "placeholder")]
+    /// Frame tokenizer, as for `demo`; with `patch` a baseline row decodes the context frame's
+    /// own codes through the trained decoder (what the decoder adds without the model).
+    #[arg(long, default_value = "patch")]
     tokenizer: uniworld::codec::TokenizerChoice,
     #[arg(long, value_enum, default_value = "upstream-eval")]
     decode_context: uniworld::codec::DecodeContext,
@@ -750,7 +759,7 @@ fn main() -> Result<()> {
             write_eval(&uniworld::eval::merge(parts)?, &json, &markdown)
         }
         Command::Eval { merge: None, args } => run_eval(args),
-        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, video_coeff, zero_head_bias, seed, tokenizer, scheme, depth, out, resume, log_every, tokenizer_stage, freeze_backbone, train_depth_tokenizer, init, refit_head } => {
+        Command::Train { preset, train_seeds, val_seeds, steps, batch, lr, warmup, head_lr_mult, video_coeff, zero_head_bias, seed, tokenizer, scheme, depth, out, resume, log_every, tokenizer_stage, patch_decoder, freeze_backbone, train_depth_tokenizer, init, refit_head } => {
             let config = Config::preset(&preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {:?})", Config::PRESETS))?.with_scheme(scheme);
             let range = |s: &str, what: &str| -> Result<(u64, u64)> {
                 let (a, b) = s.split_once("..").with_context(|| format!("--{what} {s}: expected START..END"))?;
@@ -767,6 +776,7 @@ fn main() -> Result<()> {
             let spec = uniworld::train::TrainSpec { config, train, train_seeds: range(&train_seeds, "train-seeds")?, val_seeds: range(&val_seeds, "val-seeds")?, tokenizer, depth, out: out.clone(), resume, log_every, freeze_backbone, init, train_depth_tokenizer, refit_head };
             let card = match &tokenizer_stage {
                 Some(t) => uniworld::train::run_tokenizer(&spec, t)?,
+                None if patch_decoder => uniworld::train_decoder::run(&spec)?,
                 None => uniworld::train::run(&spec)?,
             };
             let (f, l) = (card.first_loss.map(|s| s.loss).unwrap_or(f64::NAN), card.final_loss.map(|s| s.loss).unwrap_or(f64::NAN));

@@ -88,6 +88,9 @@ pub struct Card {
     /// The closed-form refit of the output layer (`--refit-head`), when it ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head_refit: Option<HeadRefit>,
+    /// A patch decoder's held-out PSNR per horizon (`train --patch-decoder`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoder_val: Option<crate::train_decoder::DecoderValidation>,
     pub curve: Vec<StepLog>,
 }
 
@@ -386,7 +389,7 @@ fn partial_card(spec: &TrainSpec, codec: &FrameCodec, opt: &AdamW, curve: &[Step
 }
 
 /// A card of the run so far (`val_loss` filled in by the caller at the end).
-fn card(spec: &TrainSpec, preset: String, tokenizer: String, depth: bool, opt: &AdamW, curve: &[StepLog], t0: std::time::Instant) -> Card {
+pub(crate) fn card(spec: &TrainSpec, preset: String, tokenizer: String, depth: bool, opt: &AdamW, curve: &[StepLog], t0: std::time::Instant) -> Card {
     Card {
         preset,
         scheme: spec.config.scheme,
@@ -405,6 +408,7 @@ fn card(spec: &TrainSpec, preset: String, tokenizer: String, depth: bool, opt: &
         init: spec.init.as_ref().map(|p| p.display().to_string()),
         init_card: spec.init.as_ref().and_then(|p| std::fs::read_to_string(card_path(p)).ok()).and_then(|t| serde_json::from_str(&t).ok()).map(Box::new),
         head_refit: None,
+        decoder_val: None,
         curve: curve.to_vec(),
     }
 }
@@ -420,7 +424,7 @@ fn frozen_parts(spec: &TrainSpec) -> Vec<String> {
     v
 }
 
-fn write_card(ckpt: &Path, card: &Card) -> Result<()> {
+pub(crate) fn write_card(ckpt: &Path, card: &Card) -> Result<()> {
     std::fs::write(card_path(ckpt), serde_json::to_string_pretty(card)?).with_context(|| format!("writing the card of {}", ckpt.display()))
 }
 

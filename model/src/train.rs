@@ -300,6 +300,17 @@ pub fn tokenizer_step(tok: &crate::tokenizer::CompressiveMagvit, opt: &mut AdamW
     Ok(StepLog { step: opt.step, lr, loss: total.to_scalar::<f32>()? as f64, frame_loss: lc.to_scalar::<f32>()? as f64, traj_loss: ld.to_scalar::<f32>()? as f64, grad_norm })
 }
 
+/// Patch-decoder stage: mean squared error of the decoded frames (B, 3, H, W) in [-1, 1]
+/// (PSNR is a function of it) against the true frames.
+pub fn patch_decoder_step(dec: &crate::vla::patch_decoder::PatchDecoder, opt: &mut AdamW, context: &Tensor, planes: &Tensor, target: &Tensor, cfg: &TrainConfig) -> Result<StepLog> {
+    let lr = cfg.lr_at(opt.step);
+    let loss = (dec.forward(context, planes)? - target)?.sqr()?.mean_all()?;
+    let grads = loss.backward()?;
+    let grad_norm = opt.update(&grads, lr, cfg)?;
+    let l = loss.to_scalar::<f32>()? as f64;
+    Ok(StepLog { step: opt.step, lr, loss: l, frame_loss: l, traj_loss: 0.0, grad_norm })
+}
+
 /// A `VarBuilder` over `varmap` whose fresh variables are drawn from an RNG seeded by `seed` and
 /// the variable's name (candle's CPU RNG cannot be seeded). A run is therefore reproducible, and
 /// a variable starts the same in two models that share it (a depth and a no-depth model).

@@ -6,6 +6,7 @@ pub mod losses;
 pub mod mask;
 pub mod model;
 pub mod patch_codes;
+pub mod patch_decoder;
 pub mod phi;
 pub mod rollout;
 pub mod sequence;
