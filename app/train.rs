@@ -128,6 +128,14 @@ pub struct TrainSpec {
     pub refit_head: bool,
 }
 
+impl TrainSpec {
+    /// A spec for `config` writing `out`, everything else at the CLI's defaults (seeds 0..100,
+    /// validation 1000..1010, the placeholder tokenizer, no depth, a fresh start).
+    pub fn new(config: Config, train: TrainConfig, out: PathBuf) -> Self {
+        Self { config, train, train_seeds: (0, 100), val_seeds: (1000, 1010), tokenizer: TokenizerChoice::Placeholder, depth: false, out, resume: false, log_every: 10, freeze_backbone: false, init: None, train_depth_tokenizer: false, refit_head: false }
+    }
+}
+
 /// The depth MagVIT's parameters (frozen unless `train_depth_tokenizer`).
 pub const DEPTH_TOKENIZER: &str = "depth_encoder.magvit_dual_encoder.";
 

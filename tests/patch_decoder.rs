@@ -10,21 +10,7 @@ use uniworld_model::train::TrainConfig;
 use uniworld_model::vla::Config;
 
 fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
-    TrainSpec {
-        config: Config::preset("small").unwrap(),
-        train: TrainConfig { steps, batch: 4, lr: 3e-3, warmup: 2, ..Default::default() },
-        train_seeds: (0, 2),
-        val_seeds: (1000, 1001),
-        tokenizer: TokenizerChoice::Placeholder,
-        depth: false,
-        out: out.to_path_buf(),
-        resume,
-        log_every: 1,
-        freeze_backbone: false,
-        init: None,
-        train_depth_tokenizer: false,
-        refit_head: false,
-    }
+    TrainSpec { train_seeds: (0, 2), val_seeds: (1000, 1001), resume, log_every: 1, ..TrainSpec::new(Config::preset("small").unwrap(), TrainConfig { steps, batch: 4, lr: 3e-3, warmup: 2, ..Default::default() }, out.to_path_buf()) }
 }
 
 /// The text of a recording property.
