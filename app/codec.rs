@@ -55,6 +55,13 @@ pub fn shipped_patch_decoder() -> Result<PathBuf> {
     Ok(p)
 }
 
+/// Whether `cfg`'s dynamic codes are those the shipped decoder reads (preset `small`'s: the
+/// codebook size and grid).
+fn shipped_decoder_fits(cfg: &Config) -> bool {
+    let small = Config::preset("small").expect("preset small");
+    (cfg.vocab.dynamic_size, cfg.layout.dynamic_grid) == (small.vocab.dynamic_size, small.layout.dynamic_grid)
+}
+
 /// Which context pair decodes predicted frame k (spec §7.6, §12).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DecodeContext {
@@ -161,12 +168,16 @@ impl FrameCodec {
         let (model, source) = match choice {
             TokenizerChoice::Placeholder | TokenizerChoice::Patch(_) => {
                 let decoder = match choice {
-                    TokenizerChoice::Patch(file) => {
-                        let path = match file {
-                            Some(p) => p.clone(),
-                            None => shipped_patch_decoder()?,
-                        };
+                    TokenizerChoice::Patch(Some(path)) => Some((Box::new(crate::train_decoder::load(path, cfg)?), path.display().to_string())),
+                    // The shipped decoder reads preset `small`'s codes; other code sizes (preset
+                    // tiny) decode by colour shifts, and the recording's tokenizer says so.
+                    TokenizerChoice::Patch(None) if shipped_decoder_fits(cfg) => {
+                        let path = shipped_patch_decoder()?;
                         Some((Box::new(crate::train_decoder::load(&path, cfg)?), path.display().to_string()))
+                    }
+                    TokenizerChoice::Patch(None) => {
+                        tracing::info!("preset `{}` has codes the shipped patch decoder was not trained on: colour-shift decoding", cfg.name);
+                        None
                     }
                     _ => None,
                 };
