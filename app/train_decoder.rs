@@ -136,13 +136,12 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
         opt.load_state(&candle_core::safetensors::load(train::optim_path(&spec.out), &Device::Cpu)?, card.steps_done)?;
         curve = card.curve;
     }
-    let items: Vec<(usize, usize, usize)> = (0..train_set.len()).flat_map(|s| slot_pairs().into_iter().map(move |(c, t)| (s, c, t))).collect();
+    let mut order: Vec<(usize, usize, usize)> = (0..train_set.len()).flat_map(|s| slot_pairs().into_iter().map(move |(c, t)| (s, c, t))).collect();
     use rand::{seq::SliceRandom, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.train.seed ^ opt.step as u64);
     let pbar = indicatif::ProgressBar::new(spec.train.steps as u64);
     pbar.set_style(indicatif::ProgressStyle::with_template("train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} (eta {eta})").expect("valid template").progress_chars("=> "));
     pbar.set_position(opt.step as u64);
-    let mut order = items.clone();
     let write = |opt: &AdamW, curve: &[StepLog], val: Option<DecoderValidation>| -> Result<Card> {
         train::save(&varmap, opt, None, &spec.out)?;
         let card = Card {
