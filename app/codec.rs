@@ -48,7 +48,7 @@ pub const SHIPPED_PATCH_DECODER: &str = "patch-decoder.safetensors";
 
 /// The trained patch decoder in the repository's `checkpoints/` (preset `small`'s codes).
 pub fn shipped_patch_decoder() -> Result<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints").join(SHIPPED_PATCH_DECODER);
+    let p = crate::pipeline::checkpoints_dir().join(SHIPPED_PATCH_DECODER);
     if !p.exists() {
         bail!("{}: the shipped patch decoder is not there (this binary was built from that checkout); give --tokenizer patch:FILE, or --tokenizer placeholder for the colour-shift decoding", p.display());
     }

@@ -209,13 +209,18 @@ pub fn start_rollout<'m>(model: &'m UniWorldVla, prep: &Prepared, depth: DepthMo
     Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, &prep.ids, &prep.ego, opts)?)
 }
 
+/// The repository's `checkpoints/` folder (of the checkout this binary was built from).
+pub fn checkpoints_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints")
+}
+
 /// The trained checkpoints in the repository's `checkpoints/` (preset `small` only): the depth
 /// model and the no-depth model trained with the same data, steps and seed.
 pub fn shipped_checkpoint(preset: &str, depth: bool) -> Result<Option<PathBuf>> {
     if preset != "small" {
         return Ok(None);
     }
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints").join(if depth { SHIPPED_DEPTH } else { SHIPPED_NO_DEPTH });
+    let p = checkpoints_dir().join(if depth { SHIPPED_DEPTH } else { SHIPPED_NO_DEPTH });
     if !p.exists() {
         anyhow::bail!("{}: the shipped checkpoint is not there (this binary was built from that checkout); give --checkpoint FILE, or --checkpoint random for random weights", p.display());
     }
@@ -228,7 +233,7 @@ pub fn shipped_scheme_checkpoints(preset: &str) -> Result<Vec<PathBuf>> {
     if preset != "small" {
         return Ok(Vec::new());
     }
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints").join("schemes");
+    let dir = checkpoints_dir().join("schemes");
     let files: Vec<PathBuf> = Scheme::ALL.iter().map(|s| dir.join(format!("small-nodepth-{s}.safetensors"))).collect();
     match files.iter().filter(|p| !p.exists()).count() {
         0 => Ok(files),

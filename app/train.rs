@@ -167,8 +167,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     let dev = Device::Cpu;
     let mut codec = FrameCodec::load(&spec.tokenizer, &spec.config, spec.train.seed, DecodeContext::Causal)?;
     let n_scenes = (spec.train_seeds.1 - spec.train_seeds.0) + (spec.val_seeds.1 - spec.val_seeds.0);
-    let bar = indicatif::ProgressBar::new(n_scenes);
-    bar.set_style(indicatif::ProgressStyle::with_template("data [{bar:30}] {pos}/{len} scenes {elapsed_precise}").expect("valid template").progress_chars("=> "));
+    let bar = data_bar(n_scenes);
     let (train_set, train_depth, seq) = examples(spec, &mut codec, spec.train_seeds, &bar)?;
     let (val_set, val_depth, _) = examples(spec, &mut codec, spec.val_seeds, &bar)?;
     bar.finish_and_clear();
@@ -226,11 +225,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     let mut opt = AdamW::new(&varmap, |name| (!spec.freeze_backbone || name.starts_with("depth_encoder.")) && (spec.train_depth_tokenizer || !name.starts_with(DEPTH_TOKENIZER)))?;
     let mut curve: Vec<StepLog> = Vec::new();
     if spec.resume {
-        varmap.load(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;
-        let card: Card = serde_json::from_str(&std::fs::read_to_string(card_path(&spec.out))?).context("reading the card to resume")?;
-        let state = candle_core::safetensors::load(train::optim_path(&spec.out), &dev)?;
-        opt.load_state(&state, card.steps_done)?;
-        curve = card.curve;
+        curve = resume(spec, &mut varmap, &mut opt)?;
     }
     // A frozen depth MagVIT gives the same CDE feature at every step: compute it once.
     let cde_once = |maps: &[Option<Tensor>]| -> Result<Vec<Option<Tensor>>> {
@@ -260,9 +255,7 @@ pub fn run(spec: &TrainSpec) -> Result<Card> {
     }
     use rand::{seq::SliceRandom, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.train.seed ^ opt.step as u64);
-    let pbar = indicatif::ProgressBar::new(spec.train.steps as u64);
-    pbar.set_style(indicatif::ProgressStyle::with_template("train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} (eta {eta})").expect("valid template").progress_chars("=> "));
-    pbar.set_position(opt.step as u64);
+    let pbar = train_bar(spec.train.steps, opt.step);
     let mut order: Vec<usize> = (0..train_set.len()).collect();
     while opt.step < spec.train.steps {
         order.shuffle(&mut rng);
@@ -432,6 +425,30 @@ fn frozen_parts(spec: &TrainSpec) -> Vec<String> {
     v
 }
 
+/// Continues the run written at `spec.out`: its weights into `varmap` (in place, so modules
+/// built over it see them), its optimizer moments and step into `opt`; returns its card's curve.
+pub(crate) fn resume(spec: &TrainSpec, varmap: &mut VarMap, opt: &mut AdamW) -> Result<Vec<StepLog>> {
+    varmap.load(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;
+    let card: Card = serde_json::from_str(&std::fs::read_to_string(card_path(&spec.out))?).context("reading the card to resume")?;
+    opt.load_state(&candle_core::safetensors::load(train::optim_path(&spec.out), &Device::Cpu)?, card.steps_done)?;
+    Ok(card.curve)
+}
+
+/// The progress bar of building `scenes` training scenes.
+pub(crate) fn data_bar(scenes: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(scenes);
+    bar.set_style(indicatif::ProgressStyle::with_template("data [{bar:30}] {pos}/{len} scenes {elapsed_precise}").expect("valid template").progress_chars("=> "));
+    bar
+}
+
+/// The progress bar of `steps` optimizer steps, `done` of them already.
+pub(crate) fn train_bar(steps: usize, done: usize) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(steps as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} (eta {eta})").expect("valid template").progress_chars("=> "));
+    bar.set_position(done as u64);
+    bar
+}
+
 pub(crate) fn write_card(ckpt: &Path, card: &Card) -> Result<()> {
     std::fs::write(card_path(ckpt), serde_json::to_string_pretty(card)?).with_context(|| format!("writing the card of {}", ckpt.display()))
 }
@@ -476,10 +493,7 @@ pub fn run_tokenizer(spec: &TrainSpec, preset: &str) -> Result<Card> {
     let mut opt = AdamW::new(&varmap, |n| !n.contains("quantize."))?;
     let mut curve = Vec::new();
     if spec.resume {
-        varmap.load(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;
-        let card: Card = serde_json::from_str(&std::fs::read_to_string(card_path(&spec.out))?).context("reading the card to resume")?;
-        opt.load_state(&candle_core::safetensors::load(train::optim_path(&spec.out), &Device::Cpu)?, card.steps_done)?;
-        curve = card.curve;
+        curve = resume(spec, &mut varmap, &mut opt)?;
     } else {
         // Fixed LFQ buffers: the codebook (±1 bits) and the powers of two.
         let data = varmap.data().lock().expect("varmap lock");

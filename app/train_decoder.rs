@@ -3,8 +3,8 @@
 //! patch-sign projection, is what the shipped VLA models were trained on, so their codes keep
 //! their meaning and only the frames they decode to change.
 
-use crate::train::{card_path, Card, TrainSpec};
-use anyhow::{bail, Context, Result};
+use crate::train::{Card, TrainSpec};
+use anyhow::{bail, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use image::RgbImage;
@@ -116,32 +116,19 @@ pub fn load(path: &Path, cfg: &Config) -> Result<PatchDecoder> {
 pub fn run(spec: &TrainSpec) -> Result<Card> {
     let t0 = std::time::Instant::now();
     let cfg = &spec.config;
-    let bar = indicatif::ProgressBar::new((spec.train_seeds.1 - spec.train_seeds.0) + (spec.val_seeds.1 - spec.val_seeds.0));
-    bar.set_style(indicatif::ProgressStyle::with_template("data [{bar:30}] {pos}/{len} scenes {elapsed_precise}").expect("valid template").progress_chars("=> "));
+    let bar = crate::train::data_bar((spec.train_seeds.1 - spec.train_seeds.0) + (spec.val_seeds.1 - spec.val_seeds.0));
     let train_set = scenes(cfg, spec.train_seeds, &bar);
     let val_set = scenes(cfg, spec.val_seeds, &bar);
     bar.finish_and_clear();
     let dc = PatchDecoderConfig::for_codes(cfg.vocab.dynamic_size, cfg.layout.dynamic_grid);
-    let varmap = VarMap::new();
+    let mut varmap = VarMap::new();
     let dec = PatchDecoder::load(&dc, train::seeded_var_builder(&varmap, spec.train.seed, DType::F32, &Device::Cpu))?;
     let mut opt = AdamW::new(&varmap, |_| true)?;
-    let mut curve: Vec<StepLog> = Vec::new();
-    if spec.resume {
-        let tensors = uniworld_model::vla::checkpoint::read_tensors(&spec.out).with_context(|| format!("{}: cannot resume", spec.out.display()))?;
-        for (k, v) in varmap.data().lock().expect("varmap lock").iter() {
-            // In place: the decoder's layers hold these variables.
-            v.set(tensors.get(k).with_context(|| format!("{}: no `{k}` to resume from", spec.out.display()))?)?;
-        }
-        let card: Card = serde_json::from_str(&std::fs::read_to_string(card_path(&spec.out))?).context("reading the card to resume")?;
-        opt.load_state(&candle_core::safetensors::load(train::optim_path(&spec.out), &Device::Cpu)?, card.steps_done)?;
-        curve = card.curve;
-    }
+    let mut curve: Vec<StepLog> = if spec.resume { crate::train::resume(spec, &mut varmap, &mut opt)? } else { Vec::new() };
     let mut order: Vec<(usize, usize, usize)> = (0..train_set.len()).flat_map(|s| slot_pairs().into_iter().map(move |(c, t)| (s, c, t))).collect();
     use rand::{seq::SliceRandom, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.train.seed ^ opt.step as u64);
-    let pbar = indicatif::ProgressBar::new(spec.train.steps as u64);
-    pbar.set_style(indicatif::ProgressStyle::with_template("train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} (eta {eta})").expect("valid template").progress_chars("=> "));
-    pbar.set_position(opt.step as u64);
+    let pbar = crate::train::train_bar(spec.train.steps, opt.step);
     let write = |opt: &AdamW, curve: &[StepLog], val: Option<DecoderValidation>| -> Result<Card> {
         train::save(&varmap, opt, None, &spec.out)?;
         let card = Card {
