@@ -651,7 +651,7 @@ fn main() -> Result<()> {
     // Default: our own info lines (training progress in logs without a terminal); RUST_LOG overrides.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("uniworld=info"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
-    ctrlc::set_handler(|| session::STOP.store(true, std::sync::atomic::Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    ctrlc::set_handler(session::on_ctrl_c).context("installing the Ctrl-C handler")?;
     let cli = Cli::parse();
     match cli.command {
         Command::Demo { model, out, force, live } => {

@@ -8,7 +8,7 @@ use crate::pipeline::{self, Prepared, Provenance};
 use crate::recorder::{self, Divergence, RecordMsg, Setup, StepRecord};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use uniworld_model::depth::DepthMode;
 use uniworld_model::vla::rollout::{scored_from_queries, FrameDecode, Rollout, RolloutOptions};
@@ -17,6 +17,26 @@ use uniworld_model::world::scene::{Command, Scene};
 
 /// Set by Ctrl-C: finish the current pair, flush, close a valid file.
 pub static STOP: AtomicBool = AtomicBool::new(false);
+/// Ctrl-C presses so far. Waiting for "the next press" compares against a count read before the
+/// prompt, so a press that lands between the prompt and the wait is not lost (a flag reset
+/// after the prompt could swallow it and serve forever).
+pub static CTRL_C_PRESSES: AtomicUsize = AtomicUsize::new(0);
+
+/// The Ctrl-C handler: stop the rollout and count the press.
+pub fn on_ctrl_c() {
+    STOP.store(true, Ordering::SeqCst);
+    CTRL_C_PRESSES.fetch_add(1, Ordering::SeqCst);
+}
+
+/// Runs `prompt` (which tells the user to press Ctrl-C), then blocks until a press made after
+/// the prompt began, however soon after it lands.
+fn wait_for_ctrl_c_after(prompt: impl FnOnce()) {
+    let presses = CTRL_C_PRESSES.load(Ordering::SeqCst);
+    prompt();
+    while CTRL_C_PRESSES.load(Ordering::SeqCst) == presses {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
 
 /// How the user steps through the rollout.
 pub enum Pace {
@@ -286,12 +306,8 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
             r.bytes = std::fs::metadata(&spec.out).map(|m| m.len()).unwrap_or(0);
             r.out = Some(spec.out.clone());
             if spec.live.serve.is_some() {
-                // The server lives as long as the stream: keep serving until Ctrl-C.
-                eprintln!("{} written; still serving it live, press Ctrl-C to stop", spec.out.display());
-                STOP.store(false, Ordering::SeqCst);
-                while !STOP.load(Ordering::SeqCst) {
-                    std::thread::sleep(std::time::Duration::from_millis(200));
-                }
+                // The server lives as long as the stream: keep serving until the next Ctrl-C.
+                wait_for_ctrl_c_after(|| eprintln!("{} written; still serving it live, press Ctrl-C to stop", spec.out.display()));
             }
             drop(rec);
             Ok(r)
@@ -398,4 +414,20 @@ fn step_loop(branches: &[Branch], scene: &Scene, codec: &mut FrameCodec, pace: &
     }
     bar.finish_with_message("done");
     Ok((steps, false))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_ctrl_c_right_after_the_serving_prompt_ends_the_wait() {
+        // The press lands inside the prompt, before the wait loop starts: it must still count.
+        let (done_tx, done_rx) = crossbeam_channel::bounded(1);
+        std::thread::spawn(move || {
+            wait_for_ctrl_c_after(on_ctrl_c);
+            let _ = done_tx.send(());
+        });
+        assert!(done_rx.recv_timeout(std::time::Duration::from_secs(10)).is_ok(), "a press during the prompt was lost: still waiting");
+    }
 }

@@ -3,7 +3,11 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
-use std::process::Command;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+mod support;
+use support::Watched;
 
 fn uniworld() -> Command {
     Command::new(env!("CARGO_BIN_EXE_uniworld"))
@@ -125,27 +129,28 @@ fn compare_records_both_branches_under_sibling_roots_with_divergence() {
 
 /// Sends SIGINT to `child` (the same as Ctrl-C in its terminal).
 #[cfg(unix)]
-fn interrupt(child: &std::process::Child) {
+fn interrupt(child: &Watched) {
     assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
 }
+
+/// Far above a demo's seconds even on a loaded 2-core box; a hang fails the test instead of CI.
+const CHILD_LIMIT: Duration = Duration::from_secs(600);
 
 #[cfg(unix)]
 #[test]
 fn ctrl_c_mid_rollout_still_leaves_a_valid_recording() {
-    use std::io::BufRead;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("int.rrd");
     // The MagVIT tokenizer makes pairs slow enough to interrupt one in the middle.
-    let mut child = uniworld().args(["step", "--tokenizer", "random", "--out"]).arg(&out).stdin(std::process::Stdio::piped()).stdout(std::process::Stdio::piped()).spawn().unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let mut lines = std::io::BufReader::new(stdout).lines();
-    let first = lines.next().unwrap().unwrap();
+    let mut child = Watched::spawn(uniworld().args(["step", "--tokenizer", "random", "--out"]).arg(&out).stdin(Stdio::piped()).stdout(Stdio::piped()), CHILD_LIMIT);
+    let mut lines = child.stdout_lines();
+    let first = lines.next_line().expect("a first line");
     assert!(first.starts_with("step 1/8"), "{first}");
     // Paused at the prompt after pair 1: interrupt, then let it go on to finish the pair.
     interrupt(&child);
-    drop(child.stdin.take());
-    let rest: Vec<String> = lines.map_while(|l| l.ok()).collect();
-    assert!(child.wait().unwrap().success());
+    drop(child.stdin().take());
+    let rest = lines.rest();
+    assert!(child.wait().success());
     let e = read_back(&out);
     let steps = e["/prediction/frame"].steps.len();
     assert!((1..8).contains(&steps), "stopped early with the finished pairs recorded: {steps}; {rest:?}");
@@ -155,25 +160,21 @@ fn ctrl_c_mid_rollout_still_leaves_a_valid_recording() {
 #[cfg(unix)]
 #[test]
 fn serve_binds_localhost_prints_the_url_and_keeps_serving_until_ctrl_c() {
-    use std::io::BufRead;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("live.rrd");
     let port = 19000 + (std::process::id() % 1000) as u16;
-    let mut child = uniworld().args(["demo", "--serve", "--port", &port.to_string(), "--out"]).arg(&out).stderr(std::process::Stdio::piped()).stdout(std::process::Stdio::null()).spawn().unwrap();
-    let mut err = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
-    let mut seen = Vec::new();
-    while let Some(Ok(l)) = err.next() {
-        seen.push(l.clone());
-        if l.contains("still serving") {
-            break;
-        }
-    }
-    let text = seen.join("\n");
+    let mut child = Watched::spawn(uniworld().args(["demo", "--serve", "--port", &port.to_string(), "--out"]).arg(&out).stderr(Stdio::piped()).stdout(Stdio::null()), CHILD_LIMIT);
+    let mut err = child.stderr_lines();
+    err.until("still serving");
+    let text = err.seen.join("\n");
     assert!(text.contains(&format!("rerun --connect rerun+http://127.0.0.1:{port}/proxy")), "{text}");
     assert!(out.exists(), "the file is complete while serving");
     assert!(std::net::TcpStream::connect(("127.0.0.1", port)).is_ok(), "server accepts connections on localhost");
+    // Still serving after a while: only Ctrl-C ends it.
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(std::net::TcpStream::connect(("127.0.0.1", port)).is_ok(), "keeps serving until Ctrl-C");
     interrupt(&child);
-    assert!(child.wait().unwrap().success());
+    assert!(child.wait().success());
 }
 
 #[test]
