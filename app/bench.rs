@@ -87,30 +87,43 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         }
         if kernel_ab {
             // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
-            // limit), with candle's attention instead of the fused kernel, then on candle alone.
+            // limit), with candle's attention instead of the fused kernel, with the scalar gelu,
+            // then on candle alone.
+            let on = Kernels { small_m: true, amx: true, attention: true, gelu: true };
             let mut variants = Vec::new();
             if dtype == DType::BF16 && uniworld_model::amx::available() {
-                variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", true, false, true));
+                variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", Kernels { amx: false, ..on }));
             }
-            variants.push(("fused attention off (candle's matmuls and softmax)", true, true, false));
-            variants.push(("candle only (small-m kernel, AMX and fused attention off)", false, false, false));
-            for (label, small_m, amx, attention) in variants {
-                uniworld_model::small_m::set_enabled(small_m);
-                uniworld_model::amx::set_enabled(amx);
-                uniworld_model::attention::set_enabled(attention);
+            variants.push(("fused attention off (candle's matmuls and softmax)", Kernels { attention: false, ..on }));
+            variants.push(("vector gelu off (scalar tanh: candle's gelu beyond the small-m kernel)", Kernels { gelu: false, ..on }));
+            variants.push(("candle only (small-m kernel, AMX, fused attention and vector gelu off)", Kernels { small_m: false, amx: false, attention: false, gelu: false }));
+            let mut measured = Vec::new();
+            for (label, kernels) in variants {
+                kernels.set();
                 let other = measure(false, steps);
-                uniworld_model::small_m::set_enabled(true);
-                uniworld_model::amx::set_enabled(true);
-                uniworld_model::attention::set_enabled(true);
+                on.set();
                 let (o_prefill, o_steps, _) = other?;
-                let (o_fp, o_ap) = mean_passes(&o_steps);
+                measured.push((label, o_prefill, mean_passes(&o_steps)));
+            }
+            // A-B-A: the default path once more, so the box's drift (and the first rollout's
+            // page faults) shows and every ratio is against the mean of the two default runs.
+            let (again_prefill, again_steps, _) = measure(false, steps)?;
+            let (again_fp, again_ap) = mean_passes(&again_steps);
+            out.push_str(&format!(
+                "[{name}] default path again after the variants: prefill {again_prefill:.3} s, frame pass {again_fp:.4} s, action pass {again_ap:.4} s, step {:.4} s (x{:.2} / x{:.2} the first run's prefill / step); ratios below are against the mean of the two\n",
+                again_fp + again_ap,
+                again_prefill / prefill,
+                (again_fp + again_ap) / (fp + ap)
+            ));
+            let (m_prefill, m_fp, m_ap) = ((prefill + again_prefill) / 2.0, (fp + again_fp) / 2.0, (ap + again_ap) / 2.0);
+            for (label, o_prefill, (o_fp, o_ap)) in measured {
                 out.push_str(&format!(
                     "[{name}] {label}: prefill {o_prefill:.3} s, frame pass {o_fp:.4} s, action pass {o_ap:.4} s, step {:.4} s -> the default path x{:.2} prefill, x{:.2} frame, x{:.2} action, x{:.2} step\n",
                     o_fp + o_ap,
-                    o_prefill / prefill,
-                    o_fp / fp,
-                    o_ap / ap,
-                    (o_fp + o_ap) / (fp + ap)
+                    o_prefill / m_prefill,
+                    o_fp / m_fp,
+                    o_ap / m_ap,
+                    (o_fp + o_ap) / (m_fp + m_ap)
                 ));
             }
         }
@@ -120,6 +133,24 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         }
     }
     Ok(out)
+}
+
+/// Which of the model's own kernels run (process-wide switches; all on by default).
+#[derive(Clone, Copy)]
+struct Kernels {
+    small_m: bool,
+    amx: bool,
+    attention: bool,
+    gelu: bool,
+}
+
+impl Kernels {
+    fn set(self) {
+        uniworld_model::small_m::set_enabled(self.small_m);
+        uniworld_model::amx::set_enabled(self.amx);
+        uniworld_model::attention::set_enabled(self.attention);
+        uniworld_model::simd::set_vector_gelu(self.gelu);
+    }
 }
 
 /// Mean frame-pass and action-pass seconds of timed steps; step 1's frame pass is the prefill's,

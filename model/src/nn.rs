@@ -49,3 +49,75 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
         candle_nn::rotary_emb::rope(x, cos, sin)
     }
 }
+
+/// gelu (tanh approximation, candle's formula) for inference: on CPU f32/bf16 a vector kernel
+/// split over threads, where candle's is scalar `tanhf` on one thread (~6 % of a real-size f32
+/// prefill, profiled); candle's op where a gradient will flow or elsewhere. bf16 is widened,
+/// computed in f32 and rounded once.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if !crate::simd::vector_gelu_enabled() || x.track_op() || !x.device().is_cpu() || !matches!(x.dtype(), DType::F32 | DType::BF16) {
+        return x.gelu();
+    }
+    x.apply_op1_no_bwd(&VectorGelu)
+}
+
+struct VectorGelu;
+
+/// Elements per thread task: large enough that dispatch is noise, small enough to split a
+/// frame pass's activations.
+const GELU_CHUNK: usize = 1 << 14;
+
+impl candle_core::CustomOp1 for VectorGelu {
+    fn name(&self) -> &'static str {
+        "vector-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage;
+        use rayon::prelude::*;
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("vector-gelu needs a contiguous input")
+        };
+        let out = match storage {
+            CpuStorage::F32(v) => {
+                let mut out = v[start..end].to_vec();
+                out.par_chunks_mut(GELU_CHUNK).for_each(crate::simd::gelu_in_place);
+                CpuStorage::F32(out)
+            }
+            CpuStorage::BF16(v) => {
+                let mut out = vec![half::bf16::ZERO; end - start];
+                out.par_chunks_mut(GELU_CHUNK).zip(v[start..end].par_chunks(GELU_CHUNK)).for_each(|(dst, src)| {
+                    let mut wide: Vec<f32> = src.iter().map(|b| b.to_f32()).collect();
+                    crate::simd::gelu_in_place(&mut wide);
+                    for (d, w) in dst.iter_mut().zip(wide) {
+                        *d = half::bf16::from_f32(w);
+                    }
+                });
+                CpuStorage::BF16(out)
+            }
+            s => candle_core::bail!("vector-gelu: unsupported dtype {:?}", candle_core::backend::BackendStorage::dtype(s)),
+        };
+        Ok((out, layout.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vector_gelu_matches_candles_gelu_in_f32_and_bf16() {
+        // Odd length: several chunks and a vector tail.
+        let n = 3 * GELU_CHUNK + 13;
+        let xs: Vec<f32> = (0..n).map(|i| ((i * 7919) % 20001) as f32 / 1000.0 - 10.0).collect();
+        let x = Tensor::from_vec(xs, (n,), &candle_core::Device::Cpu).unwrap();
+        let diff = (gelu(&x).unwrap() - x.gelu().unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 5e-6, "f32: {diff}");
+        let xb = x.to_dtype(DType::BF16).unwrap();
+        let want = xb.to_dtype(DType::F32).unwrap().gelu().unwrap();
+        let got = gelu(&xb).unwrap().to_dtype(DType::F32).unwrap();
+        // One bf16 rounding of the f32 result: within 2^-8 relative.
+        let rel = ((got - &want).unwrap().abs().unwrap() / (want.abs().unwrap() + 1e-3).unwrap()).unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(rel <= 1.0 / 256.0, "bf16: {rel}");
+    }
+}

@@ -72,6 +72,10 @@ pub mod isa {
         unsafe fn keep_before(j: i32, limits: Self::I, x: Self::V, fill: Self::V) -> Self::V;
         /// The sum of the lanes.
         unsafe fn sum(v: Self::V) -> f32;
+        /// |a|
+        unsafe fn abs(a: Self::V) -> Self::V;
+        /// |mag| with the sign bit of `sign`.
+        unsafe fn copy_sign(mag: Self::V, sign: Self::V) -> Self::V;
     }
 
     /// e^x for x <= 0: x = n·ln2 + r, |r| <= ln2/2, e^r by Cephes' expf polynomial, scaled by
@@ -90,6 +94,40 @@ pub mod isa {
         }
         let y = I::fmadd(I::mul(y, r), r, I::add(r, I::splat(1.0)));
         I::zero_below(x, low, I::mul(y, I::pow2(n)))
+    }
+
+    /// tanh through e^(-2|u|): (1 - e)/(1 + e) with u's sign; absolute error ~1e-7, which is
+    /// what `1 + tanh` in gelu sees.
+    #[inline(always)]
+    pub unsafe fn tanh<I: Isa>(u: I::V) -> I::V {
+        let e = exp_nonpositive::<I>(I::mul(I::abs(u), I::splat(-2.0)));
+        let one = I::splat(1.0);
+        I::copy_sign(I::div(I::sub(one, e), I::add(one, e)), u)
+    }
+
+    /// candle's `gelu`: 0.5·v·(1 + tanh(√(2/π)·v·(1 + 0.044715·v²))).
+    #[inline(always)]
+    #[allow(clippy::excessive_precision)]
+    pub unsafe fn gelu<I: Isa>(v: I::V) -> I::V {
+        let inner = I::mul(I::mul(I::splat(0.79788456080286535587989211986876373), v), I::fmadd(I::mul(v, v), I::splat(0.044715), I::splat(1.0)));
+        I::mul(I::mul(I::splat(0.5), v), I::add(I::splat(1.0), tanh::<I>(inner)))
+    }
+
+    /// gelu over a slice in place, a vector at a time (the tail through a padded vector).
+    #[inline(always)]
+    pub unsafe fn gelu_slice<I: Isa>(xs: &mut [f32]) {
+        let mut chunks = xs.chunks_exact_mut(I::LANES);
+        for c in &mut chunks {
+            I::store(c.as_mut_ptr(), gelu::<I>(I::load(c.as_ptr())));
+        }
+        let tail = chunks.into_remainder();
+        if !tail.is_empty() {
+            let mut buf = [0f32; 16];
+            buf[..tail.len()].copy_from_slice(tail);
+            I::store(buf.as_mut_ptr(), gelu::<I>(I::load(buf.as_ptr())));
+            let n = tail.len();
+            tail.copy_from_slice(&buf[..n]);
+        }
     }
 
     /// AVX-512F: 16 lanes, 32 zmm registers.
@@ -170,6 +208,15 @@ pub mod isa {
         #[inline(always)]
         unsafe fn sum(v: __m512) -> f32 {
             _mm512_reduce_add_ps(v)
+        }
+        #[inline(always)]
+        unsafe fn abs(a: __m512) -> __m512 {
+            _mm512_castsi512_ps(_mm512_andnot_si512(_mm512_set1_epi32(i32::MIN), _mm512_castps_si512(a)))
+        }
+        #[inline(always)]
+        unsafe fn copy_sign(mag: __m512, sign: __m512) -> __m512 {
+            let s = _mm512_and_si512(_mm512_castps_si512(sign), _mm512_set1_epi32(i32::MIN));
+            _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(Self::abs(mag)), s))
         }
     }
 
@@ -254,6 +301,14 @@ pub mod isa {
             let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
             _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
         }
+        #[inline(always)]
+        unsafe fn abs(a: __m256) -> __m256 {
+            _mm256_andnot_ps(_mm256_set1_ps(-0.0), a)
+        }
+        #[inline(always)]
+        unsafe fn copy_sign(mag: __m256, sign: __m256) -> __m256 {
+            _mm256_or_ps(Self::abs(mag), _mm256_and_ps(sign, _mm256_set1_ps(-0.0)))
+        }
     }
 
     /// Sustained f32 FMA throughput of the calling thread over `iters` rounds of 12 independent
@@ -301,57 +356,25 @@ pub mod x86 {
         unsafe { super::isa::exp_nonpositive::<super::isa::Avx512>(x) }
     }
 
-    /// tanh through e^(-2|u|): (1 - e)/(1 + e) with u's sign; absolute error ~1e-7, which is
-    /// what `1 + tanh` in gelu sees.
+    /// candle's `gelu`, 16 lanes (`isa::gelu`).
     #[target_feature(enable = "avx512f")]
-    pub fn tanh(u: __m512) -> __m512 {
-        let bits = _mm512_castps_si512(u);
-        let sign = _mm512_and_si512(bits, _mm512_set1_epi32(i32::MIN));
-        let a = _mm512_castsi512_ps(_mm512_andnot_si512(_mm512_set1_epi32(i32::MIN), bits));
-        let e = exp_nonpositive(_mm512_mul_ps(a, _mm512_set1_ps(-2.0)));
-        let t = _mm512_div_ps(_mm512_sub_ps(_mm512_set1_ps(1.0), e), _mm512_add_ps(_mm512_set1_ps(1.0), e));
-        _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(t), sign))
-    }
-
-    /// candle's `gelu`: 0.5·v·(1 + tanh(√(2/π)·v·(1 + 0.044715·v²))).
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::excessive_precision)]
     pub fn gelu(v: __m512) -> __m512 {
-        let inner = _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.79788456080286535587989211986876373), v), _mm512_fmadd_ps(_mm512_mul_ps(v, v), _mm512_set1_ps(0.044715), _mm512_set1_ps(1.0)));
-        _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), v), _mm512_add_ps(_mm512_set1_ps(1.0), tanh(inner)))
+        // SAFETY: AVX-512F is enabled for this function.
+        unsafe { super::isa::gelu::<super::isa::Avx512>(v) }
     }
 
-    #[cfg(test)]
-    mod tests {
-        use std::arch::x86_64::*;
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn gelu_slice_avx512(xs: &mut [f32]) {
+        super::isa::gelu_slice::<super::isa::Avx512>(xs)
+    }
 
-        /// f(16 lanes) over `xs`, lane by lane.
-        fn lanes(xs: &[f32], f: impl Fn(__m512) -> __m512) -> Vec<f32> {
-            xs.chunks(16)
-                .flat_map(|chunk| {
-                    let mut buf = [0f32; 16];
-                    buf[..chunk.len()].copy_from_slice(chunk);
-                    let mut got = [0f32; 16];
-                    // SAFETY: 16-element buffers; callers checked AVX-512F.
-                    unsafe { _mm512_storeu_ps(got.as_mut_ptr(), f(_mm512_loadu_ps(buf.as_ptr()))) };
-                    got[..chunk.len()].to_vec()
-                })
-                .collect()
-        }
-
-        #[test]
-        fn vector_gelu_matches_the_scalar_formula() {
-            if !std::is_x86_feature_detected!("avx512f") {
-                return;
-            }
-            let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 / 400.0).chain([0.0, -0.0, 1e-6, -1e-6, 30.0, -30.0, 1e4, -1e4]).collect();
-            let scalar = |v: f32| 0.5 * v * (1.0 + (0.797_884_6 * v * (1.0 + 0.044715 * v * v)).tanh());
-            // SAFETY (closure): AVX-512F checked above.
-            for (x, g) in xs.iter().zip(lanes(&xs, |v| unsafe { super::gelu(v) })) {
-                let want = scalar(*x);
-                assert!((g - want).abs() <= 2e-7 * (1.0 + want.abs()), "gelu({x}) = {g}, scalar {want}");
-            }
-        }
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gelu_slice_avx2(xs: &mut [f32]) {
+        super::isa::gelu_slice::<super::isa::Avx2>(xs)
     }
 }
 
@@ -383,6 +406,24 @@ mod isa_tests {
     }
 
     #[test]
+    fn vector_gelu_matches_the_scalar_formula_on_every_isa() {
+        // A length that leaves a tail on both ISAs.
+        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 / 400.0).chain([0.0, -0.0, 1e-6, -1e-6, 30.0, -30.0, 1e4, -1e4]).collect();
+        for &isa in super::vector_isas() {
+            let mut got = xs.clone();
+            // SAFETY: each variant runs only where its ISA is present.
+            match isa {
+                super::VectorIsa::Avx512 => unsafe { super::x86::gelu_slice_avx512(&mut got) },
+                super::VectorIsa::Avx2 => unsafe { super::x86::gelu_slice_avx2(&mut got) },
+            }
+            for (x, g) in xs.iter().zip(got) {
+                let want = super::scalar_gelu(*x);
+                assert!((g - want).abs() <= 2e-7 * (1.0 + want.abs()), "{isa:?}: gelu({x}) = {g}, scalar {want}");
+            }
+        }
+    }
+
+    #[test]
     fn vector_exp_is_within_two_ulp_of_libm_on_every_isa() {
         let xs: Vec<f32> = (0..=20000).map(|i| -90.0 * i as f32 / 20000.0).chain([0.0, -1e-30, -0.5, -87.3, -88.0, f32::NEG_INFINITY]).collect();
         for &isa in super::vector_isas() {
@@ -398,6 +439,41 @@ mod isa_tests {
             }
         }
     }
+}
+
+/// Process-wide switch, for benchmarking the vector gelu against the scalar one in one run.
+static VECTOR_GELU: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Off: `gelu_in_place` is the scalar formula and `nn::gelu` candle's op.
+pub fn set_vector_gelu(on: bool) {
+    VECTOR_GELU.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+pub fn vector_gelu_enabled() -> bool {
+    VECTOR_GELU.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// candle's tanh-approximation `gelu` in place, on the widest vector ISA here (scalar
+/// elsewhere or when switched off); within 2e-7 relative of the scalar formula.
+pub fn gelu_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if vector_gelu_enabled() {
+        // SAFETY: each variant runs only where its ISA is present.
+        match vector_isas().first() {
+            Some(VectorIsa::Avx512) => return unsafe { x86::gelu_slice_avx512(xs) },
+            Some(VectorIsa::Avx2) => return unsafe { x86::gelu_slice_avx2(xs) },
+            None => {}
+        }
+    }
+    for v in xs {
+        *v = scalar_gelu(*v);
+    }
+}
+
+/// candle's `gelu` formula, one value.
+#[allow(clippy::excessive_precision)]
+pub fn scalar_gelu(v: f32) -> f32 {
+    0.5 * v * (1.0 + f32::tanh(0.79788456080286535587989211986876373_f32 * v * (1.0 + 0.044715 * v * v)))
 }
 
 /// The f32 FMA peak of `threads` threads running at once (AVX-512, else AVX2 with FMA; `None`

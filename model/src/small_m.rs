@@ -68,6 +68,9 @@ impl Linear {
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
         match kernel_applies(x, self.inner.weight())? {
             true => apply(x, self.inner.weight(), self.inner.bias(), true),
+            // The prefill's many rows: candle's gemm, then the threaded vector gelu (the small
+            // presets keep candle's scalar gelu, so their shipped results keep their bits).
+            false if self.inner.weight().elem_count() >= MIN_WEIGHT_ELEMS => crate::nn::gelu(&self.inner.forward(x)?),
             false => self.inner.forward(x)?.gelu(),
         }
     }
@@ -145,17 +148,29 @@ impl Epilogue<'_> {
     pub const NONE: Epilogue<'static> = Epilogue { bias: None, gelu: false };
 
     #[inline(always)]
-    #[allow(clippy::excessive_precision)]
     pub fn apply(&self, j: usize, v: f32) -> f32 {
         let v = match self.bias {
             Some(b) => v + b[j],
             None => v,
         };
         if self.gelu {
-            // candle's `gelu` (tanh approximation), term for term, so f32 results are the same bits.
-            0.5 * v * (1.0 + f32::tanh(0.79788456080286535587989211986876373_f32 * v * (1.0 + 0.044715 * v * v)))
+            crate::simd::scalar_gelu(v)
         } else {
             v
+        }
+    }
+
+    /// The epilogue over output columns `j0..` stored transposed: `yt` holds column j0 + r as
+    /// its row r of `m` values. The gelu is the vector one (`simd::gelu_in_place`, within 2e-7
+    /// relative of `apply`'s).
+    pub fn apply_to_columns(&self, j0: usize, yt: &mut [f32], m: usize) {
+        for (r, col) in yt.chunks_exact_mut(m).enumerate() {
+            if let Some(b) = self.bias {
+                col.iter_mut().for_each(|v| *v += b[j0 + r]);
+            }
+            if self.gelu {
+                crate::simd::gelu_in_place(col);
+            }
         }
     }
 }
@@ -292,11 +307,14 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
         // SAFETY: callers pass a vector variant only on a CPU that has its ISA
         // (`kernel_for` of one of `vector_isas`); the slices' lengths are checked inside.
         unsafe { kernel(x, m, k, &w[n0 * k..(n0 + chunk.len() / m) * k], chunk) };
+        // In the task, so the gelu's tanh runs on every thread and a vector at a time (on the
+        // caller, one scalar tanh at a time, it was ~6 % of an f32 frame pass).
+        epi.apply_to_columns(n0, chunk, m);
     });
     let mut y = vec![0f32; m * n];
     for (j, row) in yt.chunks_exact(m).enumerate() {
         for (i, v) in row.iter().enumerate() {
-            y[i * n + j] = epi.apply(j, *v);
+            y[i * n + j] = *v;
         }
     }
     y
