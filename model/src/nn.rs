@@ -51,9 +51,10 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 }
 
 /// gelu (tanh approximation, candle's formula) for inference: on CPU f32/bf16 a vector kernel
-/// split over threads, where candle's is scalar `tanhf` on one thread (~6 % of a real-size f32
-/// prefill, profiled); candle's op where a gradient will flow or elsewhere. bf16 is widened,
-/// computed in f32 and rounded once.
+/// split over threads, where candle's is a scalar `tanhf` on one thread (bf16: in bf16
+/// arithmetic); candle's op where a gradient will flow or elsewhere. bf16 is widened, computed
+/// in f32 and rounded once. On the real-size prefill it bought x1.04 (f32) and x1.14 (bf16) on
+/// an AVX2 box (`uniworld bench --kernel-ab`).
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
     if !crate::simd::vector_gelu_enabled() || x.track_op() || !x.device().is_cpu() || !matches!(x.dtype(), DType::F32 | DType::BF16) {
         return x.gelu();

@@ -307,8 +307,8 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
         // SAFETY: callers pass a vector variant only on a CPU that has its ISA
         // (`kernel_for` of one of `vector_isas`); the slices' lengths are checked inside.
         unsafe { kernel(x, m, k, &w[n0 * k..(n0 + chunk.len() / m) * k], chunk) };
-        // In the task, so the gelu's tanh runs on every thread and a vector at a time (on the
-        // caller, one scalar tanh at a time, it was ~6 % of an f32 frame pass).
+        // In the task, so the gelu's tanh runs on every thread and a vector at a time, not
+        // one scalar tanh at a time on the caller.
         epi.apply_to_columns(n0, chunk, m);
     });
     let mut y = vec![0f32; m * n];
