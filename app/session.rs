@@ -252,6 +252,7 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
             Some(p) => {
                 let (opened_tx, opened_rx) = crossbeam_channel::bounded::<Result<()>>(1);
                 let (partial, live, blueprint) = (p.clone(), spec.live.clone(), recorder::blueprint(&roots));
+                let serving = live.serve.is_some();
                 let (id, name) = (format!("uniworld-{}-{}", spec.scene.meta.name, spec.seed), format!("uniworld {} seed {}", spec.scene.meta.name, spec.seed));
                 let handle = std::thread::Builder::new().name("recorder".into()).spawn(move || -> Result<Option<rerun::RecordingStream>> {
                     lower_thread_priority();
@@ -267,7 +268,10 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
                     };
                     recorder::run(&rec, rx)?;
                     rec.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the recording: {e}"))?;
-                    Ok(Some(rec))
+                    // Closing the stream writes the file's footer (its chunk index), so the file
+                    // is whole before it is renamed. A server must outlive the rollout: keep it
+                    // open then (the footer comes at Ctrl-C).
+                    Ok(serving.then_some(rec))
                 })?;
                 opened_rx.recv().map_err(|_| anyhow::anyhow!("recorder thread ended before opening the recording"))??;
                 Some(handle)

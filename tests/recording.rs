@@ -53,9 +53,15 @@ fn read_back(path: &Path) -> BTreeMap<String, Entity> {
 fn demo_recording_reads_back_with_entities_steps_and_properties() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo.rrd");
-    let st = uniworld().args(["demo", "--seed", "3", "--out"]).arg(&out).status().unwrap();
-    assert!(st.success());
+    let o = uniworld().args(["demo", "--seed", "3", "--out"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(!dir.path().join("demo.rrd.partial").exists());
+    // The size it reports is the finished file's: the stream was closed (footer written)
+    // before the rename, not after.
+    let said = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
+    let kib: f64 = said.split(" steps, ").nth(1).and_then(|r| r.split(" KiB").next()).and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("no size in `{said}`"));
+    let on_disk = std::fs::metadata(&out).unwrap().len() as f64 / 1024.0;
+    assert!((kib - on_disk).abs() < 0.1, "reported {kib} KiB, the file has {on_disk:.1} KiB");
     let e = read_back(&out);
     for path in [
         "/camera/context/image",
