@@ -89,14 +89,17 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
             // limit), with candle's attention instead of the fused kernel, with the scalar gelu,
             // then on candle alone.
-            let on = Kernels { small_m: true, amx: true, attention: true, gelu: true };
+            let on = Kernels { small_m: true, broadcast: true, amx: true, attention: true, gelu: true };
             let mut variants = Vec::new();
             if dtype == DType::BF16 && uniworld_model::amx::available() {
                 variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", Kernels { amx: false, ..on }));
             }
+            if dtype == DType::F32 && uniworld_model::small_m::kernel_isa() == "avx2" {
+                variants.push(("broadcast form off (the small-m kernel's dot form at every row count)", Kernels { broadcast: false, ..on }));
+            }
             variants.push(("fused attention off (candle's matmuls and softmax)", Kernels { attention: false, ..on }));
             variants.push(("vector gelu off (scalar tanh: candle's gelu beyond the small-m kernel)", Kernels { gelu: false, ..on }));
-            variants.push(("candle only (small-m kernel, AMX, fused attention and vector gelu off)", Kernels { small_m: false, amx: false, attention: false, gelu: false }));
+            variants.push(("candle only (small-m kernel, AMX, fused attention and vector gelu off)", Kernels { small_m: false, broadcast: false, amx: false, attention: false, gelu: false }));
             let mut measured = Vec::new();
             for (label, kernels) in variants {
                 kernels.set();
@@ -139,6 +142,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
 #[derive(Clone, Copy)]
 struct Kernels {
     small_m: bool,
+    broadcast: bool,
     amx: bool,
     attention: bool,
     gelu: bool,
@@ -147,6 +151,7 @@ struct Kernels {
 impl Kernels {
     fn set(self) {
         uniworld_model::small_m::set_enabled(self.small_m);
+        uniworld_model::small_m::set_broadcast(self.broadcast);
         uniworld_model::amx::set_enabled(self.amx);
         uniworld_model::attention::set_enabled(self.attention);
         uniworld_model::simd::set_vector_gelu(self.gelu);
@@ -163,7 +168,7 @@ fn mean_passes(steps: &[(f64, f64)]) -> (f64, f64) {
 }
 
 /// The backbone's linear shapes at step-loop row counts and the prefill's: candle's gemm, the
-/// small-M kernel (AVX-512 or AVX2) and (bf16, where the CPU has it) the AMX path, per dtype, best of
+/// small-M kernel (AVX-512 or AVX2; `dot`: its dot form where it took the broadcast form) and (bf16, where the CPU has it) the AMX path, per dtype, best of
 /// `reps` each, and which one the model uses there.
 pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<String> {
     use candle_core::{Device, Tensor};
@@ -173,7 +178,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
     let prefill_rows = pipeline::prepare(&scene, cfg, &mut codec, uniworld_model::depth::DepthMode::Off)?.sequence.prefix_len();
     let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
     let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}; small-m kernel {}; AMX {}\n", cfg.name, rayon_threads(), small_m::kernel_isa(), if amx::available() { "available" } else { "not available" });
-    out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "amx", "best/cnd"));
+    out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "best/cnd"));
     let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
         f()?;
         let mut t = f64::MAX;
@@ -195,6 +200,11 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 // Each kernel forced whatever the row count, to show where it stops paying.
                 amx::set_enabled(false);
                 let avx = if small_m::kernel_is_fast() { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
+                // The dot form, where the kernel took the broadcast form.
+                let broadcasts = small_m::kernel_isa() == "avx2" && dtype == DType::F32 && m >= small_m::BROADCAST_MIN_ROWS;
+                small_m::set_broadcast(false);
+                let dot = if broadcasts { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
+                small_m::set_broadcast(true);
                 amx::set_enabled(true);
                 let tiles = if has_amx && dtype == DType::BF16 && amx::supports(k) { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
                 let used = match small_m::matmul_t(&x, &w)?.is_some() {
@@ -204,7 +214,8 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 };
                 let rate = |t: Option<f64>| t.map(|t| format!("{:.1}", flops / t / 1e9)).unwrap_or_else(|| "-".into());
                 let fastest = [avx, tiles].into_iter().flatten().fold(gemm, f64::min);
-                out.push_str(&format!("{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>9}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9, rate(avx), rate(tiles), format!("x{:.2}", gemm / fastest)));
+                let used = if used == "small-m" && broadcasts { "small-m broadcast" } else { used };
+                out.push_str(&format!("{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>9}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9, rate(avx), rate(dot), rate(tiles), format!("x{:.2}", gemm / fastest)));
             }
         }
     }

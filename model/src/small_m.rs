@@ -32,8 +32,20 @@ pub fn set_enabled(on: bool) {
     ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
+/// Rows of `x` from which f32 products take the kernel's broadcast form where the CPU has it
+/// (AVX2): a frame pass's 30 rows ran ~1.1x faster there than in the dot form, 16 rows ~1.4x;
+/// at 8 rows and below (an action pass's 3) the 8-row vectors would be mostly padding.
+pub const BROADCAST_MIN_ROWS: usize = 9;
+
+/// Process-wide switch for the broadcast form, for benchmarking it against the dot form.
+static BROADCAST: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+pub fn set_broadcast(on: bool) {
+    BROADCAST.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// A thread's share of `W`'s rows is a multiple of this, so that it splits into whole register
-/// blocks on every ISA (`vector::Blocking::ROWS_W` is 3 or 4).
+/// blocks on every ISA and form (`vector::Blocking::ROWS_W` is 3 or 4, `Panels::ROWS_W` 6).
 const TASK_ROWS: usize = 12;
 
 /// `candle_nn::Linear` whose forward takes the small-M kernel when it applies.
@@ -240,6 +252,9 @@ impl CustomOp3 for SmallM {
 
 /// A weight element: widened to f32 (and, on x86_64, 16 or 8 of them loaded as f32 lanes).
 pub trait Weight: Copy + Send + Sync {
+    /// Whether the broadcast form pays for this type: it widens one scalar per broadcast, so
+    /// bf16 ran slower there than in the dot form, which widens 8 or 16 at a time.
+    const BROADCASTS: bool;
     fn f32(self) -> f32;
     #[cfg(target_arch = "x86_64")]
     /// # Safety
@@ -251,6 +266,7 @@ pub trait Weight: Copy + Send + Sync {
     unsafe fn load8(p: *const Self) -> std::arch::x86_64::__m256;
 }
 impl Weight for f32 {
+    const BROADCASTS: bool = true;
     #[inline(always)]
     fn f32(self) -> f32 {
         self
@@ -269,6 +285,7 @@ impl Weight for f32 {
     }
 }
 impl Weight for bf16 {
+    const BROADCASTS: bool = false;
     /// bf16 is the top half of an f32.
     #[inline(always)]
     fn f32(self) -> f32 {
@@ -292,32 +309,52 @@ impl Weight for bf16 {
 
 /// `y (m, n) = epi(x (m, k) · w (n, k)ᵀ)`, rows of `w` split across rayon's threads.
 pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<f32> {
-    matmul_t_with(select_kernel::<W>(), x, w, m, k, n, epi)
+    matmul_t_with(select_kernel::<W>(m), x, w, m, k, n, epi)
 }
 
 fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<f32> {
     assert_eq!(x.len(), m * k, "x is not (m, k)");
     assert_eq!(w.len(), n * k, "w is not (n, k)");
-    // Transposed output (n, m): each task owns whole rows of it.
-    let mut yt = vec![0f32; n * m];
+    let packed;
+    let (xk, mp) = match kernel.packed_lanes {
+        Some(lanes) => {
+            let mp = m.next_multiple_of(lanes);
+            packed = pack_transposed(x, m, k, mp);
+            (&packed[..], mp)
+        }
+        None => (x, m),
+    };
+    // Transposed output (n, mp): each task owns whole rows of it.
+    let mut yt = vec![0f32; n * mp];
     let threads = rayon::current_num_threads().max(1);
     let rows_per_task = (n.div_ceil(threads * 4)).next_multiple_of(TASK_ROWS).max(TASK_ROWS);
-    yt.par_chunks_mut(rows_per_task * m).enumerate().for_each(|(t, chunk)| {
+    yt.par_chunks_mut(rows_per_task * mp).enumerate().for_each(|(t, chunk)| {
         let n0 = t * rows_per_task;
         // SAFETY: callers pass a vector variant only on a CPU that has its ISA
         // (`kernel_for` of one of `vector_isas`); the slices' lengths are checked inside.
-        unsafe { kernel(x, m, k, &w[n0 * k..(n0 + chunk.len() / m) * k], chunk) };
+        unsafe { (kernel.run)(xk, mp, k, &w[n0 * k..(n0 + chunk.len() / mp) * k], chunk) };
         // In the task, so the gelu's tanh runs on every thread and a vector at a time, not
         // one scalar tanh at a time on the caller.
-        epi.apply_to_columns(n0, chunk, m);
+        epi.apply_to_columns(n0, chunk, mp);
     });
     let mut y = vec![0f32; m * n];
-    for (j, row) in yt.chunks_exact(m).enumerate() {
-        for (i, v) in row.iter().enumerate() {
+    for (j, row) in yt.chunks_exact(mp).enumerate() {
+        for (i, v) in row[..m].iter().enumerate() {
             y[i * n + j] = *v;
         }
     }
     y
+}
+
+/// `x (m, k)` as `(k, mp)`, its rows zero-padded to `mp`.
+fn pack_transposed(x: &[f32], m: usize, k: usize, mp: usize) -> Vec<f32> {
+    let mut xt = vec![0f32; k * mp];
+    for (i, row) in x.chunks_exact(k).enumerate().take(m) {
+        for (c, v) in row.iter().enumerate() {
+            xt[c * mp + i] = *v;
+        }
+    }
+    xt
 }
 
 /// Whether this CPU has a vector ISA the kernel is written for (AVX-512F, or AVX2 with FMA);
@@ -331,23 +368,48 @@ pub fn kernel_isa() -> &'static str {
     crate::simd::vector_isas().first().map_or("portable", |isa| isa.name())
 }
 
-type Kernel<W> = unsafe fn(&[f32], usize, usize, &[W], &mut [f32]);
+/// A kernel: `run(x, m, k, w, yt)` fills `yt (n_local, m)`; with `packed_lanes` it takes `x`
+/// packed by `pack_transposed` and `m` rounded up to a multiple of those lanes.
+struct Kernel<W> {
+    run: unsafe fn(&[f32], usize, usize, &[W], &mut [f32]),
+    packed_lanes: Option<usize>,
+}
 
-/// The kernel compiled for `isa`, or (`None`) the portable loops, which the compiler
-/// vectorises for the build's baseline target only.
-fn kernel_for<W: Weight>(isa: Option<crate::simd::VectorIsa>) -> Kernel<W> {
-    match isa {
+impl<W> Clone for Kernel<W> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<W> Copy for Kernel<W> {}
+
+/// The kernel's two forms (see `vector`): dot products of rows, or weights broadcast against
+/// columns of `x` packed transposed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Form {
+    Dot,
+    Broadcast,
+}
+
+/// The kernel compiled for `isa` in `form` where it exists (the broadcast form is AVX2's only;
+/// elsewhere the dot form), or (`None`) the portable loops, which the compiler vectorises for
+/// the build's baseline target only.
+fn kernel_for<W: Weight>(isa: Option<crate::simd::VectorIsa>, form: Form) -> Kernel<W> {
+    let dot = |run| Kernel { run, packed_lanes: None };
+    match (isa, form) {
         #[cfg(target_arch = "x86_64")]
-        Some(crate::simd::VectorIsa::Avx512) => vector::rows_avx512::<W>,
+        (Some(crate::simd::VectorIsa::Avx512), _) => dot(vector::rows_avx512::<W>),
         #[cfg(target_arch = "x86_64")]
-        Some(crate::simd::VectorIsa::Avx2) => vector::rows_avx2::<W>,
-        _ => portable_rows::<W>,
+        (Some(crate::simd::VectorIsa::Avx2), Form::Broadcast) => Kernel { run: vector::broadcast_avx2::<W>, packed_lanes: Some(8) },
+        #[cfg(target_arch = "x86_64")]
+        (Some(crate::simd::VectorIsa::Avx2), Form::Dot) => dot(vector::rows_avx2::<W>),
+        _ => dot(portable_rows::<W>),
     }
 }
 
-/// The widest kernel this CPU runs.
-fn select_kernel<W: Weight>() -> Kernel<W> {
-    kernel_for(crate::simd::vector_isas().first().copied())
+/// The widest kernel this CPU runs, in the form that pays at `m` rows.
+fn select_kernel<W: Weight>(m: usize) -> Kernel<W> {
+    let broadcast = W::BROADCASTS && m >= BROADCAST_MIN_ROWS && BROADCAST.load(std::sync::atomic::Ordering::Relaxed);
+    kernel_for(crate::simd::vector_isas().first().copied(), if broadcast { Form::Broadcast } else { Form::Dot })
 }
 
 /// `yt (n_local, m)` for the rows of `w` given, one dot product at a time (the reference path).
@@ -536,6 +598,121 @@ mod vector {
             }
         }
     }
+
+    /// The broadcast form's blocking per ISA (AVX2 only: no AVX-512 machine was at hand to
+    /// measure it on, so there the dot form above runs at every row count).
+    pub trait Panels: Isa {
+        /// Rows of `w` per panel: their broadcasts times `GROUP` vectors of `x` fill the
+        /// register file (AVX2: 6 x 2 accumulators + 2 of `x` + 1 broadcast = 15 ymm).
+        const ROWS_W: usize;
+        /// Columns of K per tile: a strip's tile of `w` (6 x 512 f32, 12 KiB) is reread from
+        /// cache by the second group. Measured on a Zen 3 at 30 rows: 512 ≥ 256 > 128, and the
+        /// tile loop outermost (`x`'s tile in L1 across strips) was no better.
+        const KC: usize;
+    }
+
+    /// Vectors of packed `x` per panel.
+    const GROUP: usize = 2;
+
+    impl Panels for Avx2 {
+        const ROWS_W: usize = 6;
+        const KC: usize = 512;
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA (`Avx2::available`).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn broadcast_avx2<W: Weight>(xt: &[f32], mp: usize, k: usize, w: &[W], yt: &mut [f32]) {
+        broadcast_rows::<Avx2, W>(xt, mp, k, w, yt)
+    }
+
+    /// The broadcast form: `yt (n_local, mp)` from `xt`, that is `x` packed transposed (K, MP)
+    /// with MP its row count rounded up to whole vectors, so that a vector holds one column of
+    /// `x` for 8 rows and each weight is broadcast against `GROUP` of them. The accumulators
+    /// are whole outputs, not partial dot products: a panel covers 16 rows of `x` per weight
+    /// read, needs no horizontal sums, and loads `x` twice per 12 FMAs where the dot form loads
+    /// it 4 times (from L2 at 30 rows). Per strip of `ROWS_W` rows of `w`, over K in tiles of
+    /// `KC`, every group of packed `x` in turn; the accumulators live in `yt` between tiles.
+    #[inline(always)]
+    unsafe fn broadcast_rows<I: Panels, W: Weight>(xt: &[f32], mp: usize, k: usize, w: &[W], yt: &mut [f32]) {
+        let n = w.len() / k;
+        assert!(xt.len() == k * mp && yt.len() == n * mp && mp % I::LANES == 0);
+        let yp = yt.as_mut_ptr();
+        let mut j = 0;
+        while j < n {
+            let nr = I::ROWS_W.min(n - j);
+            let mut c0 = 0;
+            while c0 < k {
+                let c1 = (c0 + I::KC).min(k);
+                let mut g = 0;
+                while g < mp {
+                    let p = Panel { j, k, c0, c1, g, mp };
+                    match (nr, ((mp - g) / I::LANES).min(GROUP)) {
+                        (1, 1) => panel::<I, W, 1, 1>(xt, w, p, yp),
+                        (2, 1) => panel::<I, W, 2, 1>(xt, w, p, yp),
+                        (3, 1) => panel::<I, W, 3, 1>(xt, w, p, yp),
+                        (4, 1) => panel::<I, W, 4, 1>(xt, w, p, yp),
+                        (5, 1) => panel::<I, W, 5, 1>(xt, w, p, yp),
+                        (6, 1) => panel::<I, W, 6, 1>(xt, w, p, yp),
+                        (1, 2) => panel::<I, W, 1, 2>(xt, w, p, yp),
+                        (2, 2) => panel::<I, W, 2, 2>(xt, w, p, yp),
+                        (3, 2) => panel::<I, W, 3, 2>(xt, w, p, yp),
+                        (4, 2) => panel::<I, W, 4, 2>(xt, w, p, yp),
+                        (5, 2) => panel::<I, W, 5, 2>(xt, w, p, yp),
+                        (6, 2) => panel::<I, W, 6, 2>(xt, w, p, yp),
+                        _ => unreachable!("panels are at most 6 rows of w by 2 vectors"),
+                    }
+                    g += GROUP * I::LANES;
+                }
+                c0 = c1;
+            }
+            j += nr;
+        }
+    }
+
+    /// Where a panel sits: rows `j..` of `w` (row length `k`) over columns `c0..c1`, against
+    /// lanes `g..` of packed `x`, whose rows are `mp` long, as `yt`'s are.
+    #[derive(Clone, Copy)]
+    struct Panel {
+        j: usize,
+        k: usize,
+        c0: usize,
+        c1: usize,
+        g: usize,
+        mp: usize,
+    }
+
+    /// `B` rows of `w` times `G` vectors of packed `x`, added to `yt`'s rows `j..j + B`,
+    /// lanes `g..`, through `yp` (`yt`'s start; `broadcast_rows` checked its length).
+    #[inline(always)]
+    unsafe fn panel<I: Panels, W: Weight, const B: usize, const G: usize>(xt: &[f32], w: &[W], p: Panel, yp: *mut f32) {
+        let Panel { j, k, c0, c1, g, mp } = p;
+        assert!(c1 <= k && c1 * mp <= xt.len() && (j + B) * k <= w.len() && g + G * I::LANES <= mp);
+        let (xp, wp) = (xt.as_ptr(), w.as_ptr());
+        let mut acc = [[I::zero(); G]; B];
+        for b in 0..B {
+            for v in 0..G {
+                acc[b][v] = I::load(yp.add((j + b) * mp + g + v * I::LANES));
+            }
+        }
+        for c in c0..c1 {
+            let mut xv = [I::zero(); G];
+            for v in 0..G {
+                xv[v] = I::load(xp.add(c * mp + g + v * I::LANES));
+            }
+            for b in 0..B {
+                let wb = I::splat((*wp.add((j + b) * k + c)).f32());
+                for v in 0..G {
+                    acc[b][v] = I::fmadd(wb, xv[v], acc[b][v]);
+                }
+            }
+        }
+        for b in 0..B {
+            for v in 0..G {
+                I::store(yp.add((j + b) * mp + g + v * I::LANES), acc[b][v]);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -558,26 +735,46 @@ mod tests {
 
     #[test]
     fn matches_a_plain_dot_product_on_edge_shapes() {
-        // Row counts and widths that leave partial register blocks and a K tail.
-        for &(m, k, n) in &[(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9), (7, 8, 3), (30, 300, 13)] {
+        // Row counts and widths that leave partial register blocks, panels and groups, a K
+        // tail, several K tiles (past 512) and a strip of w cut short (n not a multiple of 6).
+        let shapes = [(1, 16, 4), (3, 2048, 37), (30, 128, 512), (5, 19, 6), (32, 160, 9), (7, 8, 3), (30, 300, 13), (9, 1100, 7), (17, 520, 25), (24, 33, 11)];
+        for &(m, k, n) in &shapes {
             let (x, w) = (values(m * k, 1), values(n * k, 7));
             let want = reference(&x, &w, m, k, n);
-            // Every kernel this CPU runs (an AVX-512 machine checks its AVX2 variant too) and the
-            // portable loops.
-            let isas = || crate::simd::vector_isas().iter().map(|&i| Some(i)).chain([None]);
-            for isa in isas() {
-                for (a, b) in matmul_t_with(kernel_for(isa), &x, &w, m, k, n, &Epilogue::NONE).iter().zip(&want) {
-                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} ({m},{k},{n}): {a} vs {b}");
+            // Every kernel this CPU runs, in both forms (an AVX-512 machine checks its AVX2
+            // variants too), and the portable loops.
+            let kernels = || crate::simd::vector_isas().iter().map(|&i| Some(i)).chain([None]).flat_map(|isa| [(isa, Form::Dot), (isa, Form::Broadcast)]);
+            for (isa, form) in kernels() {
+                for (a, b) in matmul_t_with(kernel_for(isa, form), &x, &w, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {form:?} ({m},{k},{n}): {a} vs {b}");
                 }
             }
             let wb: Vec<bf16> = w.iter().map(|v| bf16::from_f32(*v)).collect();
             let wr: Vec<f32> = wb.iter().map(|v| v.to_f32()).collect();
             let want = reference(&x, &wr, m, k, n);
-            for isa in isas() {
-                for (a, b) in matmul_t_with(kernel_for(isa), &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
-                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} bf16 ({m},{k},{n}): {a} vs {b}");
+            for (isa, form) in kernels() {
+                for (a, b) in matmul_t_with(kernel_for(isa, form), &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {form:?} bf16 ({m},{k},{n}): {a} vs {b}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn the_broadcast_form_is_taken_for_f32_from_its_row_count_and_applies_the_epilogue() {
+        assert_eq!(select_kernel::<f32>(BROADCAST_MIN_ROWS - 1).packed_lanes, None);
+        assert_eq!(select_kernel::<bf16>(30).packed_lanes, None, "bf16 keeps the dot form");
+        let avx2_first = crate::simd::vector_isas().first() == Some(&crate::simd::VectorIsa::Avx2);
+        assert_eq!(select_kernel::<f32>(30).packed_lanes.is_some(), avx2_first);
+        // Bias and gelu on the padded transposed output: the rows past m are dropped.
+        let (m, k, n) = (30, 64, 24);
+        let (x, w, bias) = (values(m * k, 2), values(n * k, 4), values(n, 6));
+        let epi = Epilogue { bias: Some(&bias), gelu: true };
+        let plain = reference(&x, &w, m, k, n);
+        let got = matmul_t_with(kernel_for(crate::simd::vector_isas().first().copied(), Form::Broadcast), &x, &w, m, k, n, &epi);
+        for (idx, (a, b)) in got.iter().zip(&plain).enumerate() {
+            let want = epi.apply(idx % n, *b);
+            assert!((a - want).abs() <= 1e-4 * (1.0 + want.abs()), "({}, {}): {a} vs {want}", idx / n, idx % n);
         }
     }
 
