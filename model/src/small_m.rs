@@ -7,6 +7,8 @@
 //! in L1 while every row block of `x` passes over it, so W streams from memory once, with
 //! 16-lane accumulators the compiler turns into AVX-512 (or AVX2) FMAs; bf16 weights are widened
 //! to f32 in registers and accumulated in f32 (half the bytes of f32 weights, the same sums).
+//! On AVX2, f32 products of 9 rows and more (a frame pass) take a broadcast form instead: `x`
+//! packed transposed, each weight broadcast against 16 of its rows (`vector::broadcast_rows`).
 //! Where the CPU has AMX, bf16 products go to the tile unit instead (`crate::amx`), at any row
 //! count.
 
