@@ -11,7 +11,8 @@ use uniworld_model::vla::Config;
 
 /// Per dtype: model build, prefill, every step's frame and action pass, peak RSS; then, measured
 /// in the same run, the references each is divided by: a full recompute without the KV cache,
-/// a memory-read floor (weights streamed twice per step at the measured read bandwidth) and a
+/// a memory-read floor (weights streamed twice per step at the measured read bandwidth, the
+/// frame pass's lm_head code rows once) and a
 /// compute floor (prefill FLOPs at the measured matmul rate of that dtype).
 pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], kernel_ab: bool) -> Result<String> {
     let threads = rayon_threads();
@@ -23,11 +24,12 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
     let bandwidth = read_bandwidth_gbs(threads);
     let fma_peak = uniworld_model::simd::fma_peak_gflops(threads);
     let mut out = format!(
-        "preset {} (hidden {}, {} layers, {:.1} M streamed parameters), {threads} threads; memory read {bandwidth:.1} GB/s; f32 FMA peak {} (measured)\n",
+        "preset {} (hidden {}, {} layers, {:.1} M parameters read per pass, +{:.1} M lm_head code rows per frame pass), {threads} threads; memory read {bandwidth:.1} GB/s; f32 FMA peak {} (measured)\n",
         cfg.name,
         cfg.phi.hidden_size,
         cfg.phi.num_hidden_layers,
         weights.streamed as f64 / 1e6,
+        weights.code_head as f64 / 1e6,
         fma_peak.map_or("n/a (no AVX-512)".to_string(), |g| format!("{g:.0} GFLOP/s, all threads at once"))
     );
     for &dtype in dtypes {
@@ -35,9 +37,11 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         let t0 = Instant::now();
         let (model, _) = pipeline::load(cfg, None, 0, dtype)?;
         let build = t0.elapsed().as_secs_f64();
+        let full_logits = std::cell::Cell::new(false);
         let measure = |no_cache: bool, n: usize| -> Result<(f64, Vec<(f64, f64)>, usize)> {
             let t = Instant::now();
-            let mut r = Rollout::prefill(&model, &prep.sequence, &prep.ids, &prep.ego, RolloutOptions { no_cache, ..Default::default() })?;
+            let opts = RolloutOptions { no_cache, full_logits: full_logits.get(), ..Default::default() };
+            let mut r = Rollout::prefill(&model, &prep.sequence, &prep.ids, &prep.ego, opts)?;
             let prefill = t.elapsed().as_secs_f64();
             let mut s = Vec::new();
             for _ in 0..n.min(cfg.layout.actions) {
@@ -61,15 +65,17 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         let steps_line: Vec<String> = cached.iter().enumerate().map(|(i, (f, a))| if i == 0 { format!("{}: -/{a:.4}", i + 1) } else { format!("{}: {f:.4}/{a:.4}", i + 1) }).collect();
         out.push_str(&format!("[{name}] per step frame/action pass (s): {}\n", steps_line.join("  ")));
         let (fp, ap) = mean_passes(&cached);
-        // A pass reads every streamed weight once; the 30-row frame pass may be compute-bound
-        // instead (its linears and its attention over the cache, at the measured 30-row rate).
-        let read = weights.streamed as f64 * dtype.size_in_bytes() as f64 / (bandwidth * 1e9);
+        // A pass reads every streamed weight once, a frame pass the lm_head's code rows too; the
+        // 30-row frame pass may be compute-bound instead (its linears, its code logits and its
+        // attention over the cache, at the measured 30-row rate).
+        let bytes = |params: usize| params as f64 * dtype.size_in_bytes() as f64 / (bandwidth * 1e9);
+        let (read, frame_read) = (bytes(weights.streamed), bytes(weights.streamed + weights.code_head));
         let (h, layers) = (cfg.phi.hidden_size as f64, cfg.phi.num_hidden_layers as f64);
-        let frame_flops = 2.0 * 30.0 * weights.linear as f64 + 4.0 * 30.0 * kv as f64 * h * layers;
+        let frame_flops = 2.0 * 30.0 * (weights.linear + weights.code_head) as f64 + 4.0 * 30.0 * kv as f64 * h * layers;
         let frame_compute = frame_flops / (matmul_gflops(30, cfg.phi.hidden_size, cfg.phi.intermediate_size, dtype)? * 1e9);
-        let step_floor = frame_compute.max(read) + read;
+        let step_floor = frame_compute.max(frame_read) + read;
         out.push_str(&format!(
-            "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the step floor {step_floor:.4} s (frame pass max(compute {frame_compute:.4}, read {read:.4}) + action pass read); final KV {kv}\n",
+            "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the step floor {step_floor:.4} s (frame pass max(compute {frame_compute:.4}, read {frame_read:.4}) + action pass read {read:.4}); final KV {kv}\n",
             fp + ap,
             33.0 / (fp + ap),
             (fp + ap) / step_floor
@@ -78,7 +84,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             // What no f32 kernel can beat here: every FLOP at the FMA peak, every byte at the
             // measured read bandwidth.
             let (prefill_ceiling, frame_ceiling) = (weights.prefill_flops(cfg, prefix) / (peak * 1e9), frame_flops / (peak * 1e9));
-            let step_ceiling = frame_ceiling.max(read) + read;
+            let step_ceiling = frame_ceiling.max(frame_read) + read;
             out.push_str(&format!(
                 "[{name}] at the FMA peak: prefill >= {prefill_ceiling:.3} s (measured x{:.2}), step >= {step_ceiling:.4} s (frame pass max({frame_ceiling:.4}, read) + read; measured x{:.2})\n",
                 prefill / prefill_ceiling,
@@ -87,9 +93,10 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         }
         if kernel_ab {
             // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
-            // limit), with candle's attention instead of the fused kernel, with the scalar gelu,
+            // limit), with the dot form only (f32 on AVX2), with candle's attention instead of
+            // the fused kernel, with the lm_head over the whole vocabulary, with the scalar gelu,
             // then on candle alone.
-            let on = Kernels { small_m: true, broadcast: true, amx: true, attention: true, gelu: true };
+            let on = Kernels { small_m: true, broadcast: true, amx: true, attention: true, gelu: true, code_logits: true };
             let mut variants = Vec::new();
             if dtype == DType::BF16 && uniworld_model::amx::available() {
                 variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", Kernels { amx: false, ..on }));
@@ -98,13 +105,16 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
                 variants.push(("broadcast form off (the small-m kernel's dot form at every row count)", Kernels { broadcast: false, ..on }));
             }
             variants.push(("fused attention off (candle's matmuls and softmax)", Kernels { attention: false, ..on }));
+            variants.push(("full lm_head (frame passes' logits over the whole vocabulary, as upstream)", Kernels { code_logits: false, ..on }));
             variants.push(("vector gelu off (scalar tanh: candle's gelu beyond the small-m kernel)", Kernels { gelu: false, ..on }));
-            variants.push(("candle only (small-m kernel, AMX, fused attention and vector gelu off)", Kernels { small_m: false, broadcast: false, amx: false, attention: false, gelu: false }));
+            variants.push(("candle only (small-m kernel, AMX, fused attention and vector gelu off, full lm_head)", Kernels { small_m: false, broadcast: false, amx: false, attention: false, gelu: false, code_logits: false }));
             let mut measured = Vec::new();
             for (label, kernels) in variants {
                 kernels.set();
+                full_logits.set(!kernels.code_logits);
                 let other = measure(false, steps);
                 on.set();
+                full_logits.set(false);
                 let (o_prefill, o_steps, _) = other?;
                 measured.push((label, o_prefill, mean_passes(&o_steps)));
             }
@@ -146,6 +156,8 @@ struct Kernels {
     amx: bool,
     attention: bool,
     gelu: bool,
+    /// Frame passes compute only the image-code logits (a rollout option, not a switch).
+    code_logits: bool,
 }
 
 impl Kernels {
@@ -223,9 +235,12 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
 }
 
 /// Parameters by role: `streamed` are read in full by every pass (all but the token embedding,
-/// of which a pass gathers only its rows); `linear` multiply every prefill token.
+/// of which a pass gathers only its rows, and the lm_head); `code_head` are the lm_head's
+/// generation-range rows, which a frame pass also reads for its code logits (an action pass
+/// reads no logits); `linear` multiply every prefill token.
 struct WeightCount {
     streamed: usize,
+    code_head: usize,
     linear: usize,
 }
 
@@ -235,8 +250,10 @@ impl WeightCount {
         no_depth.depth = None;
         let shapes = uniworld_model::vla::checkpoint::expected_tensors(&no_depth);
         let count = |keep: &dyn Fn(&str, &[usize]) -> bool| shapes.iter().filter(|(k, s)| keep(k, s)).map(|(_, s)| s.iter().product::<usize>()).sum::<usize>();
+        let range = cfg.tokens().generation_range();
         Ok(Self {
-            streamed: count(&|k, _| !k.contains("embed_tokens")),
+            streamed: count(&|k, _| !k.contains("embed_tokens") && !k.contains("lm_head")),
+            code_head: (range.end - range.start) as usize * (cfg.phi.hidden_size + 1),
             linear: count(&|k, s| k.starts_with("showo.model.layers.") && k.ends_with(".weight") && s.len() == 2),
         })
     }

@@ -77,6 +77,18 @@ impl Module for Linear {
 }
 
 impl Linear {
+    /// Output columns `cols` of `forward(x)`. Where the kernel takes the product, only those
+    /// rows of W are read and multiplied (a frame pass needs the 8192 image-code logits of the
+    /// lm_head's 66 690 rows); elsewhere the whole product is narrowed, so results computed on
+    /// candle's gemm (the small presets') keep their bits.
+    pub fn forward_columns(&self, x: &Tensor, cols: std::ops::Range<usize>) -> Result<Tensor> {
+        let w = self.inner.weight().narrow(0, cols.start, cols.len())?;
+        match kernel_applies(x, &w)? {
+            true => apply(x, &w, self.inner.bias().map(|b| b.narrow(0, cols.start, cols.len())).transpose()?.as_ref(), false),
+            false => self.forward(x)?.narrow(candle_core::D::Minus1, cols.start, cols.len()),
+        }
+    }
+
     /// `gelu(x · Wᵀ + b)` (tanh approximation, candle's formula): fused into the kernel's
     /// output where it applies, so a bf16 activation is rounded once rather than per op.
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
@@ -759,6 +771,25 @@ mod tests {
                     assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {form:?} bf16 ({m},{k},{n}): {a} vs {b}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn output_columns_are_those_of_the_whole_product() {
+        let dev = candle_core::Device::Cpu;
+        let (n, k) = (2048, 256);
+        let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap();
+        let b = Tensor::from_vec(values(n, 5), n, &dev).unwrap();
+        let lin = Linear { inner: candle_nn::Linear::new(w, Some(b)) };
+        // 1024 columns: a weight the kernel takes (both forms by row count); 16: candle's gemm.
+        for (cols, rows) in [(512..1536, 30), (512..1536, 3), (100..116, 30)] {
+            let x = Tensor::from_vec(values(rows * k, 9), (1, rows, k), &dev).unwrap();
+            let got = lin.forward_columns(&x, cols.clone()).unwrap();
+            let want = lin.forward(&x).unwrap().narrow(2, cols.start, cols.len()).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            // Each output is the same sum over K whichever rows of W are around it.
+            let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert_eq!(diff, 0.0, "columns {cols:?}, {rows} rows");
         }
     }
 

@@ -221,6 +221,12 @@ fn unweighted_frame_decode_adds_ln_alpha_over_beta_to_the_current_code_only() {
     let input: Vec<Vec<u32>> = vec![std::iter::once(0).chain((0..n as u32).map(|c| range.start + c)).chain(std::iter::once(0)).collect()];
     let plain = model.greedy_frame(&logits, &input, 0.0).unwrap();
     let unweighted = model.greedy_frame(&logits, &input, bonus).unwrap();
+    // The generation range alone (what a rollout's frame pass computes) decodes the same.
+    let codes = model.code_columns(&logits).unwrap();
+    assert_eq!(codes.dim(2).unwrap(), (range.end - range.start) as usize);
+    assert_eq!(model.greedy_frame(&codes, &input, 0.0).unwrap(), plain);
+    assert_eq!(model.greedy_frame(&codes, &input, bonus).unwrap(), unweighted);
+    assert!(model.code_columns(&logits.narrow(2, 0, 7).unwrap()).is_err(), "logits of another width are refused");
     for j in 0..n {
         let (p, u) = (plain[0][j + 1] - range.start, unweighted[0][j + 1] - range.start);
         // argmax: the leader unless the current code leads (gap < 0); a tie goes to the lower id.

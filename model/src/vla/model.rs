@@ -200,6 +200,24 @@ impl UniWorldVla {
         self.lm_head.forward(hidden)?.to_dtype(DType::F32)
     }
 
+    /// The lm_head's logits over the generation range only (B, n, codes), f32: all a frame
+    /// pass's decoding reads (`greedy_frame` and the rollout's summary take either form).
+    pub fn code_logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        let range = self.config.tokens().generation_range();
+        self.lm_head.forward_columns(hidden, range.start as usize..range.end as usize)?.to_dtype(DType::F32)
+    }
+
+    /// `logits`' generation-range columns, from full logits (..., V) or from `code_logits`.
+    pub fn code_columns(&self, logits: &Tensor) -> Result<Tensor> {
+        let range = self.config.tokens().generation_range();
+        let codes = (range.end - range.start) as usize;
+        match logits.dim(D::Minus1)? {
+            v if v == self.config.total_vocab() => logits.narrow(D::Minus1, range.start as usize, codes),
+            v if v == codes => Ok(logits.clone()),
+            v => candle_core::bail!("logits have {v} columns, expected the vocabulary's {} or its {codes} image codes", self.config.total_vocab()),
+        }
+    }
+
     /// The trajectory the action head's output is added to (`Config::waypoint_prior`): (B, n, 3)
     /// f32 at the `tenths` (n times, tenths of a second after t) from the ego status (B, 8), or None.
     pub fn waypoint_prior(&self, ego: &Tensor, tenths: &[u32]) -> Result<Option<Tensor>> {
@@ -227,15 +245,16 @@ impl UniWorldVla {
         self.action_head.forward(hidden)?.to_dtype(DType::F32)
     }
 
-    /// Greedy frame ids from the logits of a 30-row frame pass (B, 30, V): rows 1..29,
-    /// argmax over the generation range (ids >= vocab_size), wrapped in `<|sod|>`/`<|eod|>`.
+    /// Greedy frame ids from the logits of a 30-row frame pass (B, 30, V), or their generation
+    /// range (`code_logits`): rows 1..29, argmax over the generation range (ids >= vocab_size),
+    /// wrapped in `<|sod|>`/`<|eod|>`.
     /// `input` (B rows of the 30 ids that pass was run over) and a `copy_bonus` > 0 add that
     /// much to the logit of the id each row holds now before the argmax (see `FrameDecode`).
     pub fn greedy_frame(&self, logits30: &Tensor, input: &[Vec<u32>], copy_bonus: f32) -> Result<Vec<Vec<u32>>> {
         let t = self.config.tokens();
         let range = t.generation_range();
         let n = self.config.layout.dynamic_tokens;
-        let inner = logits30.narrow(1, 1, n)?.narrow(D::Minus1, range.start as usize, (range.end - range.start) as usize)?;
+        let inner = self.code_columns(&logits30.narrow(1, 1, n)?)?;
         // Ties go to the lowest index, like torch.argmax: candle's argmax keeps the first max.
         let mut idx = inner.argmax(D::Minus1)?.to_dtype(DType::U32)?.to_vec2::<u32>()?;
         if copy_bonus > 0.0 {

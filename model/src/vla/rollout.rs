@@ -22,11 +22,14 @@ pub struct RolloutOptions {
     pub top_k: usize,
     /// How a frame pass's logits become codes.
     pub frame_decode: FrameDecode,
+    /// Frame passes compute the lm_head over the whole vocabulary, as upstream does, instead
+    /// of over the image codes the decoding reads (for benchmarking; a trace always does).
+    pub full_logits: bool,
 }
 
 impl Default for RolloutOptions {
     fn default() -> Self {
-        Self { capture_attention: false, trace: false, no_cache: false, top_k: 5, frame_decode: FrameDecode::Argmax }
+        Self { capture_attention: false, trace: false, no_cache: false, top_k: 5, frame_decode: FrameDecode::Argmax, full_logits: false }
     }
 }
 
@@ -172,7 +175,7 @@ impl<'m> Rollout<'m> {
         let start = Instant::now();
         let out = model.forward(&embeds, Some(&mask), Some(&mut cache), Capture::None)?;
         let last30 = out.hidden.narrow(1, prefix_len - 30, 30)?;
-        let logits = model.logits(&last30)?;
+        let logits = frame_logits(model, &last30, opts.trace || opts.full_logits)?;
         let prefill_duration = start.elapsed();
         let mut traces = Vec::new();
         if opts.trace {
@@ -291,7 +294,7 @@ impl<'m> Rollout<'m> {
             let ids = Tensor::new(frame_ids.clone(), model.device())?;
             let embeds = model.embed(&ids)?;
             let (hidden, _) = self.pass(&embeds, Capture::None)?;
-            let logits = model.logits(&hidden)?;
+            let logits = frame_logits(model, &hidden, self.opts.trace || self.opts.full_logits)?;
             self.pending_duration = start.elapsed();
             if self.opts.trace {
                 self.traces.push(PassTrace { kind: PassKind::Frame, embeds, hidden, logits: logits.clone() });
@@ -326,11 +329,20 @@ impl StepOutput {
 }
 
 /// Top-k and entropy over the generation range for the 28 code rows of batch row 0.
+/// A frame pass's logits: over the generation range only, which is all its decoding reads
+/// (x8 fewer lm_head rows at the released size), or over the whole vocabulary.
+fn frame_logits(model: &UniWorldVla, hidden: &Tensor, full: bool) -> Result<Tensor> {
+    match full {
+        true => model.logits(hidden),
+        false => model.code_logits(hidden),
+    }
+}
+
 fn summarize(logits30: &Tensor, model: &UniWorldVla, top_k: usize) -> Result<LogitSummary> {
     let t = model.config.tokens();
     let range = t.generation_range();
     let n = model.config.layout.dynamic_tokens;
-    let inner = logits30.i(0)?.narrow(0, 1, n)?.narrow(D::Minus1, range.start as usize, (range.end - range.start) as usize)?.contiguous()?;
+    let inner = model.code_columns(&logits30.i(0)?.narrow(0, 1, n)?)?.contiguous()?;
     let probs = candle_nn::ops::softmax_last_dim(&inner)?;
     let logp = probs.clamp(1e-30, 1.0)?.log()?;
     let entropy = (probs.mul(&logp)?.sum(D::Minus1)? * -1.0)?.to_vec1::<f32>()?;
