@@ -202,7 +202,10 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
         Ok(t)
     };
     let has_amx = amx::available();
+    let frame_rows = 30;
     for &dtype in dtypes {
+        // Seconds at a frame pass's 30 rows per shape: (the model's path, the dot form).
+        let mut at_frame: Vec<((usize, usize), f64, Option<f64>)> = Vec::new();
         for &(k, n) in &[(h, h), (h, i), (i, h)] {
             let w = Tensor::randn(0f32, 0.02, (n, k), &Device::Cpu)?.to_dtype(dtype)?;
             for m in [1usize, 3, 8, 16, 30, 32, prefill_rows] {
@@ -227,10 +230,47 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 let rate = |t: Option<f64>| t.map(|t| format!("{:.1}", flops / t / 1e9)).unwrap_or_else(|| "-".into());
                 let fastest = [avx, tiles].into_iter().flatten().fold(gemm, f64::min);
                 let used = if used == "small-m" && broadcasts { "small-m broadcast" } else { used };
+                if m == frame_rows {
+                    at_frame.push(((k, n), [avx, tiles].into_iter().flatten().fold(gemm, f64::min), dot));
+                }
                 out.push_str(&format!("{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>9}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9, rate(avx), rate(dot), rate(tiles), format!("x{:.2}", gemm / fastest)));
             }
         }
+        out.push_str(&frame_pass_linears(cfg, dtype, &at_frame, frame_rows, &best)?);
     }
+    Ok(out)
+}
+
+/// A frame pass's linears from the per-shape times at its rows (each shape's best of the reps,
+/// the variants timed back to back, so the box's drift between rollouts does not enter): every
+/// layer's q, k, v, dense, fc1 and fc2, in the model's path and in the dot form only; then the
+/// lm_head over the image codes (what the rollout computes) against all its rows (upstream).
+fn frame_pass_linears(cfg: &Config, dtype: DType, at_frame: &[((usize, usize), f64, Option<f64>)], rows: usize, best: &dyn Fn(&dyn Fn() -> Result<candle_core::Tensor>) -> Result<f64>) -> Result<String> {
+    use candle_core::{Device, Tensor};
+    let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
+    let per_layer = |shape: (usize, usize)| match shape {
+        s if s == (h, h) => 4.0,
+        s if s == (h, i) || s == (i, h) => 1.0,
+        _ => 0.0,
+    };
+    let layers = cfg.phi.num_hidden_layers as f64;
+    let model_path: f64 = at_frame.iter().map(|(s, t, _)| per_layer(*s) * t).sum::<f64>() * layers;
+    let dot_path: f64 = at_frame.iter().map(|(s, t, d)| per_layer(*s) * d.unwrap_or(*t)).sum::<f64>() * layers;
+    let name = format!("{dtype:?}").to_lowercase();
+    let mut out = format!("[{name}] a frame pass's layer linears at {rows} rows (sum of the best times above): {:.1} ms", model_path * 1e3);
+    if at_frame.iter().any(|(_, _, d)| d.is_some()) {
+        out.push_str(&format!(", dot form only {:.1} ms (the broadcast form buys x{:.2})", dot_path * 1e3, dot_path / model_path));
+    }
+    let range = cfg.tokens().generation_range();
+    let lm_head = uniworld_model::small_m::linear(h, cfg.total_vocab(), candle_nn::VarBuilder::from_tensors(
+        [("weight".to_string(), Tensor::randn(0f32, 0.02, (cfg.total_vocab(), h), &Device::Cpu)?.to_dtype(dtype)?), ("bias".to_string(), Tensor::zeros(cfg.total_vocab(), dtype, &Device::Cpu)?)].into_iter().collect(),
+        dtype,
+        &Device::Cpu,
+    ))?;
+    let x = Tensor::randn(0f32, 1.0, (1, rows, h), &Device::Cpu)?.to_dtype(dtype)?;
+    let codes = best(&|| Ok(lm_head.forward_columns(&x, range.start as usize..range.end as usize)?))?;
+    let full = best(&|| Ok(candle_core::Module::forward(&lm_head, &x)?))?;
+    out.push_str(&format!("; lm_head over the {} image codes {:.1} ms vs all {} rows {:.1} ms (x{:.2})\n", range.end - range.start, codes * 1e3, cfg.total_vocab(), full * 1e3, full / codes));
     Ok(out)
 }
 
