@@ -80,6 +80,10 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             33.0 / (fp + ap),
             (fp + ap) / step_floor
         ));
+        // Issue 8's own floor: the frame pass's FLOPs at the large-gemm rate (here the prefill
+        // shape's, measured above), which no 30-row product reaches, plus the reads.
+        let gemm_floor = (frame_flops / (gflops * 1e9)).max(frame_read) + read;
+        out.push_str(&format!("[{name}] at the prefill shape's gemm rate: step >= {gemm_floor:.4} s (measured x{:.2})\n", (fp + ap) / gemm_floor));
         if let (DType::F32, Some(peak)) = (dtype, fma_peak) {
             // What no f32 kernel can beat here: every FLOP at the FMA peak, every byte at the
             // measured read bandwidth.
