@@ -35,8 +35,9 @@ pub fn set_enabled(on: bool) {
 }
 
 /// Rows of `x` from which f32 products take the kernel's broadcast form where the CPU has it
-/// (AVX2): a frame pass's 30 rows ran ~1.1x faster there than in the dot form, 16 rows ~1.4x;
-/// at 8 rows and below (an action pass's 3) the 8-row vectors would be mostly padding.
+/// (AVX2): on a quiet Zen 3 a frame pass's 30 rows ran x1.25 faster there than in the dot form
+/// and 16 rows x1.4-1.6 (`uniworld bench --matmul`; under heavy contention the two tied); at 8
+/// rows and below (an action pass's 3) the 8-row vectors would be mostly padding.
 pub const BROADCAST_MIN_ROWS: usize = 9;
 
 /// Process-wide switch for the broadcast form, for benchmarking it against the dot form.
