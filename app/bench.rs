@@ -105,7 +105,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             if dtype == DType::BF16 && uniworld_model::amx::available() {
                 variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", Kernels { amx: false, ..on }));
             }
-            if dtype == DType::F32 && uniworld_model::small_m::kernel_isa() == "avx2" {
+            if uniworld_model::small_m::broadcast_form_for(30, dtype) {
                 variants.push(("broadcast form off (the small-m kernel's dot form at every row count)", Kernels { broadcast: false, ..on }));
             }
             variants.push(("fused attention off (candle's matmuls and softmax)", Kernels { attention: false, ..on }));
@@ -220,7 +220,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 amx::set_enabled(false);
                 let avx = if small_m::kernel_is_fast() { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
                 // The dot form, where the kernel took the broadcast form.
-                let broadcasts = small_m::kernel_isa() == "avx2" && dtype == DType::F32 && m >= small_m::BROADCAST_MIN_ROWS;
+                let broadcasts = small_m::broadcast_form_for(m, dtype);
                 small_m::set_broadcast(false);
                 let dot = if broadcasts { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
                 small_m::set_broadcast(true);
@@ -235,7 +235,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 let fastest = [avx, tiles].into_iter().flatten().fold(gemm, f64::min);
                 let used = if used == "small-m" && broadcasts { "small-m broadcast" } else { used };
                 if m == frame_rows {
-                    at_frame.push(((k, n), [avx, tiles].into_iter().flatten().fold(gemm, f64::min), dot));
+                    at_frame.push(((k, n), fastest, dot));
                 }
                 out.push_str(&format!("{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>9}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9, rate(avx), rate(dot), rate(tiles), format!("x{:.2}", gemm / fastest)));
             }

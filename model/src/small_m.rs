@@ -421,10 +421,25 @@ fn kernel_for<W: Weight>(isa: Option<crate::simd::VectorIsa>, form: Form) -> Ker
     }
 }
 
+/// Whether a product of `rows` rows with weights whose type has `weight_broadcasts` takes the
+/// broadcast form here (switched on, enough rows, and the CPU's widest ISA is AVX2).
+fn takes_broadcast(rows: usize, weight_broadcasts: bool) -> bool {
+    weight_broadcasts && rows >= BROADCAST_MIN_ROWS && BROADCAST.load(std::sync::atomic::Ordering::Relaxed) && crate::simd::vector_isas().first() == Some(&crate::simd::VectorIsa::Avx2)
+}
+
+/// Whether the kernel takes `rows` rows of `dtype` weights in its broadcast form (for reports).
+pub fn broadcast_form_for(rows: usize, dtype: DType) -> bool {
+    match dtype {
+        DType::F32 => takes_broadcast(rows, <f32 as Weight>::BROADCASTS),
+        DType::BF16 => takes_broadcast(rows, <bf16 as Weight>::BROADCASTS),
+        _ => false,
+    }
+}
+
 /// The widest kernel this CPU runs, in the form that pays at `m` rows.
 fn select_kernel<W: Weight>(m: usize) -> Kernel<W> {
-    let broadcast = W::BROADCASTS && m >= BROADCAST_MIN_ROWS && BROADCAST.load(std::sync::atomic::Ordering::Relaxed);
-    kernel_for(crate::simd::vector_isas().first().copied(), if broadcast { Form::Broadcast } else { Form::Dot })
+    let form = if takes_broadcast(m, W::BROADCASTS) { Form::Broadcast } else { Form::Dot };
+    kernel_for(crate::simd::vector_isas().first().copied(), form)
 }
 
 /// `yt (n_local, m)` for the rows of `w` given, one dot product at a time (the reference path).
