@@ -8,8 +8,9 @@
 //! a scalar-`exp` softmax over a materialised score tensor; profiled, that was ~18 % (gemm) +
 //! ~7 % (`expf`) of a bf16 step. Here one task per head keeps its scores in a reused buffer
 //! (key-major, a vector of queries per lane group), exponentiates a vector at once and
-//! accumulates `p·v` in registers (AVX-512: 6 queries x head_dim/16 zmm; AVX2: 1 query x
-//! head_dim/8 ymm), reading K and V in place from the cache's strided view.
+//! accumulates `p·v` in registers (AVX-512: 6 queries x head_dim/16 zmm; AVX2: 6 queries x
+//! 16 channels), over blocks of 64 keys whose values stay in L1, reading K and V in place from
+//! the cache's strided view.
 
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use crate::simd::{vector_isas, VectorIsa};
@@ -152,18 +153,24 @@ mod vector {
     pub trait Blocking: Isa {
         /// Keys per score block: `KB` x (query vectors) accumulators (at most 4).
         const KB: usize;
-        /// Queries per output block: `QO` x (head_dim / LANES) accumulators (at most 6).
+        /// Queries per output block (at most 6), times up to `PV` vectors of channels: the
+        /// block's accumulators. Each pass over the keys reads their values' channels once for
+        /// `QO` queries, so `QO` sets how often V (a few hundred KiB per head, from L2) is read.
         const QO: usize;
+        const PV: usize;
     }
     /// 4 keys x 2 query vectors; 6 queries x 4 vectors of a 64-wide head.
     impl Blocking for Avx512 {
         const KB: usize = 4;
         const QO: usize = 6;
+        const PV: usize = 4;
     }
-    /// 2 keys x 4 query vectors (8 + 4 + 1 of 16 ymm); 1 query x 8 vectors of a 64-wide head.
+    /// 2 keys x 4 query vectors (8 + 4 + 1 of 16 ymm); 6 queries x 2 vectors (16 channels) of
+    /// a head, with the 2 value vectors and one broadcast (15 ymm).
     impl Blocking for Avx2 {
         const KB: usize = 2;
-        const QO: usize = 1;
+        const QO: usize = 6;
+        const PV: usize = 2;
     }
 
     /// One head on `isa`.
@@ -274,38 +281,96 @@ mod vector {
         for (v, sv) in sum.iter().enumerate() {
             I::store(inv_sum.as_mut_ptr().add(v * I::LANES), I::div(I::splat(1.0), *sv));
         }
-        match d / I::LANES {
+        // Channel chunks of `PV` vectors, or the whole head where it is narrower.
+        match (d / I::LANES).min(I::PV) {
             1 => weighted_values::<I, 1>(hd, scores, seen, lanes, &inv_sum, out),
             2 => weighted_values::<I, 2>(hd, scores, seen, lanes, &inv_sum, out),
             3 => weighted_values::<I, 3>(hd, scores, seen, lanes, &inv_sum, out),
-            4 => weighted_values::<I, 4>(hd, scores, seen, lanes, &inv_sum, out),
-            6 => weighted_values::<I, 6>(hd, scores, seen, lanes, &inv_sum, out),
-            _ => weighted_values::<I, 8>(hd, scores, seen, lanes, &inv_sum, out),
+            _ => weighted_values::<I, 4>(hd, scores, seen, lanes, &inv_sum, out),
         }
     }
 
-    /// out[i] = Σ_j p[j][i] · v[j] / Σ_j p[j][i], `QO` queries at a time over keys 0..seen.
+    /// Keys per block of the p·v pass: the block's values (64 keys x 64 channels, 16 KiB) and
+    /// probabilities (64 keys x 32 lanes, 8 KiB) stay in L1 while every query block passes
+    /// over them, so V is read from L2 once per head, not once per query block and channel
+    /// chunk (then at a stride the prefetcher follows poorly).
+    const PV_KEYS: usize = 64;
+
+    /// out[i] = Σ_j p[j][i] · v[j] / Σ_j p[j][i], over keys 0..seen in blocks of `PV_KEYS`,
+    /// `QO` queries by `NV` vectors of channels at a time; between key blocks the sums are
+    /// parked in `out` (each output's sum still runs over the keys in order).
     #[inline(always)]
     unsafe fn weighted_values<I: Blocking, const NV: usize>(hd: &Head, p: &[f32], seen: usize, lanes: usize, inv_sum: &[f32], out: &mut [f32]) {
-        let d = NV * I::LANES;
-        assert_eq!(d, hd.d);
-        for i0 in (0..hd.t).step_by(I::QO) {
-            let m = (hd.t - i0).min(I::QO);
-            let mut acc = [[I::zero(); NV]; 6];
-            for j in 0..seen {
-                let vr = hd.v.as_ptr().add(j * hd.v_stride);
+        let d = hd.d;
+        assert!(d % (NV * I::LANES) == 0 && out.len() == hd.t * d && p.len() >= seen * lanes && I::QO <= 6);
+        let o = out.as_mut_ptr();
+        for j0 in (0..seen).step_by(PV_KEYS) {
+            let keys = j0..(j0 + PV_KEYS).min(seen);
+            for i0 in (0..hd.t).step_by(I::QO) {
+                let block = ValueBlock { i0, keys: keys.clone(), lanes };
+                match (hd.t - i0).min(I::QO) {
+                    1 => value_block::<I, NV, 1>(hd, p, block, o),
+                    2 => value_block::<I, NV, 2>(hd, p, block, o),
+                    3 => value_block::<I, NV, 3>(hd, p, block, o),
+                    4 => value_block::<I, NV, 4>(hd, p, block, o),
+                    5 => value_block::<I, NV, 5>(hd, p, block, o),
+                    _ => value_block::<I, NV, 6>(hd, p, block, o),
+                }
+            }
+        }
+        for (i, row) in out.chunks_exact_mut(d).enumerate() {
+            let s = I::splat(inv_sum[i]);
+            for c in (0..d).step_by(I::LANES) {
+                I::store(row.as_mut_ptr().add(c), I::mul(I::load(row.as_ptr().add(c)), s));
+            }
+        }
+    }
+
+    /// Queries `i0..` of a value block, over `keys`, against probabilities whose key rows are
+    /// `lanes` long.
+    #[derive(Clone)]
+    struct ValueBlock {
+        i0: usize,
+        keys: std::ops::Range<usize>,
+        lanes: usize,
+    }
+
+    /// `Q` queries' sums over the block's keys, `NV` vectors of channels at a time, added to
+    /// what `out` (through `o`, checked by `weighted_values`) holds from earlier blocks.
+    #[inline(always)]
+    unsafe fn value_block<I: Blocking, const NV: usize, const Q: usize>(hd: &Head, p: &[f32], b: ValueBlock, o: *mut f32) {
+        let (d, chunk) = (hd.d, NV * I::LANES);
+        let ValueBlock { i0, keys, lanes } = b;
+        for c0 in (0..d).step_by(chunk) {
+            let mut acc = [[I::zero(); NV]; Q];
+            if keys.start > 0 {
+                for (i, a) in acc.iter_mut().enumerate() {
+                    for (n, an) in a.iter_mut().enumerate() {
+                        *an = I::load(o.add((i0 + i) * d + c0 + n * I::LANES));
+                    }
+                }
+            }
+            for j in keys.clone() {
+                if i0 == 0 && c0 == 0 {
+                    // The first pass over a key block fetches its value rows whole: the other
+                    // chunks' passes then read them from L1, where from memory (a cold cache,
+                    // as in the action pass) a 64-byte stride per row streams poorly.
+                    for c in (16..d).step_by(16) {
+                        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(hd.v.as_ptr().add(j * hd.v_stride + c) as *const i8);
+                    }
+                }
+                let vr = hd.v.as_ptr().add(j * hd.v_stride + c0);
                 let vv: [I::V; NV] = std::array::from_fn(|n| I::load(vr.add(n * I::LANES)));
-                for (i, a) in acc.iter_mut().enumerate().take(m) {
+                for (i, a) in acc.iter_mut().enumerate() {
                     let w = I::splat(*p.get_unchecked(j * lanes + i0 + i));
                     for n in 0..NV {
                         a[n] = I::fmadd(w, vv[n], a[n]);
                     }
                 }
             }
-            for (i, a) in acc.iter().enumerate().take(m) {
-                let s = I::splat(inv_sum[i0 + i]);
+            for (i, a) in acc.iter().enumerate() {
                 for (n, an) in a.iter().enumerate() {
-                    I::store(out.as_mut_ptr().add((i0 + i) * d + n * I::LANES), I::mul(*an, s));
+                    I::store(o.add((i0 + i) * d + c0 + n * I::LANES), *an);
                 }
             }
         }
