@@ -100,7 +100,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             // limit), with the dot form only (f32 on AVX2), with candle's attention instead of
             // the fused kernel, with the lm_head over the whole vocabulary, with the scalar gelu,
             // then on candle alone.
-            let on = Kernels { small_m: true, broadcast: true, amx: true, attention: true, gelu: true, code_logits: true };
+            let on = Kernels { small_m: true, broadcast: true, amx: true, attention: true, gelu: true, widen: true, code_logits: true };
             let mut variants = Vec::new();
             if dtype == DType::BF16 && uniworld_model::amx::available() {
                 variants.push(("AMX off (AVX-512 small-m kernel, candle beyond it)", Kernels { amx: false, ..on }));
@@ -108,10 +108,13 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             if uniworld_model::small_m::broadcast_form_for(30, dtype) {
                 variants.push(("broadcast form off (the small-m kernel's dot form at every row count)", Kernels { broadcast: false, ..on }));
             }
+            if dtype == DType::BF16 && !uniworld_model::amx::available() {
+                variants.push(("widened gemm off (the prefill's bf16 products on candle's bf16 gemm)", Kernels { widen: false, ..on }));
+            }
             variants.push(("fused attention off (candle's matmuls and softmax)", Kernels { attention: false, ..on }));
             variants.push(("full lm_head (frame passes' logits over the whole vocabulary, as upstream)", Kernels { code_logits: false, ..on }));
             variants.push(("vector gelu off (scalar tanh: candle's gelu beyond the small-m kernel)", Kernels { gelu: false, ..on }));
-            variants.push(("candle only (small-m kernel, AMX, fused attention and vector gelu off, full lm_head)", Kernels { small_m: false, broadcast: false, amx: false, attention: false, gelu: false, code_logits: false }));
+            variants.push(("candle only (small-m kernel, AMX, widened gemm, fused attention and vector gelu off, full lm_head)", Kernels { small_m: false, broadcast: false, amx: false, attention: false, gelu: false, widen: false, code_logits: false }));
             let mut measured = Vec::new();
             for (label, kernels) in variants {
                 kernels.set();
@@ -160,6 +163,8 @@ struct Kernels {
     amx: bool,
     attention: bool,
     gelu: bool,
+    /// bf16 products beyond the kernel's rows on candle's f32 gemm over widened copies.
+    widen: bool,
     /// Frame passes compute only the image-code logits (a rollout option, not a switch).
     code_logits: bool,
 }
@@ -171,6 +176,7 @@ impl Kernels {
         uniworld_model::amx::set_enabled(self.amx);
         uniworld_model::attention::set_enabled(self.attention);
         uniworld_model::simd::set_vector_gelu(self.gelu);
+        uniworld_model::small_m::set_widened_gemm(self.widen);
     }
 }
 
@@ -194,7 +200,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
     let prefill_rows = pipeline::prepare(&scene, cfg, &mut codec, uniworld_model::depth::DepthMode::Off)?.sequence.prefix_len();
     let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
     let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}; small-m kernel {}; AMX {}\n", cfg.name, rayon_threads(), small_m::kernel_isa(), if amx::available() { "available" } else { "not available" });
-    out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "best/cnd"));
+    out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "f32-gemm", "best/cnd"));
     let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
         f()?;
         let mut t = f64::MAX;
@@ -226,18 +232,22 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 small_m::set_broadcast(true);
                 amx::set_enabled(true);
                 let tiles = if has_amx && dtype == DType::BF16 && amx::supports(k) { Some(best(&|| Ok(small_m::force_matmul_t(&x, &w)?))?) } else { None };
+                // bf16 beyond the kernel's rows: candle's f32 gemm over widened copies.
+                let widened = small_m::widens(&x, &w)?;
+                let wide = if widened { Some(best(&|| Ok(small_m::widened_linear(&x, &w, None, false)?))?) } else { None };
                 let used = match small_m::matmul_t(&x, &w)?.is_some() {
                     true if tiles.is_some() => "amx",
                     true => "small-m",
+                    false if widened => "f32-gemm (widened)",
                     false => "candle",
                 };
                 let rate = |t: Option<f64>| t.map(|t| format!("{:.1}", flops / t / 1e9)).unwrap_or_else(|| "-".into());
-                let fastest = [avx, tiles].into_iter().flatten().fold(gemm, f64::min);
+                let fastest = [avx, tiles, wide].into_iter().flatten().fold(gemm, f64::min);
                 let used = if used == "small-m" && broadcasts { "small-m broadcast" } else { used };
                 if m == frame_rows {
                     at_frame.push(((k, n), fastest, dot));
                 }
-                out.push_str(&format!("{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>9}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9, rate(avx), rate(dot), rate(tiles), format!("x{:.2}", gemm / fastest)));
+                out.push_str(&format!("{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>8} {:>9}  {used}\n", format!("{dtype:?}").to_lowercase(), format!("{k}x{n}"), flops / gemm / 1e9, rate(avx), rate(dot), rate(tiles), rate(wide), format!("x{:.2}", gemm / fastest)));
             }
         }
         out.push_str(&frame_pass_linears(cfg, dtype, &at_frame, frame_rows, &best)?);
@@ -350,6 +360,11 @@ fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
         best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
         let t = Instant::now();
         if std::hint::black_box(uniworld_model::small_m::matmul_t(&a, &w)?).is_some() {
+            best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
+        }
+        if uniworld_model::small_m::widens(&a, &w)? {
+            let t = Instant::now();
+            std::hint::black_box(uniworld_model::small_m::widened_linear(&a, &w, None, false)?);
             best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
         }
     }

@@ -102,9 +102,66 @@ impl candle_core::CustomOp1 for VectorGelu {
     }
 }
 
+/// `x.to_dtype(dtype)` between f32 and bf16, split across rayon's threads (candle converts
+/// on one thread: a bf16 prefill on a CPU without AMX widens every weight matrix once per call,
+/// `small_m::Linear`). Other dtypes, layouts and devices go to `to_dtype`.
+pub fn convert(x: &Tensor, dtype: DType) -> Result<Tensor> {
+    let parallel = matches!((x.dtype(), dtype), (DType::F32, DType::BF16) | (DType::BF16, DType::F32)) && x.device().is_cpu() && !x.track_op() && x.is_contiguous();
+    match parallel {
+        true => x.apply_op1_no_bwd(&ParallelConvert { to: dtype }),
+        false => x.to_dtype(dtype),
+    }
+}
+
+struct ParallelConvert {
+    to: DType,
+}
+
+/// Elements per conversion task.
+const CONVERT_CHUNK: usize = 1 << 16;
+
+impl candle_core::CustomOp1 for ParallelConvert {
+    fn name(&self) -> &'static str {
+        "parallel-convert"
+    }
+
+    fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage;
+        use rayon::prelude::*;
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("parallel-convert needs a contiguous input")
+        };
+        let out = match (storage, self.to) {
+            // Collected in place: each element written once, no zero-fill first.
+            (CpuStorage::BF16(v), DType::F32) => CpuStorage::F32(v[start..end].par_iter().with_min_len(CONVERT_CHUNK).map(|s| s.to_f32()).collect()),
+            (CpuStorage::F32(v), DType::BF16) => CpuStorage::BF16(v[start..end].par_iter().with_min_len(CONVERT_CHUNK).map(|s| half::bf16::from_f32(*s)).collect()),
+            (s, to) => candle_core::bail!("parallel-convert: {:?} to {to:?} is not supported", candle_core::backend::BackendStorage::dtype(s)),
+        };
+        Ok((out, layout.shape().clone()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parallel_conversion_equals_candles_bit_for_bit() {
+        // Several chunks and a tail; values that round up, down and to even in bf16.
+        let n = 2 * CONVERT_CHUNK + 77;
+        let xs: Vec<f32> = (0..n).map(|i| f32::from_bits(0x3f80_0000 + (i as u32).wrapping_mul(2654435761) % 0x0100_0000) * if i % 3 == 0 { -1.0 } else { 1.0 }).collect();
+        let x = Tensor::from_vec(xs, (n,), &candle_core::Device::Cpu).unwrap();
+        let bits = |t: &Tensor| t.to_dtype(DType::F32).unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let narrow = convert(&x, DType::BF16).unwrap();
+        assert_eq!(narrow.dtype(), DType::BF16);
+        assert_eq!(bits(&narrow), bits(&x.to_dtype(DType::BF16).unwrap()), "f32 -> bf16");
+        let wide = convert(&narrow, DType::F32).unwrap();
+        assert_eq!(wide.dtype(), DType::F32);
+        assert_eq!(bits(&wide), bits(&narrow.to_dtype(DType::F32).unwrap()), "bf16 -> f32");
+        // A strided view goes to candle's conversion.
+        let m = x.narrow(0, 0, 64).unwrap().reshape((8, 8)).unwrap().t().unwrap();
+        assert_eq!(bits(&convert(&m, DType::BF16).unwrap().flatten_all().unwrap()), bits(&m.to_dtype(DType::BF16).unwrap().flatten_all().unwrap()));
+    }
 
     #[test]
     fn vector_gelu_matches_candles_gelu_in_f32_and_bf16() {

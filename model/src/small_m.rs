@@ -10,7 +10,8 @@
 //! On AVX2, f32 products of 9 rows and more (a frame pass) take a broadcast form instead: `x`
 //! packed transposed, each weight broadcast against 16 of its rows (`vector::broadcast_rows`).
 //! Where the CPU has AMX, bf16 products go to the tile unit instead (`crate::amx`), at any row
-//! count.
+//! count; elsewhere bf16 products beyond the kernel's rows (the prefill's) run on candle's f32
+//! gemm over widened copies (`widened_linear`), which beat its bf16 gemm.
 
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use half::bf16;
@@ -72,9 +73,49 @@ impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match kernel_applies(x, self.inner.weight())? {
             true => apply(x, self.inner.weight(), self.inner.bias(), false),
+            false if widens_for_gemm(x, self.inner.weight()) => widened_linear(x, self.inner.weight(), self.inner.bias(), false),
             false => self.inner.forward(x),
         }
     }
+}
+
+/// Process-wide switch for the widened gemm (`widens_for_gemm`), for benchmarking in one run.
+static WIDEN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+pub fn set_widened_gemm(on: bool) {
+    WIDEN.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether a bf16 product the kernel does not take (the prefill's rows, on a CPU without AMX)
+/// runs on candle's f32 gemm over f32 copies of `x` and W instead of its bf16 gemm: at the
+/// prefill's shapes that ran x1.06-1.10 faster on a Zen 3 (1521 rows, best of 12 interleaved:
+/// 122-141 vs 110-133 GFLOP/s), the copy being one threaded pass over W per call. Small weights
+/// (the small presets') stay on candle's path, so their results keep their bits.
+fn widens_for_gemm(x: &Tensor, w: &Tensor) -> bool {
+    WIDEN.load(std::sync::atomic::Ordering::Relaxed)
+        && ENABLED.load(std::sync::atomic::Ordering::Relaxed)
+        && x.dtype() == DType::BF16
+        && w.dtype() == DType::BF16
+        && w.elem_count() >= MIN_WEIGHT_ELEMS
+        && x.device().is_cpu()
+        && !x.track_op()
+        && !w.track_op()
+        && !crate::amx::available()
+}
+
+/// `(gelu)(x · Wᵀ + b)` in f32 on candle's gemm, over f32 copies of `x`, W and b, rounded to
+/// `x`'s dtype once at the end (what `Linear` runs where `widens_for_gemm`).
+pub fn widened_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, gelu: bool) -> Result<Tensor> {
+    let widen = |t: &Tensor| crate::nn::convert(t, DType::F32);
+    let bias = bias.map(widen).transpose()?;
+    let y = candle_nn::Linear::new(widen(w)?, bias).forward(&widen(&x.contiguous()?)?)?;
+    let y = if gelu { crate::nn::gelu(&y)? } else { y };
+    crate::nn::convert(&y, x.dtype())
+}
+
+/// Whether `Linear` takes `x · Wᵀ` through `widened_linear` here (for reports).
+pub fn widens(x: &Tensor, w: &Tensor) -> Result<bool> {
+    Ok(!kernel_applies(x, w)? && widens_for_gemm(x, w))
 }
 
 impl Linear {
@@ -95,6 +136,7 @@ impl Linear {
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
         match kernel_applies(x, self.inner.weight())? {
             true => apply(x, self.inner.weight(), self.inner.bias(), true),
+            false if widens_for_gemm(x, self.inner.weight()) => widened_linear(x, self.inner.weight(), self.inner.bias(), true),
             // The prefill's many rows: candle's gemm, then the threaded vector gelu (the small
             // presets keep candle's scalar gelu, so their shipped results keep their bits).
             false if self.inner.weight().elem_count() >= MIN_WEIGHT_ELEMS => crate::nn::gelu(&self.inner.forward(x)?),
@@ -861,5 +903,29 @@ mod tests {
         }
         let small = w.narrow(0, 0, n / 2).unwrap();
         assert!(matmul_t(&Tensor::zeros((3, k), DType::F32, &dev).unwrap(), &small).unwrap().is_none(), "a small weight stays on candle's gemm");
+    }
+
+    #[test]
+    fn bf16_beyond_the_kernels_rows_runs_in_f32_on_widened_copies() {
+        let dev = candle_core::Device::Cpu;
+        let (n, k, rows) = (1024, 256, 40);
+        let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap().to_dtype(DType::BF16).unwrap();
+        let b = Tensor::from_vec(values(n, 5), n, &dev).unwrap().to_dtype(DType::BF16).unwrap();
+        let x = Tensor::from_vec(values(2 * rows * k, 9), (2, rows, k), &dev).unwrap().to_dtype(DType::BF16).unwrap();
+        let lin = Linear { inner: candle_nn::Linear::new(w.clone(), Some(b.clone())) };
+        let widened = widens(&x, &w).unwrap();
+        assert_eq!(widened, ENABLED.load(std::sync::atomic::Ordering::Relaxed) && !crate::amx::available());
+        assert!(!widens(&x.narrow(1, 0, 3).unwrap().contiguous().unwrap(), &w).unwrap() || !kernel_is_fast(), "the kernel's rows stay on the kernel");
+        assert!(!widens(&x, &w.narrow(0, 0, n / 2).unwrap()).unwrap(), "a small weight stays on candle's bf16 gemm");
+        assert!(!widens(&x.to_dtype(DType::F32).unwrap(), &w.to_dtype(DType::F32).unwrap()).unwrap(), "f32 is not widened");
+        if !widened {
+            return;
+        }
+        // Bit for bit: the f32 linear (and gelu) of the widened values, rounded to bf16 once.
+        let f32_of = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+        let wide = candle_nn::Linear::new(f32_of(&w), Some(f32_of(&b))).forward(&f32_of(&x)).unwrap();
+        let bits = |t: Tensor| f32_of(&t).flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(lin.forward(&x).unwrap()), bits(wide.to_dtype(DType::BF16).unwrap()));
+        assert_eq!(bits(lin.forward_gelu(&x).unwrap()), bits(crate::nn::gelu(&wide).unwrap().to_dtype(DType::BF16).unwrap()));
     }
 }
