@@ -302,7 +302,7 @@ mod vector {
     #[inline(always)]
     unsafe fn weighted_values<I: Blocking, const NV: usize>(hd: &Head, p: &[f32], seen: usize, lanes: usize, inv_sum: &[f32], out: &mut [f32]) {
         let d = hd.d;
-        assert!(d % (NV * I::LANES) == 0 && out.len() == hd.t * d && p.len() >= seen * lanes && I::QO <= 6);
+        assert!(d.is_multiple_of(NV * I::LANES) && out.len() == hd.t * d && p.len() >= seen * lanes && I::QO <= 6);
         let o = out.as_mut_ptr();
         for j0 in (0..seen).step_by(PV_KEYS) {
             let keys = j0..(j0 + PV_KEYS).min(seen);
