@@ -62,6 +62,11 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
     x.apply_op1_no_bwd(&VectorGelu)
 }
 
+/// Where a custom op's contiguous input lies in its storage, or an error naming the op.
+fn contiguous_offsets(layout: &candle_core::Layout, op: &str) -> Result<(usize, usize)> {
+    layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg(format!("{op} needs a contiguous input")))
+}
+
 struct VectorGelu;
 
 /// Elements per thread task: large enough that dispatch is noise, small enough to split a
@@ -76,9 +81,7 @@ impl candle_core::CustomOp1 for VectorGelu {
     fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use candle_core::CpuStorage;
         use rayon::prelude::*;
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("vector-gelu needs a contiguous input")
-        };
+        let (start, end) = contiguous_offsets(layout, "vector-gelu")?;
         let out = match storage {
             CpuStorage::F32(v) => {
                 let mut out = v[start..end].to_vec();
@@ -128,9 +131,7 @@ impl candle_core::CustomOp1 for ParallelConvert {
     fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use candle_core::CpuStorage;
         use rayon::prelude::*;
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("parallel-convert needs a contiguous input")
-        };
+        let (start, end) = contiguous_offsets(layout, "parallel-convert")?;
         let out = match (storage, self.to) {
             // Collected in place: each element written once, no zero-fill first.
             (CpuStorage::BF16(v), DType::F32) => CpuStorage::F32(v[start..end].par_iter().with_min_len(CONVERT_CHUNK).map(|s| s.to_f32()).collect()),
