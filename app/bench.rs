@@ -69,13 +69,16 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         // 30-row frame pass may be compute-bound instead (its linears, its code logits and its
         // attention over the cache, at the measured 30-row rate).
         let bytes = |params: usize| params as f64 * dtype.size_in_bytes() as f64 / (bandwidth * 1e9);
-        let (read, frame_read) = (bytes(weights.streamed), bytes(weights.streamed + weights.code_head));
+        // Every pass also reads the KV cache's keys and values (f32 whatever the weights), at
+        // least the prefix's: the shortest cache a timed pass attends over.
+        let cache = (2 * cfg.phi.num_hidden_layers * prefix * cfg.phi.hidden_size * 4) as f64 / (bandwidth * 1e9);
+        let (read, frame_read) = (bytes(weights.streamed) + cache, bytes(weights.streamed + weights.code_head) + cache);
         let (h, layers) = (cfg.phi.hidden_size as f64, cfg.phi.num_hidden_layers as f64);
         let frame_flops = 2.0 * 30.0 * (weights.linear + weights.code_head) as f64 + 4.0 * 30.0 * kv as f64 * h * layers;
         let frame_compute = frame_flops / (matmul_gflops(30, cfg.phi.hidden_size, cfg.phi.intermediate_size, dtype)? * 1e9);
         let step_floor = frame_compute.max(frame_read) + read;
         out.push_str(&format!(
-            "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the step floor {step_floor:.4} s (frame pass max(compute {frame_compute:.4}, read {frame_read:.4}) + action pass read {read:.4}); final KV {kv}\n",
+            "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the step floor {step_floor:.4} s (frame pass max(compute {frame_compute:.4}, read {frame_read:.4}) + action pass read {read:.4}; reads include the KV cache at the prefix's {prefix} tokens, {cache:.4} s); final KV {kv}\n",
             fp + ap,
             33.0 / (fp + ap),
             (fp + ap) / step_floor
