@@ -394,10 +394,23 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
         // one scalar tanh at a time on the caller.
         epi.apply_to_columns(n0, chunk, mp);
     });
+    transpose_rows(&yt, n, mp, m)
+}
+
+/// Columns per block of the output transpose: the block's rows of `yt` (64 x up to 32 f32,
+/// 8 KiB) stay in L1 while each row of `y` gets 64 consecutive values, where a column at a
+/// time wrote one value per cache line of `y` (at 8192 outputs, 32 KiB apart).
+const TRANSPOSE_BLOCK: usize = 64;
+
+/// `y (m, n)` from `yt (n, mp)`'s first `m` lanes, a block of columns at a time.
+fn transpose_rows(yt: &[f32], n: usize, mp: usize, m: usize) -> Vec<f32> {
     let mut y = vec![0f32; m * n];
-    for (j, row) in yt.chunks_exact(mp).enumerate() {
-        for (i, v) in row[..m].iter().enumerate() {
-            y[i * n + j] = *v;
+    for j0 in (0..n).step_by(TRANSPOSE_BLOCK) {
+        let j1 = (j0 + TRANSPOSE_BLOCK).min(n);
+        for (i, out) in y.chunks_exact_mut(n).enumerate() {
+            for (o, row) in out[j0..j1].iter_mut().zip(yt[j0 * mp..j1 * mp].chunks_exact(mp)) {
+                *o = row[i];
+            }
         }
     }
     y
