@@ -75,7 +75,11 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         let (read, frame_read) = (bytes(weights.streamed) + cache, bytes(weights.streamed + weights.code_head) + cache);
         let (h, layers) = (cfg.phi.hidden_size as f64, cfg.phi.num_hidden_layers as f64);
         let frame_flops = 2.0 * 30.0 * (weights.linear + weights.code_head) as f64 + 4.0 * 30.0 * kv as f64 * h * layers;
-        let frame_compute = frame_flops / (matmul_gflops(30, cfg.phi.hidden_size, cfg.phi.intermediate_size, dtype)? * 1e9);
+        // The best 30-row rate over the layer's three shapes (fc1's alone ran ~25 % under
+        // fc2's on a Zen 3, which made the floor one a frame pass could beat).
+        let (h_dim, i_dim) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
+        let rate_30 = [(h_dim, h_dim), (h_dim, i_dim), (i_dim, h_dim)].into_iter().map(|(k, n)| matmul_gflops(30, k, n, dtype)).try_fold(0f64, |best, r| r.map(|r| best.max(r)))?;
+        let frame_compute = frame_flops / (rate_30 * 1e9);
         let step_floor = frame_compute.max(frame_read) + read;
         out.push_str(&format!(
             "[{name}] KV cache: frame pass (30 tok) {fp:.4} s, action pass (3 tok) {ap:.4} s, step {:.4} s ({:.0} tok/s) = x{:.2} the step floor {step_floor:.4} s (frame pass max(compute {frame_compute:.4}, read {frame_read:.4}) + action pass read {read:.4}; reads include the KV cache at the prefix's {prefix} tokens, {cache:.4} s); final KV {kv}\n",
