@@ -77,8 +77,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         let frame_flops = 2.0 * 30.0 * (weights.linear + weights.code_head) as f64 + 4.0 * 30.0 * kv as f64 * h * layers;
         // The best 30-row rate over the layer's three shapes (fc1's alone ran ~25 % under
         // fc2's on a Zen 3, which made the floor one a frame pass could beat).
-        let (h_dim, i_dim) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
-        let rate_30 = [(h_dim, h_dim), (h_dim, i_dim), (i_dim, h_dim)].into_iter().map(|(k, n)| matmul_gflops(30, k, n, dtype)).try_fold(0f64, |best, r| r.map(|r| best.max(r)))?;
+        let rate_30 = layer_shapes(cfg).into_iter().map(|(k, n)| matmul_gflops(30, k, n, dtype)).try_fold(0f64, |best, r| r.map(|r| best.max(r)))?;
         let frame_compute = frame_flops / (rate_30 * 1e9);
         let step_floor = frame_compute.max(frame_read) + read;
         out.push_str(&format!(
@@ -205,7 +204,6 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
     let scene = uniworld_model::world::generate(0);
     let mut codec = crate::codec::FrameCodec::load(&crate::codec::TokenizerChoice::Placeholder, cfg, 0, crate::codec::DecodeContext::Causal)?;
     let prefill_rows = pipeline::prepare(&scene, cfg, &mut codec, uniworld_model::depth::DepthMode::Off)?.sequence.prefix_len();
-    let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
     let mut out = format!("preset {} linears, {} threads; GFLOP/s best of {reps}; small-m kernel {}; AMX {}\n", cfg.name, rayon_threads(), small_m::kernel_isa(), if amx::available() { "available" } else { "not available" });
     out.push_str(&format!("{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n", "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "f32-gemm", "best/cnd"));
     let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
@@ -223,7 +221,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
     for &dtype in dtypes {
         // Seconds at a frame pass's 30 rows per shape: (the model's path, the dot form).
         let mut at_frame: Vec<((usize, usize), f64, Option<f64>)> = Vec::new();
-        for &(k, n) in &[(h, h), (h, i), (i, h)] {
+        for (k, n) in layer_shapes(cfg) {
             let w = Tensor::randn(0f32, 0.02, (n, k), &Device::Cpu)?.to_dtype(dtype)?;
             for m in [1usize, 3, 8, 16, 30, 32, prefill_rows] {
                 let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?.to_dtype(dtype)?;
@@ -352,27 +350,36 @@ fn read_bandwidth_gbs(threads: usize) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// Best of 3 (m x k) @ (k x n) candle matmuls in `dtype`, in GFLOP/s.
-/// The best of the model's matmul paths at (m, k) · (k, n): candle's gemm, and the small-M / AMX
-/// kernel where it takes the shape (for bf16 on an AMX CPU it does at any row count).
+/// (in, out) of a decoder layer's linear shapes: q, k, v and dense; fc1; fc2.
+fn layer_shapes(cfg: &Config) -> [(usize, usize); 3] {
+    let (h, i) = (cfg.phi.hidden_size, cfg.phi.intermediate_size);
+    [(h, h), (h, i), (i, h)]
+}
+
+/// The best of the model's matmul paths at (m, k) · (k, n) in `dtype`, in GFLOP/s, best of 3
+/// each: candle's gemm, the small-M / AMX kernel where it takes the shape (for bf16 on an AMX
+/// CPU it does at any row count), and the widened f32 gemm where bf16 takes it.
 fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
+    use uniworld_model::small_m;
     let dev = candle_core::Device::Cpu;
     let a = candle_core::Tensor::randn(0f32, 1.0, (m, k), &dev)?.to_dtype(dtype)?;
     let w = candle_core::Tensor::randn(0f32, 1.0, (n, k), &dev)?.to_dtype(dtype)?;
     let wt = w.t()?.contiguous()?;
+    let (kernel, widened) = (small_m::matmul_t(&a, &w)?.is_some(), small_m::widens(&a, &w)?);
     let mut best = 0f64;
-    for _ in 0..3 {
+    let mut time = |f: &dyn Fn() -> Result<candle_core::Tensor>| -> Result<()> {
         let t = Instant::now();
-        std::hint::black_box(a.matmul(&wt)?);
+        std::hint::black_box(f()?);
         best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
-        let t = Instant::now();
-        if std::hint::black_box(uniworld_model::small_m::matmul_t(&a, &w)?).is_some() {
-            best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
+        Ok(())
+    };
+    for _ in 0..3 {
+        time(&|| Ok(a.matmul(&wt)?))?;
+        if kernel {
+            time(&|| Ok(small_m::force_matmul_t(&a, &w)?))?;
         }
-        if uniworld_model::small_m::widens(&a, &w)? {
-            let t = Instant::now();
-            std::hint::black_box(uniworld_model::small_m::widened_linear(&a, &w, None, false)?);
-            best = best.max(2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
+        if widened {
+            time(&|| Ok(small_m::widened_linear(&a, &w, None, false)?))?;
         }
     }
     Ok(best)
