@@ -71,12 +71,30 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match kernel_applies(x, self.inner.weight())? {
-            true => apply(x, self.inner.weight(), self.inner.bias(), false),
-            false if widens_for_gemm(x, self.inner.weight()) => widened_linear(x, self.inner.weight(), self.inner.bias(), false),
-            false => self.inner.forward(x),
+        match route(x, self.inner.weight())? {
+            Route::Kernel => apply(x, self.inner.weight(), self.inner.bias(), false),
+            Route::Widened => widened_linear(x, self.inner.weight(), self.inner.bias(), false),
+            Route::Candle => self.inner.forward(x),
         }
     }
+}
+
+/// Where `Linear` computes `x · Wᵀ`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Route {
+    /// The small-M kernel (or AMX): `kernel_applies`.
+    Kernel,
+    /// Candle's f32 gemm over widened bf16 copies: `widens_for_gemm`.
+    Widened,
+    Candle,
+}
+
+fn route(x: &Tensor, w: &Tensor) -> Result<Route> {
+    Ok(match kernel_applies(x, w)? {
+        true => Route::Kernel,
+        false if widens_for_gemm(x, w) => Route::Widened,
+        false => Route::Candle,
+    })
 }
 
 /// Process-wide switch for the widened gemm (`widens_for_gemm`), for benchmarking in one run.
@@ -115,7 +133,7 @@ pub fn widened_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, gelu: bool)
 
 /// Whether `Linear` takes `x · Wᵀ` through `widened_linear` here (for reports).
 pub fn widens(x: &Tensor, w: &Tensor) -> Result<bool> {
-    Ok(!kernel_applies(x, w)? && widens_for_gemm(x, w))
+    Ok(route(x, w)? == Route::Widened)
 }
 
 impl Linear {
@@ -134,13 +152,13 @@ impl Linear {
     /// `gelu(x · Wᵀ + b)` (tanh approximation, candle's formula): fused into the kernel's
     /// output where it applies, so a bf16 activation is rounded once rather than per op.
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
-        match kernel_applies(x, self.inner.weight())? {
-            true => apply(x, self.inner.weight(), self.inner.bias(), true),
-            false if widens_for_gemm(x, self.inner.weight()) => widened_linear(x, self.inner.weight(), self.inner.bias(), true),
+        match route(x, self.inner.weight())? {
+            Route::Kernel => apply(x, self.inner.weight(), self.inner.bias(), true),
+            Route::Widened => widened_linear(x, self.inner.weight(), self.inner.bias(), true),
             // The prefill's many rows: candle's gemm, then the threaded vector gelu (the small
             // presets keep candle's scalar gelu, so their shipped results keep their bits).
-            false if self.inner.weight().elem_count() >= MIN_WEIGHT_ELEMS => crate::nn::gelu(&self.inner.forward(x)?),
-            false => self.inner.forward(x)?.gelu(),
+            Route::Candle if self.inner.weight().elem_count() >= MIN_WEIGHT_ELEMS => crate::nn::gelu(&self.inner.forward(x)?),
+            Route::Candle => self.inner.forward(x)?.gelu(),
         }
     }
 }
