@@ -434,12 +434,22 @@ fn transpose_rows(yt: &[f32], n: usize, mp: usize, m: usize) -> Vec<f32> {
     y
 }
 
-/// `x (m, k)` as `(k, mp)`, its rows zero-padded to `mp`.
+/// Lanes of packed `x` per group: the broadcast form's `GROUP` vectors of 8 f32.
+const GROUP_LANES: usize = 16;
+
+/// `x (m, k)` transposed and zero-padded to `mp` rows, group-major: lanes `g..g + w` (a group,
+/// `w = min(GROUP_LANES, mp - g)`) as a `(k, w)` block at `g * k`, so that a panel walks one
+/// contiguous stream (a group's tile is 32 KiB at K tiles of 512) where the `(k, mp)` layout
+/// had it read every other cache line of the whole tile.
 fn pack_transposed(x: &[f32], m: usize, k: usize, mp: usize) -> Vec<f32> {
     let mut xt = vec![0f32; k * mp];
-    for (i, row) in x.chunks_exact(k).enumerate().take(m) {
-        for (c, v) in row.iter().enumerate() {
-            xt[c * mp + i] = *v;
+    for g in (0..mp).step_by(GROUP_LANES) {
+        let width = GROUP_LANES.min(mp - g);
+        let block = &mut xt[g * k..(g + width) * k];
+        for (i, row) in x.chunks_exact(k).enumerate().skip(g).take(width.min(m.saturating_sub(g))) {
+            for (c, v) in row.iter().enumerate() {
+                block[c * width + i - g] = *v;
+            }
         }
     }
     xt
@@ -729,8 +739,9 @@ mod vector {
         broadcast_rows::<Avx2, W>(xt, mp, k, w, yt)
     }
 
-    /// The broadcast form: `yt (n_local, mp)` from `xt`, that is `x` packed transposed (K, MP)
-    /// with MP its row count rounded up to whole vectors, so that a vector holds one column of
+    /// The broadcast form: `yt (n_local, mp)` from `xt`, that is `x` packed transposed with MP
+    /// its row count rounded up to whole vectors, a group of lanes at a time
+    /// (`pack_transposed`), so that a vector holds one column of
     /// `x` for 8 rows and each weight is broadcast against `GROUP` of them. The accumulators
     /// are whole outputs, not partial dot products: a panel covers 16 rows of `x` per weight
     /// read, needs no horizontal sums, and loads `x` twice per 12 FMAs where the dot form loads
@@ -739,7 +750,7 @@ mod vector {
     #[inline(always)]
     unsafe fn broadcast_rows<I: Panels, W: Weight>(xt: &[f32], mp: usize, k: usize, w: &[W], yt: &mut [f32]) {
         let n = w.len() / k;
-        assert!(xt.len() == k * mp && yt.len() == n * mp && mp % I::LANES == 0);
+        assert!(xt.len() == k * mp && yt.len() == n * mp && mp % I::LANES == 0 && GROUP * I::LANES == super::GROUP_LANES);
         let yp = yt.as_mut_ptr();
         let mut j = 0;
         while j < n {
@@ -790,7 +801,7 @@ mod vector {
     #[inline(always)]
     unsafe fn panel<I: Panels, W: Weight, const B: usize, const G: usize>(xt: &[f32], w: &[W], p: Panel, yp: *mut f32) {
         let Panel { j, k, c0, c1, g, mp } = p;
-        assert!(c1 <= k && c1 * mp <= xt.len() && (j + B) * k <= w.len() && g + G * I::LANES <= mp);
+        assert!(c1 <= k && k * mp <= xt.len() && (j + B) * k <= w.len() && g + G * I::LANES <= mp && G * I::LANES <= super::GROUP_LANES);
         let (xp, wp) = (xt.as_ptr(), w.as_ptr());
         let mut acc = [[I::zero(); G]; B];
         for b in 0..B {
@@ -798,10 +809,13 @@ mod vector {
                 acc[b][v] = I::load(yp.add((j + b) * mp + g + v * I::LANES));
             }
         }
+        // The group's (k, width) block of the group-major packing (`pack_transposed`).
+        let width = super::GROUP_LANES.min(mp - g);
+        let xg = xp.add(g * k);
         for c in c0..c1 {
             let mut xv = [I::zero(); G];
             for v in 0..G {
-                xv[v] = I::load(xp.add(c * mp + g + v * I::LANES));
+                xv[v] = I::load(xg.add(c * width + v * I::LANES));
             }
             for b in 0..B {
                 let wb = I::splat((*wp.add((j + b) * k + c)).f32());
