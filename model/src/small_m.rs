@@ -7,8 +7,9 @@
 //! in L1 while every row block of `x` passes over it, so W streams from memory once, with
 //! 16-lane accumulators the compiler turns into AVX-512 (or AVX2) FMAs; bf16 weights are widened
 //! to f32 in registers and accumulated in f32 (half the bytes of f32 weights, the same sums).
-//! On AVX2, f32 products of 9 rows and more (a frame pass) take a broadcast form instead: `x`
-//! packed transposed, each weight broadcast against 16 of its rows (`vector::broadcast_rows`).
+//! On AVX2, products of 9 rows and more in f32, 16 in bf16 (a frame pass's 30 either way) take a
+//! broadcast form instead: `x` packed transposed, each weight broadcast against 16 of its rows
+//! (`vector::broadcast_rows`).
 //! Where the CPU has AMX, bf16 products go to the tile unit instead (`crate::amx`), at any row
 //! count; elsewhere bf16 products beyond the kernel's rows (the prefill's) run on candle's f32
 //! gemm over widened copies (`widened_linear`), which beat its bf16 gemm.
@@ -39,7 +40,12 @@ pub fn set_enabled(on: bool) {
 /// (AVX2): on a quiet Zen 3 a frame pass's 30 rows ran x1.25 faster there than in the dot form
 /// and 16 rows x1.4-1.6 (`uniworld bench --matmul`; under heavy contention the two tied); at 8
 /// rows and below (an action pass's 3) the 8-row vectors would be mostly padding.
-pub const BROADCAST_MIN_ROWS: usize = 9;
+pub const BROADCAST_MIN_ROWS_F32: usize = 9;
+
+/// The same for bf16 weights, whose broadcasts cost an integer op more (`Weight::fma8`): on a
+/// Zen 3, 16 and 30 rows ran x1.09-1.2 faster than in the dot form, 9 rows x0.8, 24 about tied
+/// (alternating builds, best of 16, weights rotated).
+pub const BROADCAST_MIN_ROWS_BF16: usize = 16;
 
 /// Process-wide switch for the broadcast form, for benchmarking it against the dot form.
 static BROADCAST: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
@@ -327,9 +333,11 @@ impl CustomOp3 for SmallM {
 
 /// A weight element: widened to f32 (and, on x86_64, 16 or 8 of them loaded as f32 lanes).
 pub trait Weight: Copy + Send + Sync {
-    /// Whether the broadcast form pays for this type: it widens one scalar per broadcast, so
-    /// bf16 ran slower there than in the dot form, which widens 8 or 16 at a time.
-    const BROADCASTS: bool;
+    /// Rows from which the broadcast form pays for this type (`BROADCAST_MIN_ROWS_*`).
+    const BROADCAST_MIN_ROWS: usize;
+    /// Whether `fma8` reads the element before the weight too (then the slice's first weight
+    /// is widened alone).
+    const READS_BEFORE: bool;
     fn f32(self) -> f32;
     #[cfg(target_arch = "x86_64")]
     /// # Safety
@@ -339,9 +347,17 @@ pub trait Weight: Copy + Send + Sync {
     /// # Safety
     /// 8 elements must be readable at `p`, and the CPU must have AVX2.
     unsafe fn load8(p: *const Self) -> std::arch::x86_64::__m256;
+    #[cfg(target_arch = "x86_64")]
+    /// `acc[v] += w · x[v]` for the weight `w` at `p`, broadcast (with `READS_BEFORE`, read
+    /// with the element before it: `p - 1` must be readable).
+    ///
+    /// # Safety
+    /// As above, and the CPU must have AVX2 and FMA.
+    unsafe fn fma8<const G: usize>(p: *const Self, x: &[std::arch::x86_64::__m256; G], acc: &mut [std::arch::x86_64::__m256; G]);
 }
 impl Weight for f32 {
-    const BROADCASTS: bool = true;
+    const BROADCAST_MIN_ROWS: usize = BROADCAST_MIN_ROWS_F32;
+    const READS_BEFORE: bool = false;
     #[inline(always)]
     fn f32(self) -> f32 {
         self
@@ -358,9 +374,20 @@ impl Weight for f32 {
     unsafe fn load8(p: *const f32) -> std::arch::x86_64::__m256 {
         std::arch::x86_64::_mm256_loadu_ps(p)
     }
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn fma8<const G: usize>(p: *const f32, x: &[std::arch::x86_64::__m256; G], acc: &mut [std::arch::x86_64::__m256; G]) {
+        use std::arch::x86_64::*;
+        let w = _mm256_broadcast_ss(&*p);
+        for v in 0..G {
+            acc[v] = _mm256_fmadd_ps(w, x[v], acc[v]);
+        }
+    }
 }
 impl Weight for bf16 {
-    const BROADCASTS: bool = false;
+    const BROADCAST_MIN_ROWS: usize = BROADCAST_MIN_ROWS_BF16;
+    const READS_BEFORE: bool = true;
     /// bf16 is the top half of an f32.
     #[inline(always)]
     fn f32(self) -> f32 {
@@ -379,6 +406,26 @@ impl Weight for bf16 {
     unsafe fn load8(p: *const bf16) -> std::arch::x86_64::__m256 {
         use std::arch::x86_64::*;
         _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(_mm_loadu_si128(p as *const __m128i))))
+    }
+    /// One 32-bit broadcast of the pair the weight ends (little-endian: the weight in the top
+    /// half, where a bf16 sits in an f32), the other half masked off: one load and one integer
+    /// op, where widening a scalar took four. The mask, not a shift of the pair the weight
+    /// starts, which ran x0.92 as fast on a Zen 3 (its shifts likely share the FMA pipes). In asm, with its FMAs,
+    /// as the compiler otherwise turns broadcast-then-mask into scalar ops and spills the
+    /// accumulators.
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn fma8<const G: usize>(p: *const bf16, x: &[std::arch::x86_64::__m256; G], acc: &mut [std::arch::x86_64::__m256; G]) {
+        use std::arch::asm;
+        let m = std::arch::x86_64::_mm256_set1_epi32(0xffff_0000u32 as i32);
+        match G {
+            1 => asm!("vpbroadcastd {t}, dword ptr [{p} - 2]", "vpand {t}, {t}, {m}", "vfmadd231ps {a0}, {t}, {x0}",
+                p = in(reg) p, m = in(ymm_reg) m, t = out(ymm_reg) _, a0 = inout(ymm_reg) acc[0], x0 = in(ymm_reg) x[0], options(pure, readonly, nostack, preserves_flags)),
+            2 => asm!("vpbroadcastd {t}, dword ptr [{p} - 2]", "vpand {t}, {t}, {m}", "vfmadd231ps {a0}, {t}, {x0}", "vfmadd231ps {a1}, {t}, {x1}",
+                p = in(reg) p, m = in(ymm_reg) m, t = out(ymm_reg) _, a0 = inout(ymm_reg) acc[0], a1 = inout(ymm_reg) acc[1], x0 = in(ymm_reg) x[0], x1 = in(ymm_reg) x[1], options(pure, readonly, nostack, preserves_flags)),
+            _ => unreachable!("panels are 1 or 2 vectors wide"),
+        }
     }
 }
 
@@ -504,24 +551,24 @@ fn kernel_for<W: Weight>(isa: Option<crate::simd::VectorIsa>, form: Form) -> Ker
     }
 }
 
-/// Whether a product of `rows` rows with weights whose type has `weight_broadcasts` takes the
-/// broadcast form here (switched on, enough rows, and the CPU's widest ISA is AVX2).
-fn takes_broadcast(rows: usize, weight_broadcasts: bool) -> bool {
-    weight_broadcasts && rows >= BROADCAST_MIN_ROWS && BROADCAST.load(std::sync::atomic::Ordering::Relaxed) && crate::simd::vector_isas().first() == Some(&crate::simd::VectorIsa::Avx2)
+/// Whether a product of `rows` rows of weights of type `W` takes the broadcast form here
+/// (switched on, enough rows for `W`, and the CPU's widest ISA is AVX2).
+fn takes_broadcast<W: Weight>(rows: usize) -> bool {
+    rows >= W::BROADCAST_MIN_ROWS && BROADCAST.load(std::sync::atomic::Ordering::Relaxed) && crate::simd::vector_isas().first() == Some(&crate::simd::VectorIsa::Avx2)
 }
 
 /// Whether the kernel takes `rows` rows of `dtype` weights in its broadcast form (for reports).
 pub fn broadcast_form_for(rows: usize, dtype: DType) -> bool {
     match dtype {
-        DType::F32 => takes_broadcast(rows, <f32 as Weight>::BROADCASTS),
-        DType::BF16 => takes_broadcast(rows, <bf16 as Weight>::BROADCASTS),
+        DType::F32 => takes_broadcast::<f32>(rows),
+        DType::BF16 => takes_broadcast::<bf16>(rows),
         _ => false,
     }
 }
 
 /// The widest kernel this CPU runs, in the form that pays at `m` rows.
 fn select_kernel<W: Weight>(m: usize) -> Kernel<W> {
-    let form = if takes_broadcast(m, W::BROADCASTS) { Form::Broadcast } else { Form::Dot };
+    let form = if takes_broadcast::<W>(m) { Form::Broadcast } else { Form::Dot };
     kernel_for(crate::simd::vector_isas().first().copied(), form)
 }
 
@@ -722,6 +769,8 @@ mod vector {
         /// cache by the second group. Measured on a Zen 3 at 30 rows: 512 ≥ 256 > 128, and the
         /// tile loop outermost (`x`'s tile in L1 across strips) was no better.
         const KC: usize;
+        /// `acc[v] += w · x[v]` for the weight at `p` broadcast (`Weight::fma8`).
+        unsafe fn fma_w<W: Weight, const G: usize>(p: *const W, x: &[Self::V; G], acc: &mut [Self::V; G]);
     }
 
     /// Vectors of packed `x` per panel.
@@ -730,6 +779,10 @@ mod vector {
     impl Panels for Avx2 {
         const ROWS_W: usize = 6;
         const KC: usize = 512;
+        #[inline(always)]
+        unsafe fn fma_w<W: Weight, const G: usize>(p: *const W, x: &[Self::V; G], acc: &mut [Self::V; G]) {
+            W::fma8(p, x, acc)
+        }
     }
 
     /// # Safety
@@ -812,21 +865,41 @@ mod vector {
         // The group's (k, width) block of the group-major packing (`pack_transposed`).
         let width = super::GROUP_LANES.min(mp - g);
         let xg = xp.add(g * k);
-        for c in c0..c1 {
-            let mut xv = [I::zero(); G];
-            for v in 0..G {
-                xv[v] = I::load(xg.add(c * width + v * I::LANES));
-            }
-            for b in 0..B {
-                let wb = I::splat((*wp.add((j + b) * k + c)).f32());
-                for v in 0..G {
-                    acc[b][v] = I::fmadd(wb, xv[v], acc[b][v]);
-                }
-            }
+        // A bf16 weight is read with the one before it (`Weight::fma8`), so the slice's
+        // first weight, in the first column of the first strip, is widened alone.
+        let starts_slice = W::READS_BEFORE && j == 0 && c0 == 0;
+        let wc = |c: usize| wp.add(j * k + c);
+        if starts_slice {
+            panel_column::<I, W, B, G, true>(xg, wc(0), k, &mut acc);
+        }
+        for c in c0 + starts_slice as usize..c1 {
+            panel_column::<I, W, B, G, false>(xg.add(c * width), wc(c), k, &mut acc);
         }
         for b in 0..B {
             for v in 0..G {
                 I::store(yp.add((j + b) * mp + g + v * I::LANES), acc[b][v]);
+            }
+        }
+    }
+
+    /// One column of a panel: `G` vectors of packed `x` at `xc`, times each of the `B` rows'
+    /// weights (row `b`'s at `wc + b * k`), broadcast (`WIDEN_ALONE`: widened as a scalar, not
+    /// read as a pair), added to the accumulators.
+    #[inline(always)]
+    unsafe fn panel_column<I: Panels, W: Weight, const B: usize, const G: usize, const WIDEN_ALONE: bool>(xc: *const f32, wc: *const W, k: usize, acc: &mut [[I::V; G]; B]) {
+        let mut xv = [I::zero(); G];
+        for v in 0..G {
+            xv[v] = I::load(xc.add(v * I::LANES));
+        }
+        for b in 0..B {
+            let p = wc.add(b * k);
+            if WIDEN_ALONE {
+                let wb = I::splat((*p).f32());
+                for v in 0..G {
+                    acc[b][v] = I::fmadd(wb, xv[v], acc[b][v]);
+                }
+            } else {
+                I::fma_w(p, &xv, &mut acc[b]);
             }
         }
     }
@@ -897,11 +970,12 @@ mod tests {
     }
 
     #[test]
-    fn the_broadcast_form_is_taken_for_f32_from_its_row_count_and_applies_the_epilogue() {
-        assert_eq!(select_kernel::<f32>(BROADCAST_MIN_ROWS - 1).packed_lanes, None);
-        assert_eq!(select_kernel::<bf16>(30).packed_lanes, None, "bf16 keeps the dot form");
+    fn the_broadcast_form_is_taken_from_its_row_count_per_weight_type_and_applies_the_epilogue() {
+        assert_eq!(select_kernel::<f32>(BROADCAST_MIN_ROWS_F32 - 1).packed_lanes, None);
+        assert_eq!(select_kernel::<bf16>(BROADCAST_MIN_ROWS_BF16 - 1).packed_lanes, None);
         let avx2_first = crate::simd::vector_isas().first() == Some(&crate::simd::VectorIsa::Avx2);
-        assert_eq!(select_kernel::<f32>(30).packed_lanes.is_some(), avx2_first);
+        assert_eq!(select_kernel::<f32>(BROADCAST_MIN_ROWS_F32).packed_lanes.is_some(), avx2_first);
+        assert_eq!(select_kernel::<bf16>(BROADCAST_MIN_ROWS_BF16).packed_lanes.is_some(), avx2_first);
         // Bias and gelu on the padded transposed output: the rows past m are dropped.
         let (m, k, n) = (30, 64, 24);
         let (x, w, bias) = (values(m * k, 2), values(n * k, 4), values(n, 6));
