@@ -294,16 +294,16 @@ impl SmallM {
         };
         let epi = Epilogue { bias: bias.as_deref(), gelu: self.gelu };
         let out = match (xs, ws) {
-            (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(matmul_t_slices(&x[x0..x1], &w[w0..w1], m, k, n, &epi)),
+            (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(matmul_t_slices::<f32, f32>(&x[x0..x1], &w[w0..w1], m, k, n, &epi)),
             (CpuStorage::BF16(x), CpuStorage::BF16(w)) if crate::amx::available() && crate::amx::supports(k) => {
                 let (x, w) = (&x[x0..x1], &w[w0..w1]);
                 // W's rows past the last whole tile go through the vector kernel.
-                let tail = |rest: &[bf16], epi: &Epilogue| matmul_t_slices(&x.iter().map(|v| v.to_f32()).collect::<Vec<_>>(), rest, m, k, rest.len() / k, epi);
+                let tail = |rest: &[bf16], epi: &Epilogue| matmul_t_slices::<bf16, f32>(&x.iter().map(|v| v.to_f32()).collect::<Vec<_>>(), rest, m, k, rest.len() / k, epi);
                 CpuStorage::BF16(crate::amx::matmul_t(x, w, m, k, n, &epi, tail))
             }
             (CpuStorage::BF16(x), CpuStorage::BF16(w)) => {
                 let xf: Vec<f32> = x[x0..x1].iter().map(|v| v.to_f32()).collect();
-                CpuStorage::BF16(matmul_t_slices(&xf, &w[w0..w1], m, k, n, &epi).into_iter().map(bf16::from_f32).collect())
+                CpuStorage::BF16(matmul_t_slices::<bf16, bf16>(&xf, &w[w0..w1], m, k, n, &epi))
             }
             _ => candle_core::bail!("small-m matmul: unsupported dtypes {:?} x {:?}", xs.dtype(), ws.dtype()),
         };
@@ -409,9 +409,9 @@ impl Weight for bf16 {
     }
     /// One 32-bit broadcast of the pair the weight ends (little-endian: the weight in the top
     /// half, where a bf16 sits in an f32), the other half masked off: one load and one integer
-    /// op, where widening a scalar took four. The mask, not a shift of the pair the weight
-    /// starts, which ran x0.92 as fast on a Zen 3 (its shifts likely share the FMA pipes). In asm, with its FMAs,
-    /// as the compiler otherwise turns broadcast-then-mask into scalar ops and spills the
+    /// op, where widening a scalar took four. A mask, as a shift of the pair the weight starts
+    /// ran x0.92 as fast on a Zen 3 (its shifts likely share the FMA pipes). In asm, with its
+    /// FMAs, as the compiler otherwise turns broadcast-then-mask into scalar ops and spills the
     /// accumulators.
     #[cfg(target_arch = "x86_64")]
     #[inline]
@@ -429,12 +429,32 @@ impl Weight for bf16 {
     }
 }
 
+/// An output element: f32, or bf16 rounded once from the f32 sum.
+pub trait Output: Copy + Send + Sync {
+    const ZERO: Self;
+    fn from_f32(v: f32) -> Self;
+}
+impl Output for f32 {
+    const ZERO: f32 = 0.0;
+    #[inline(always)]
+    fn from_f32(v: f32) -> f32 {
+        v
+    }
+}
+impl Output for bf16 {
+    const ZERO: bf16 = bf16::ZERO;
+    #[inline(always)]
+    fn from_f32(v: f32) -> bf16 {
+        bf16::from_f32(v)
+    }
+}
+
 /// `y (m, n) = epi(x (m, k) · w (n, k)ᵀ)`, rows of `w` split across rayon's threads.
-pub fn matmul_t_slices<W: Weight>(x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<f32> {
+pub fn matmul_t_slices<W: Weight, O: Output>(x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<O> {
     matmul_t_with(select_kernel::<W>(m), x, w, m, k, n, epi)
 }
 
-fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<f32> {
+fn matmul_t_with<W: Weight, O: Output>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: usize, n: usize, epi: &Epilogue) -> Vec<O> {
     assert_eq!(x.len(), m * k, "x is not (m, k)");
     assert_eq!(w.len(), n * k, "w is not (n, k)");
     let packed;
@@ -446,8 +466,10 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
         }
         None => (x, m),
     };
-    // Transposed output (n, mp): each task owns whole rows of it.
+    // Transposed output (n, mp): each task owns whole rows of it, that is columns of `y`.
     let mut yt = vec![0f32; n * mp];
+    let mut y = vec![O::ZERO; m * n];
+    let columns = Columns { y: y.as_mut_ptr(), n };
     let threads = rayon::current_num_threads().max(1);
     let rows_per_task = (n.div_ceil(threads * 4)).next_multiple_of(TASK_ROWS).max(TASK_ROWS);
     yt.par_chunks_mut(rows_per_task * mp).enumerate().for_each(|(t, chunk)| {
@@ -456,10 +478,13 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
         // (`kernel_for` of one of `vector_isas`); the slices' lengths are checked inside.
         unsafe { (kernel.run)(xk, mp, k, &w[n0 * k..(n0 + chunk.len() / mp) * k], chunk) };
         // In the task, so the gelu's tanh runs on every thread and a vector at a time, not
-        // one scalar tanh at a time on the caller.
+        // one scalar tanh at a time on the caller; so does the transpose into `y`, from the
+        // chunk while it is in cache.
         epi.apply_to_columns(n0, chunk, mp);
+        // SAFETY: the tasks' chunks are disjoint rows of `yt`, so they write disjoint columns.
+        unsafe { columns.write(n0, chunk, mp, m) };
     });
-    transpose_rows(&yt, n, mp, m)
+    y
 }
 
 /// Columns per block of the output transpose: the block's rows of `yt` (64 x up to 32 f32,
@@ -467,18 +492,34 @@ fn matmul_t_with<W: Weight>(kernel: Kernel<W>, x: &[f32], w: &[W], m: usize, k: 
 /// time wrote one value per cache line of `y` (at 8192 outputs, 32 KiB apart).
 const TRANSPOSE_BLOCK: usize = 64;
 
-/// `y (m, n)` from `yt (n, mp)`'s first `m` lanes, a block of columns at a time.
-fn transpose_rows(yt: &[f32], n: usize, mp: usize, m: usize) -> Vec<f32> {
-    let mut y = vec![0f32; m * n];
-    for j0 in (0..n).step_by(TRANSPOSE_BLOCK) {
-        let j1 = (j0 + TRANSPOSE_BLOCK).min(n);
-        for (i, out) in y.chunks_exact_mut(n).enumerate() {
-            for (o, row) in out[j0..j1].iter_mut().zip(yt[j0 * mp..j1 * mp].chunks_exact(mp)) {
-                *o = row[i];
+/// `y (m, n)`, written a range of columns per task.
+struct Columns<O> {
+    y: *mut O,
+    n: usize,
+}
+
+// SAFETY: each task writes only its own columns (`write`'s contract).
+unsafe impl<O: Send> Sync for Columns<O> {}
+
+impl<O: Output> Columns<O> {
+    /// Columns `j0..j0 + rows` of `y` from `yt`'s rows (`mp` long, the first `m` lanes), a
+    /// block of columns at a time.
+    ///
+    /// # Safety
+    /// `y` holds `m * n` values, `j0 + rows <= n`, and no other thread touches these columns.
+    unsafe fn write(&self, j0: usize, yt: &[f32], mp: usize, m: usize) {
+        let rows = yt.len() / mp;
+        assert!(j0 + rows <= self.n);
+        for b0 in (0..rows).step_by(TRANSPOSE_BLOCK) {
+            let block = &yt[b0 * mp..(b0 + TRANSPOSE_BLOCK).min(rows) * mp];
+            for i in 0..m {
+                let out = self.y.add(i * self.n + j0 + b0);
+                for (r, row) in block.chunks_exact(mp).enumerate() {
+                    *out.add(r) = O::from_f32(row[i]);
+                }
             }
         }
     }
-    y
 }
 
 /// Lanes of packed `x` per group: the broadcast form's `GROUP` vectors of 8 f32.
@@ -488,17 +529,17 @@ const GROUP_LANES: usize = 16;
 /// `w = min(GROUP_LANES, mp - g)`) as a `(k, w)` block at `g * k`, so that a panel walks one
 /// contiguous stream (a group's tile is 32 KiB at K tiles of 512) where the `(k, mp)` layout
 /// had it read every other cache line of the whole tile.
+/// A group per task: at a frame pass's 30 rows, one per thread.
 fn pack_transposed(x: &[f32], m: usize, k: usize, mp: usize) -> Vec<f32> {
     let mut xt = vec![0f32; k * mp];
-    for g in (0..mp).step_by(GROUP_LANES) {
-        let width = GROUP_LANES.min(mp - g);
-        let block = &mut xt[g * k..(g + width) * k];
+    xt.par_chunks_mut(GROUP_LANES * k).enumerate().for_each(|(gi, block)| {
+        let (g, width) = (gi * GROUP_LANES, block.len() / k);
         for (i, row) in x.chunks_exact(k).enumerate().skip(g).take(width.min(m.saturating_sub(g))) {
             for (c, v) in row.iter().enumerate() {
                 block[c * width + i - g] = *v;
             }
         }
-    }
+    });
     xt
 }
 
@@ -935,7 +976,7 @@ mod tests {
             // variants too), and the portable loops.
             let kernels = || crate::simd::vector_isas().iter().map(|&i| Some(i)).chain([None]).flat_map(|isa| [(isa, Form::Dot), (isa, Form::Broadcast)]);
             for (isa, form) in kernels() {
-                for (a, b) in matmul_t_with(kernel_for(isa, form), &x, &w, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                for (a, b) in matmul_t_with::<_, f32>(kernel_for(isa, form), &x, &w, m, k, n, &Epilogue::NONE).iter().zip(&want) {
                     assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {form:?} ({m},{k},{n}): {a} vs {b}");
                 }
             }
@@ -943,7 +984,7 @@ mod tests {
             let wr: Vec<f32> = wb.iter().map(|v| v.to_f32()).collect();
             let want = reference(&x, &wr, m, k, n);
             for (isa, form) in kernels() {
-                for (a, b) in matmul_t_with(kernel_for(isa, form), &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                for (a, b) in matmul_t_with::<_, f32>(kernel_for(isa, form), &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
                     assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {form:?} bf16 ({m},{k},{n}): {a} vs {b}");
                 }
             }
@@ -981,7 +1022,7 @@ mod tests {
         let (x, w, bias) = (values(m * k, 2), values(n * k, 4), values(n, 6));
         let epi = Epilogue { bias: Some(&bias), gelu: true };
         let plain = reference(&x, &w, m, k, n);
-        let got = matmul_t_with(kernel_for(crate::simd::vector_isas().first().copied(), Form::Broadcast), &x, &w, m, k, n, &epi);
+        let got = matmul_t_with::<_, f32>(kernel_for(crate::simd::vector_isas().first().copied(), Form::Broadcast), &x, &w, m, k, n, &epi);
         for (idx, (a, b)) in got.iter().zip(&plain).enumerate() {
             let want = epi.apply(idx % n, *b);
             assert!((a - want).abs() <= 1e-4 * (1.0 + want.abs()), "({}, {}): {a} vs {want}", idx / n, idx % n);
