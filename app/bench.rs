@@ -103,7 +103,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         }
         if kernel_ab {
             // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
-            // limit), with the dot form only (f32 on AVX2), with candle's attention instead of
+            // limit), with the dot form only (on AVX2), with candle's attention instead of
             // the fused kernel, with the lm_head over the whole vocabulary, with the scalar gelu,
             // then on candle alone.
             let on = Kernels { small_m: true, broadcast: true, amx: true, attention: true, gelu: true, widen: true, code_logits: true };
