@@ -984,9 +984,13 @@ mod tests {
             let wr: Vec<f32> = wb.iter().map(|v| v.to_f32()).collect();
             let want = reference(&x, &wr, m, k, n);
             for (isa, form) in kernels() {
-                for (a, b) in matmul_t_with::<_, f32>(kernel_for(isa, form), &x, &wb, m, k, n, &Epilogue::NONE).iter().zip(&want) {
+                let wide = matmul_t_with::<_, f32>(kernel_for(isa, form), &x, &wb, m, k, n, &Epilogue::NONE);
+                for (a, b) in wide.iter().zip(&want) {
                     assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {form:?} bf16 ({m},{k},{n}): {a} vs {b}");
                 }
+                // bf16 outputs, rounded in the tasks: each the f32 sum's rounding, in its place.
+                let narrow = matmul_t_with::<_, bf16>(kernel_for(isa, form), &x, &wb, m, k, n, &Epilogue::NONE);
+                assert!(narrow.iter().zip(&wide).all(|(a, b)| *a == bf16::from_f32(*b)), "{isa:?} {form:?} bf16 output ({m},{k},{n})");
             }
         }
     }
