@@ -240,7 +240,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 // bf16 beyond the kernel's rows: candle's f32 gemm over widened copies.
                 let widened = small_m::widens(&x, &w)?;
                 let wide = if widened { Some(best(&|| Ok(small_m::widened_linear(&x, &w, None, false)?))?) } else { None };
-                let used = match small_m::matmul_t(&x, &w)?.is_some() {
+                let used = match small_m::takes(&x, &w)? {
                     true if tiles.is_some() => "amx",
                     true => "small-m",
                     false if widened => "f32-gemm (widened)",
@@ -365,7 +365,7 @@ fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
     let a = candle_core::Tensor::randn(0f32, 1.0, (m, k), &dev)?.to_dtype(dtype)?;
     let w = candle_core::Tensor::randn(0f32, 1.0, (n, k), &dev)?.to_dtype(dtype)?;
     let wt = w.t()?.contiguous()?;
-    let (kernel, widened) = (small_m::matmul_t(&a, &w)?.is_some(), small_m::widens(&a, &w)?);
+    let (kernel, widened) = (small_m::takes(&a, &w)?, small_m::widens(&a, &w)?);
     let mut best = 0f64;
     let mut time = |f: &dyn Fn() -> Result<candle_core::Tensor>| -> Result<()> {
         let t = Instant::now();

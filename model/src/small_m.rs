@@ -142,6 +142,11 @@ pub fn widens(x: &Tensor, w: &Tensor) -> Result<bool> {
     Ok(route(x, w)? == Route::Widened)
 }
 
+/// Whether `Linear` takes `x · Wᵀ` through the kernel (or AMX) here (for reports and tests).
+pub fn takes(x: &Tensor, w: &Tensor) -> Result<bool> {
+    kernel_applies(x, w)
+}
+
 impl Linear {
     /// Output columns `cols` of `forward(x)`. Where the kernel takes the product, only those
     /// rows of W are read and multiplied (a frame pass needs the 8192 image-code logits of the
@@ -194,15 +199,6 @@ fn kernel_applies(x: &Tensor, w: &Tensor) -> Result<bool> {
         && w.is_contiguous()
         && w.rank() == 2
         && w.dim(1)? == k)
-}
-
-/// `x · Wᵀ` over the last dimension of `x` through the kernel, or `None` where it does not
-/// apply (see `kernel_applies`).
-pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Option<Tensor>> {
-    match kernel_applies(x, w)? {
-        true => apply(x, w, None, false).map(Some),
-        false => Ok(None),
-    }
 }
 
 /// The kernel whatever the row count (for benchmarking where the thresholds lie); errors where
@@ -1043,7 +1039,7 @@ mod tests {
         for rows in [1usize, 3, SMALL_M_MAX_F32 + 1] {
             let x = Tensor::from_vec(values(2 * rows * k, 9), (2, rows, k), &dev).unwrap();
             let want = candle_nn::Linear::new(w.clone(), Some(b.clone())).forward(&x).unwrap();
-            assert_eq!(matmul_t(&x, &w).unwrap().is_some(), kernel_is_fast() && 2 * rows <= SMALL_M_MAX_F32, "rows {rows}");
+            assert_eq!(takes(&x, &w).unwrap(), kernel_is_fast() && 2 * rows <= SMALL_M_MAX_F32, "rows {rows}");
             let diff = (lin.forward(&x).unwrap() - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-3, "rows {rows}: {diff}");
             // gelu fused into the output = candle's gelu of the output.
@@ -1058,7 +1054,7 @@ mod tests {
         for rows in [1usize, 30, 100] {
             let x = Tensor::from_vec(values(rows * k, 11), (1, rows, k), &dev).unwrap().to_dtype(DType::BF16).unwrap();
             let want = candle_nn::Linear::new(wb.clone(), Some(bb.clone())).forward(&x).unwrap().to_dtype(DType::F32).unwrap();
-            let uses = matmul_t(&x, &wb).unwrap().is_some();
+            let uses = takes(&x, &wb).unwrap();
             assert_eq!(uses, kernel_is_fast() && (rows <= SMALL_M_MAX_BF16 || crate::amx::available()), "bf16 rows {rows}");
             let got = lin.forward(&x).unwrap().to_dtype(DType::F32).unwrap();
             let scale = want.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
@@ -1066,7 +1062,7 @@ mod tests {
             assert!(diff <= 1e-2 * scale, "bf16 rows {rows}: {diff} (scale {scale})");
         }
         let small = w.narrow(0, 0, n / 2).unwrap();
-        assert!(matmul_t(&Tensor::zeros((3, k), DType::F32, &dev).unwrap(), &small).unwrap().is_none(), "a small weight stays on candle's gemm");
+        assert!(!takes(&Tensor::zeros((3, k), DType::F32, &dev).unwrap(), &small).unwrap(), "a small weight stays on candle's gemm");
     }
 
     #[test]
