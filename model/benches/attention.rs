@@ -2,7 +2,7 @@
 //! candle's matmul-softmax-matmul path, timed one after the other in this run:
 //! the prefill (1521 queries, each seeing a prefix of the keys as the omni-attention mask
 //! allows), a frame pass (30 queries over a 1755-token cache) and an action pass (3 queries).
-//! Run: cargo bench -p uniworld-model --bench attention [-- --reps N]
+//! Run: cargo bench -p uniworld-model --bench attention [-- --reps N] [--only prefill|frame|action]
 
 use candle_core::{Device, Tensor};
 use std::time::Instant;
@@ -10,9 +10,15 @@ use uniworld_model::attention::fused_attention;
 
 const HEADS: usize = 32;
 const HEAD_DIM: usize = 64;
+/// Layers' caches timed in turn: 4 x 29 MB at the frame pass's shape, past a 32 MiB L3.
+const LAYERS: usize = 4;
 
 fn main() -> candle_core::Result<()> {
-    let reps = std::env::args().skip_while(|a| a != "--reps").nth(1).and_then(|r| r.parse().ok()).unwrap_or(5);
+    let arg = |name: &str| std::env::args().skip_while(|a| a != name).nth(1);
+    let reps = arg("--reps").and_then(|r| r.parse().ok()).unwrap_or(5);
+    // One shape alone, for a profiler.
+    let only = arg("--only");
+    let runs = |label: &str| only.as_deref().is_none_or(|o| label.starts_with(o));
     if !uniworld_model::attention::available() {
         println!("fused attention: no AVX-512F or AVX2+FMA on this CPU, nothing to time");
         return Ok(());
@@ -23,9 +29,15 @@ fn main() -> candle_core::Result<()> {
     let prefill = 1521;
     let limits: Vec<u32> = (0..prefill).map(|i| ((i / 30 + 1) * 30).min(prefill) as u32).collect();
     let visible: usize = limits.iter().map(|&n| n as usize).sum();
-    time("prefill", prefill, prefill, Some(&limits), visible, reps)?;
-    time("frame pass", 30, 1755, None, 30 * 1755, reps)?;
-    time("action pass", 3, 1755, None, 3 * 1755, reps)?;
+    if runs("prefill") {
+        time("prefill", prefill, prefill, Some(&limits), visible, reps)?;
+    }
+    if runs("frame pass") {
+        time("frame pass", 30, 1755, None, 30 * 1755, reps)?;
+    }
+    if runs("action pass") {
+        time("action pass", 3, 1755, None, 3 * 1755, reps)?;
+    }
     Ok(())
 }
 
@@ -33,10 +45,17 @@ fn main() -> candle_core::Result<()> {
 /// count (2 products of head_dim per pair and head) counts.
 fn time(label: &str, t: usize, len: usize, limits: Option<&[u32]>, visible: usize, reps: usize) -> candle_core::Result<()> {
     let dev = Device::Cpu;
-    let q = Tensor::randn(0f32, 1.0, (1, HEADS, t, HEAD_DIM), &dev)?;
-    // K and V as the cache holds them: a prefix of a longer buffer.
-    let k = Tensor::randn(0f32, 1.0, (1, HEADS, len + 64, HEAD_DIM), &dev)?.narrow(2, 0, len)?;
-    let v = Tensor::randn(0f32, 1.0, (1, HEADS, len + 64, HEAD_DIM), &dev)?.narrow(2, 0, len)?;
+    // K and V as the cache holds them: a prefix of a longer buffer. Several layers' worth, one
+    // per repetition in turn, so that (as in a rollout, whose cache is hundreds of MB) no
+    // repetition finds the last one's keys and values in L3.
+    let layers = (0..LAYERS)
+        .map(|_| {
+            let q = Tensor::randn(0f32, 1.0, (1, HEADS, t, HEAD_DIM), &dev)?;
+            let k = Tensor::randn(0f32, 1.0, (1, HEADS, len + 64, HEAD_DIM), &dev)?.narrow(2, 0, len)?;
+            let v = Tensor::randn(0f32, 1.0, (1, HEADS, len + 64, HEAD_DIM), &dev)?.narrow(2, 0, len)?;
+            Ok((q, k, v))
+        })
+        .collect::<candle_core::Result<Vec<_>>>()?;
     let scale = 1.0 / (HEAD_DIM as f32).sqrt();
     let mask = match limits {
         Some(l) => {
@@ -45,17 +64,17 @@ fn time(label: &str, t: usize, len: usize, limits: Option<&[u32]>, visible: usiz
         }
         None => None,
     };
-    let best = |f: &dyn Fn() -> candle_core::Result<Tensor>| -> candle_core::Result<f64> {
+    let best = |f: &dyn Fn(&Tensor, &Tensor, &Tensor) -> candle_core::Result<Tensor>| -> candle_core::Result<f64> {
         let mut best = f64::INFINITY;
-        for _ in 0..reps {
+        for (q, k, v) in layers.iter().cycle().take(reps.max(LAYERS)) {
             let s = Instant::now();
-            std::hint::black_box(f()?);
+            std::hint::black_box(f(q, k, v)?);
             best = best.min(s.elapsed().as_secs_f64());
         }
         Ok(best)
     };
-    let fused = best(&|| Ok(fused_attention(&q, &k, &v, scale, limits)?.expect("the fused kernel applies")))?;
-    let candle = best(&|| {
+    let fused = best(&|q, k, v| Ok(fused_attention(&q, &k, &v, scale, limits)?.expect("the fused kernel applies")))?;
+    let candle = best(&|q, k, v| {
         let s = (q.matmul(&k.t()?)? * scale as f64)?;
         let s = match &mask {
             Some(m) => s.broadcast_add(m)?,

@@ -151,24 +151,26 @@ mod vector {
 
     /// The kernel's blocking per ISA, sized to its register file.
     pub trait Blocking: Isa {
-        /// Keys per score block: `KB` x (query vectors) accumulators (at most 4).
-        const KB: usize;
+        /// Score accumulators, keys x query vectors: a block takes `ACC / QV` keys (at most 8),
+        /// so that a group of few queries (the action pass's 3) still runs `ACC` independent
+        /// FMA chains rather than waiting on the latency of a few.
+        const ACC: usize;
         /// Queries per output block (at most 6), times up to `PV` vectors of channels: the
         /// block's accumulators. Each pass over the keys reads their values' channels once for
         /// `QO` queries, so `QO` sets how often V (a few hundred KiB per head, from L2) is read.
         const QO: usize;
         const PV: usize;
     }
-    /// 4 keys x 2 query vectors; 6 queries x 4 vectors of a 64-wide head.
+    /// 8 accumulators (4 keys x 2 query vectors); 6 queries x 4 vectors of a 64-wide head.
     impl Blocking for Avx512 {
-        const KB: usize = 4;
+        const ACC: usize = 8;
         const QO: usize = 6;
         const PV: usize = 4;
     }
-    /// 2 keys x 4 query vectors (8 + 4 + 1 of 16 ymm); 6 queries x 2 vectors (16 channels) of
-    /// a head, with the 2 value vectors and one broadcast (15 ymm).
+    /// 8 accumulators (2 keys x 4 query vectors: 8 + 4 + 1 of 16 ymm); 6 queries x 2 vectors
+    /// (16 channels) of a head, with the 2 value vectors and one broadcast (15 ymm).
     impl Blocking for Avx2 {
-        const KB: usize = 2;
+        const ACC: usize = 8;
         const QO: usize = 6;
         const PV: usize = 2;
     }
@@ -217,7 +219,8 @@ mod vector {
     unsafe fn head_for<I: Blocking, const QV: usize>(hd: &Head, scores: &mut Vec<f32>, out: &mut [f32]) {
         let (t, len, d) = (hd.t, hd.len, hd.d);
         let lanes = QV * I::LANES;
-        assert!(t <= lanes && lanes <= GROUP && d <= 64 && I::KB <= 4 && I::QO <= 6);
+        let kb = (I::ACC / QV).clamp(1, 8);
+        assert!(t <= lanes && lanes <= GROUP && d <= 64 && I::QO <= 6);
         // qt[c][i] = q[i][c] · scale, zero for padding queries.
         let mut qt = [0f32; 64 * GROUP];
         for i in 0..t {
@@ -242,25 +245,19 @@ mod vector {
         scores.clear();
         scores.resize(seen * lanes, 0.0);
         let s = scores.as_mut_ptr();
-        let mut j = 0;
-        while j < seen {
-            let n = (seen - j).min(I::KB);
-            let mut acc = [[I::zero(); QV]; 4];
-            for c in 0..d {
-                let qv: [I::V; QV] = std::array::from_fn(|v| I::load(qt.as_ptr().add(c * lanes + v * I::LANES)));
-                for (u, a) in acc.iter_mut().enumerate().take(n) {
-                    let kc = I::splat(*hd.k.get_unchecked((j + u) * hd.k_stride + c));
-                    for v in 0..QV {
-                        a[v] = I::fmadd(qv[v], kc, a[v]);
-                    }
-                }
+        // Whole blocks of `kb` keys, then the last few one at a time.
+        let whole = seen - seen % kb;
+        let block = ScoreBlock { qt: &qt, lanes, scores: s };
+        for j in (0..whole).step_by(kb) {
+            match kb {
+                8 => score_block::<I, QV, 8>(hd, &block, j),
+                4 => score_block::<I, QV, 4>(hd, &block, j),
+                2 => score_block::<I, QV, 2>(hd, &block, j),
+                _ => score_block::<I, QV, 1>(hd, &block, j),
             }
-            for (u, a) in acc.iter().enumerate().take(n) {
-                for (v, av) in a.iter().enumerate() {
-                    I::store(s.add((j + u) * lanes + v * I::LANES), *av);
-                }
-            }
-            j += n;
+        }
+        for j in whole..seen {
+            score_block::<I, QV, 1>(hd, &block, j);
         }
         // Softmax numerators down the key axis, each lane one query.
         let mut mx = [neg_inf; QV];
@@ -287,6 +284,37 @@ mod vector {
             2 => weighted_values::<I, 2>(hd, scores, seen, lanes, &inv_sum, out),
             3 => weighted_values::<I, 3>(hd, scores, seen, lanes, &inv_sum, out),
             _ => weighted_values::<I, 4>(hd, scores, seen, lanes, &inv_sum, out),
+        }
+    }
+
+    /// The transposed, scaled queries (`lanes` per channel) and where the scores go.
+    struct ScoreBlock<'a> {
+        qt: &'a [f32],
+        lanes: usize,
+        scores: *mut f32,
+    }
+
+    /// Scores of keys `j..j + N` against the group's `QV` query vectors: `N * QV` accumulators,
+    /// each a chain of `d` FMAs.
+    #[inline(always)]
+    unsafe fn score_block<I: Blocking, const QV: usize, const N: usize>(hd: &Head, b: &ScoreBlock, j: usize) {
+        let (qt, lanes) = (b.qt.as_ptr(), b.lanes);
+        // Row starts computed once per block, not `(j + u) * stride` at every load.
+        let rows: [*const f32; N] = std::array::from_fn(|u| hd.k.as_ptr().add((j + u) * hd.k_stride));
+        let mut acc = [[I::zero(); QV]; N];
+        for c in 0..hd.d {
+            let qv: [I::V; QV] = std::array::from_fn(|v| I::load(qt.add(c * lanes + v * I::LANES)));
+            for (u, a) in acc.iter_mut().enumerate() {
+                let kc = I::splat(*rows[u].add(c));
+                for v in 0..QV {
+                    a[v] = I::fmadd(qv[v], kc, a[v]);
+                }
+            }
+        }
+        for (u, a) in acc.iter().enumerate() {
+            for (v, av) in a.iter().enumerate() {
+                I::store(b.scores.add((j + u) * lanes + v * I::LANES), *av);
+            }
         }
     }
 
@@ -404,7 +432,7 @@ mod tests {
     }
 
     fn matches_candle_on(isa: VectorIsa) {
-        for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16)] {
+        for &(b, h, t, len, d) in &[(1, 2, 1, 1, 16), (2, 3, 3, 15, 32), (1, 4, 7, 16, 48), (1, 2, 30, 17, 64), (2, 2, 9, 100, 64), (1, 32, 30, 1755, 64), (1, 3, 6, 257, 32), (1, 2, 40, 33, 64), (1, 1, 64, 50, 16), (1, 2, 20, 45, 32)] {
             let q = values((b, h, t, d), 1);
             // K and V as the KV cache returns them: the first `len` rows of a longer buffer.
             let k = values((b, h, len + 5, d), 2).narrow(2, 0, len).unwrap();
