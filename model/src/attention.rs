@@ -86,6 +86,12 @@ struct FusedAttention {
     limits: Option<Vec<u32>>,
 }
 
+thread_local! {
+    /// Each thread's score buffer, kept across heads, layers and passes (at most 32 queries x
+    /// the cache's length: ~225 KiB at the released model's 1755 tokens).
+    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// Where head (b, h) of a (B, H, L, D) layout starts, and its row stride.
 fn head_view(l: &Layout, b: usize, h: usize) -> (usize, usize) {
     let s = l.stride();
@@ -105,7 +111,7 @@ impl CustomOp3 for FusedAttention {
         let len = kl.shape().dims()[2];
         let q = &q[ql.start_offset()..];
         let mut out = vec![0f32; b * h * t * d];
-        out.par_chunks_mut(t * d).enumerate().for_each_init(Vec::new, |scores, (bh, o)| {
+        out.par_chunks_mut(t * d).enumerate().for_each(|(bh, o)| {
             let (bi, hi) = (bh / h, bh % h);
             let (k0, ks) = head_view(kl, bi, hi);
             let (v0, vs) = head_view(vl, bi, hi);
@@ -114,9 +120,7 @@ impl CustomOp3 for FusedAttention {
             // {16, 32, 48, 64}; every index is within the (t, d) query block and the (len, d)
             // strided key/value views.
             #[cfg(target_arch = "x86_64")]
-            unsafe {
-                vector::head(self.isa, &head, scores, o)
-            };
+            SCORES.with_borrow_mut(|scores| unsafe { vector::head(self.isa, &head, scores, o) });
         });
         Ok((CpuStorage::F32(out), Shape::from((b, h, t, d))))
     }
@@ -242,8 +246,11 @@ mod vector {
             Some(lim) => I::keep_before(j as i32, lim[v], x, neg_inf),
             None => x,
         };
-        scores.clear();
-        scores.resize(seen * lanes, 0.0);
+        // Grown, never cleared: the score pass writes every (key, lane) before it is read, and
+        // zeroing 225 KiB per head of a frame pass cost ~1 % of the step (`memset`, profiled).
+        if scores.len() < seen * lanes {
+            scores.resize(seen * lanes, 0.0);
+        }
         let s = scores.as_mut_ptr();
         // Whole blocks of `kb` keys, then the last few one at a time.
         let whole = seen - seen % kb;
