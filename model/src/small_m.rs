@@ -462,9 +462,16 @@ fn matmul_t_with<W: Weight, O: Output>(kernel: Kernel<W>, x: &[f32], w: &[W], m:
         }
         None => (x, m),
     };
-    // Transposed output (n, mp): each task owns whole rows of it, that is columns of `y`.
-    let mut yt = vec![0f32; n * mp];
-    let mut y = vec![O::ZERO; m * n];
+    // Transposed output (n, mp): each task owns whole rows of it, that is columns of `y`. The
+    // kernels write every element before reading it, so neither buffer is zeroed first (at a
+    // frame pass, ~4.5 MB a layer that `memset` spent ~1 % of the step on): `yt` is this
+    // thread's scratch, reused across calls, and `y` is filled in its spare capacity.
+    let mut scratch = YT.with(|yt| yt.try_borrow_mut().map(|mut v| std::mem::take(&mut *v)).ok()).unwrap_or_default();
+    if scratch.len() < n * mp {
+        scratch.resize(n * mp, 0.0);
+    }
+    let yt = &mut scratch[..n * mp];
+    let mut y: Vec<O> = Vec::with_capacity(m * n);
     let columns = Columns { y: y.as_mut_ptr(), n };
     let threads = rayon::current_num_threads().max(1);
     let rows_per_task = (n.div_ceil(threads * 4)).next_multiple_of(TASK_ROWS).max(TASK_ROWS);
@@ -480,7 +487,22 @@ fn matmul_t_with<W: Weight, O: Output>(kernel: Kernel<W>, x: &[f32], w: &[W], m:
         // SAFETY: the tasks' chunks are disjoint rows of `yt`, so they write disjoint columns.
         unsafe { columns.write(n0, chunk, mp, m) };
     });
+    // SAFETY: the tasks' chunks cover all n rows of `yt`, and each wrote all m rows of its
+    // columns of `y` into the capacity reserved above.
+    unsafe { y.set_len(m * n) };
+    YT.with(|yt| {
+        if let Ok(mut v) = yt.try_borrow_mut() {
+            *v = scratch;
+        }
+    });
     y
+}
+
+thread_local! {
+    /// The calling thread's transposed-output scratch for `matmul_t_with`, kept between calls
+    /// (its largest: a frame pass's fc1, 8192 x 32 f32, 1 MiB). Taken out while in use, so a
+    /// call nested on this thread (rayon may run another task while it waits) gets a fresh one.
+    static YT: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Columns per block of the output transpose: the block's rows of `yt` (64 x up to 32 f32,
@@ -893,10 +915,14 @@ mod vector {
         let Panel { j, k, c0, c1, g, mp } = p;
         assert!(c1 <= k && k * mp <= xt.len() && (j + B) * k <= w.len() && g + G * I::LANES <= mp && G * I::LANES <= super::GROUP_LANES);
         let (xp, wp) = (xt.as_ptr(), w.as_ptr());
+        // The first tile starts the sums (`yt` is not zeroed); later ones add to what the
+        // earlier tiles left in `yt`.
         let mut acc = [[I::zero(); G]; B];
-        for b in 0..B {
-            for v in 0..G {
-                acc[b][v] = I::load(yp.add((j + b) * mp + g + v * I::LANES));
+        if c0 > 0 {
+            for b in 0..B {
+                for v in 0..G {
+                    acc[b][v] = I::load(yp.add((j + b) * mp + g + v * I::LANES));
+                }
             }
         }
         // The group's (k, width) block of the group-major packing (`pack_transposed`).
