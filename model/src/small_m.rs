@@ -427,18 +427,15 @@ impl Weight for bf16 {
 
 /// An output element: f32, or bf16 rounded once from the f32 sum.
 pub trait Output: Copy + Send + Sync {
-    const ZERO: Self;
     fn from_f32(v: f32) -> Self;
 }
 impl Output for f32 {
-    const ZERO: f32 = 0.0;
     #[inline(always)]
     fn from_f32(v: f32) -> f32 {
         v
     }
 }
 impl Output for bf16 {
-    const ZERO: bf16 = bf16::ZERO;
     #[inline(always)]
     fn from_f32(v: f32) -> bf16 {
         bf16::from_f32(v)
