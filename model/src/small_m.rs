@@ -463,7 +463,7 @@ fn matmul_t_with<W: Weight, O: Output>(kernel: Kernel<W>, x: &[f32], w: &[W], m:
     // kernels write every element before reading it, so neither buffer is zeroed first (at a
     // frame pass, ~4.5 MB a layer that `memset` spent ~1 % of the step on): `yt` is this
     // thread's scratch, reused across calls, and `y` is filled in its spare capacity.
-    let mut scratch = YT.with(|yt| yt.try_borrow_mut().map(|mut v| std::mem::take(&mut *v)).ok()).unwrap_or_default();
+    let mut scratch = YT.take();
     if scratch.len() < n * mp {
         scratch.resize(n * mp, 0.0);
     }
@@ -487,11 +487,7 @@ fn matmul_t_with<W: Weight, O: Output>(kernel: Kernel<W>, x: &[f32], w: &[W], m:
     // SAFETY: the tasks' chunks cover all n rows of `yt`, and each wrote all m rows of its
     // columns of `y` into the capacity reserved above.
     unsafe { y.set_len(m * n) };
-    YT.with(|yt| {
-        if let Ok(mut v) = yt.try_borrow_mut() {
-            *v = scratch;
-        }
-    });
+    YT.set(scratch);
     y
 }
 
