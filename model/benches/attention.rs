@@ -73,7 +73,7 @@ fn time(label: &str, t: usize, len: usize, limits: Option<&[u32]>, visible: usiz
         }
         Ok(best)
     };
-    let fused = best(&|q, k, v| Ok(fused_attention(&q, &k, &v, scale, limits)?.expect("the fused kernel applies")))?;
+    let fused = best(&|q, k, v| Ok(fused_attention(q, k, v, scale, limits)?.expect("the fused kernel applies")))?;
     let candle = best(&|q, k, v| {
         let s = (q.matmul(&k.t()?)? * scale as f64)?;
         let s = match &mask {
