@@ -29,7 +29,8 @@ fn score_prints_every_subscore_and_rejects_bad_trajectories() {
     // uncomfortable).
     let still = d.join("still.json");
     std::fs::write(&still, serde_json::json!({ "waypoints": vec![[0.0, 0.0, 0.0]; 8] }).to_string()).unwrap();
-    let w: serde_json::Value = serde_json::from_str(&stdout_of(&["score", "--scene", s, "--trajectory", still.to_str().unwrap(), "--json"])).unwrap();
+    let w: serde_json::Value =
+        serde_json::from_str(&stdout_of(&["score", "--scene", s, "--trajectory", still.to_str().unwrap(), "--json"])).unwrap();
     let g = |j: &serde_json::Value, k: &str| j[k].as_f64().unwrap();
     assert!(g(&w, "ep") < g(&v, "ep") && g(&w, "pdms") < g(&v, "pdms") && g(&w, "comfort") == 0.0, "{w} vs expert {v}");
     let text = stdout_of(&["score", "--scene", s, "--expert"]);
@@ -76,14 +77,17 @@ fn sharded_eval_merges_into_the_unsharded_table() {
 
 #[test]
 fn unweighted_frame_decode_reads_the_loss_weights_of_the_stage_that_trained_frames() {
-    use uniworld::pipeline::{frame_decode, FrameDecodeArg};
+    use uniworld_model::pipeline::load::{frame_decode, FrameDecodeChoice as FrameDecodeArg};
     use uniworld_model::vla::rollout::FrameDecode;
     let dir = tempfile::tempdir().unwrap();
     let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/small-nodepth.safetensors");
     assert_eq!(frame_decode(FrameDecodeArg::Argmax, Some(&shipped)).unwrap(), FrameDecode::Argmax);
     assert_eq!(frame_decode(FrameDecodeArg::Unweighted, Some(&shipped)).unwrap(), FrameDecode::Unweighted { alpha: 1.0, beta: 0.4 });
     // No card (e.g. a released checkpoint): the training defaults.
-    assert_eq!(frame_decode(FrameDecodeArg::Unweighted, Some(&dir.path().join("none.safetensors"))).unwrap(), FrameDecode::Unweighted { alpha: 1.0, beta: 0.4 });
+    assert_eq!(
+        frame_decode(FrameDecodeArg::Unweighted, Some(&dir.path().join("none.safetensors"))).unwrap(),
+        FrameDecode::Unweighted { alpha: 1.0, beta: 0.4 }
+    );
     // A refit card (0 steps) over a joint stage trained with other weights: the joint stage's.
     let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(shipped.with_extension("card.json")).unwrap()).unwrap();
     let mut edited = card.clone();
@@ -117,7 +121,17 @@ fn eval_with_i3d_weights_reports_fvd_on_400_features_and_names_a_bad_file() {
     candle_core::safetensors::save(&t, &weights).unwrap();
     let ckpt = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/small-nodepth.safetensors");
     let json = d.join("r.json");
-    let table = stdout_of(&["eval", "--seeds", "1000..1001", "--checkpoint", ckpt.to_str().unwrap(), "--i3d", weights.to_str().unwrap(), "--json", json.to_str().unwrap()]);
+    let table = stdout_of(&[
+        "eval",
+        "--seeds",
+        "1000..1001",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--i3d",
+        weights.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
     assert!(table.contains("FVD (I3D logits") && table.contains("i3d.safetensors"), "{table}");
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let feats = &r["methods"][0]["scenes"][0]["features"];
@@ -138,12 +152,36 @@ fn checkpoints_with_one_file_name_get_their_own_rows() {
     let other = dir.path().join("small-nodepth.safetensors");
     std::fs::copy(&shipped, &other).unwrap();
     let json = dir.path().join("r.json");
-    stdout_of(&["eval", "--seeds", "1000..1001", "--checkpoint", shipped.to_str().unwrap(), "--checkpoint", other.to_str().unwrap(), "--json", json.to_str().unwrap()]);
+    stdout_of(&[
+        "eval",
+        "--seeds",
+        "1000..1001",
+        "--checkpoint",
+        shipped.to_str().unwrap(),
+        "--checkpoint",
+        other.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    let rows: Vec<(&str, usize)> = r["methods"].as_array().unwrap().iter().map(|m| (m["name"].as_str().unwrap(), m["scenes"].as_array().unwrap().len())).collect();
+    let rows: Vec<(&str, usize)> =
+        r["methods"].as_array().unwrap().iter().map(|m| (m["name"].as_str().unwrap(), m["scenes"].as_array().unwrap().len())).collect();
     let model_rows: Vec<&(&str, usize)> = rows.iter().filter(|(n, _)| n.contains("small-nodepth")).collect();
     assert_eq!(model_rows.len(), 2, "{rows:?}");
     assert!(model_rows.iter().all(|(_, scenes)| *scenes == 1), "{rows:?}");
-    let o = uniworld().args(["eval", "--seeds", "1000..1001", "--checkpoint", shipped.to_str().unwrap(), "--checkpoint", shipped.to_str().unwrap()]).output().unwrap();
+    let o = uniworld()
+        .args(["eval", "--seeds", "1000..1001", "--checkpoint", shipped.to_str().unwrap(), "--checkpoint", shipped.to_str().unwrap()])
+        .output()
+        .unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("given twice"));
+}
+
+#[test]
+fn parity_checks_the_scorer_against_navsims_fixtures_from_the_cli() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/pdm");
+    let o = uniworld().arg("parity").arg(&dir).output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && out.contains("4 fixtures passed"), "{out}{}", String::from_utf8_lossy(&o.stderr));
+    let o = uniworld().arg("parity").arg(&dir).args(["--only", "comfort"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("1 fixtures passed"));
 }

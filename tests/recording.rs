@@ -59,7 +59,12 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
     // The size it reports is the finished file's: the stream was closed (footer written)
     // before the rename, not after.
     let said = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
-    let kib: f64 = said.split(" steps, ").nth(1).and_then(|r| r.split(" KiB").next()).and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("no size in `{said}`"));
+    let kib: f64 = said
+        .split(" steps, ")
+        .nth(1)
+        .and_then(|r| r.split(" KiB").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no size in `{said}`"));
     let on_disk = std::fs::metadata(&out).unwrap().len() as f64 / 1024.0;
     assert!((kib - on_disk).abs() < 0.1, "reported {kib} KiB, the file has {on_disk:.1} KiB");
     let e = read_back(&out);
@@ -103,10 +108,15 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
     assert_eq!(sizes("/prediction/frame"), [(224, 128)]);
     assert_eq!(sizes("/prediction/ground_truth"), [(224, 128)]);
     assert_eq!(sizes("/prediction/codes"), [(7 * 24, 4 * 24)], "4x7 code grid, 24 px cells");
-    for p in ["checkpoint", "checkpoint_sha256", "config", "seed", "scheme", "depth_mode", "uniworld_version", "rerun_version", "tokenizer"] {
+    for p in ["checkpoint", "checkpoint_sha256", "config", "seed", "scheme", "depth_mode", "uniworld_version", "rerun_version", "tokenizer"]
+    {
         assert!(e.contains_key(&format!("/__properties/{p}")), "missing property {p}");
     }
-    assert!(e["/camera/dynamic/depth"].components.iter().any(|c| c.contains("DepthMeter") || c.contains("meter")), "depth carries its meter: {:?}", e["/camera/dynamic/depth"].components);
+    assert!(
+        e["/camera/dynamic/depth"].components.iter().any(|c| c.contains("DepthMeter") || c.contains("meter")),
+        "depth carries its meter: {:?}",
+        e["/camera/dynamic/depth"].components
+    );
 }
 
 #[test]
@@ -125,7 +135,15 @@ fn compare_records_both_branches_under_sibling_roots_with_divergence() {
     }
     assert_eq!(e["/compare/waypoint_distance"].steps.iter().copied().collect::<Vec<_>>(), (1..=8).collect::<Vec<_>>());
     assert!(e.contains_key("/compare/codes_differ"));
-    let stray: Vec<&String> = e.keys().filter(|k| !k.starts_with("/depth_paper/") && !k.starts_with("/depth_off/") && !k.starts_with("/compare/") && !k.starts_with("/__properties")).collect();
+    let stray: Vec<&String> = e
+        .keys()
+        .filter(|k| {
+            !k.starts_with("/depth_paper/")
+                && !k.starts_with("/depth_off/")
+                && !k.starts_with("/compare/")
+                && !k.starts_with("/__properties")
+        })
+        .collect();
     assert!(stray.is_empty(), "every entity lives under a branch root or compare/: {stray:?}");
     // Identical branches are refused.
     let o = uniworld().args(["compare", "--b-depth", "auto", "--out"]).arg(dir.path().join("same.rrd")).output().unwrap();
@@ -148,7 +166,10 @@ fn ctrl_c_mid_rollout_still_leaves_a_valid_recording() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("int.rrd");
     // The MagVIT tokenizer makes pairs slow enough to interrupt one in the middle.
-    let mut child = Watched::spawn(uniworld().args(["step", "--tokenizer", "random", "--out"]).arg(&out).stdin(Stdio::piped()).stdout(Stdio::piped()), CHILD_LIMIT);
+    let mut child = Watched::spawn(
+        uniworld().args(["step", "--tokenizer", "random", "--out"]).arg(&out).stdin(Stdio::piped()).stdout(Stdio::piped()),
+        CHILD_LIMIT,
+    );
     let mut lines = child.stdout_lines();
     let first = lines.next_line().expect("a first line");
     assert!(first.starts_with("step 1/8"), "{first}");
@@ -169,7 +190,10 @@ fn serve_binds_localhost_prints_the_url_and_keeps_serving_until_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("live.rrd");
     let port = 19000 + (std::process::id() % 1000) as u16;
-    let mut child = Watched::spawn(uniworld().args(["demo", "--serve", "--port", &port.to_string(), "--out"]).arg(&out).stderr(Stdio::piped()).stdout(Stdio::null()), CHILD_LIMIT);
+    let mut child = Watched::spawn(
+        uniworld().args(["demo", "--serve", "--port", &port.to_string(), "--out"]).arg(&out).stderr(Stdio::piped()).stdout(Stdio::null()),
+        CHILD_LIMIT,
+    );
     let mut err = child.stderr_lines();
     err.until("still serving");
     let text = err.seen.join("\n");
@@ -191,7 +215,12 @@ fn same_seed_gives_the_same_rollout() {
         let o = uniworld().args(["step", "--seed", "5", "--out"]).arg(&out).stdin(std::process::Stdio::null()).output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         // Keep the model's numbers (waypoints, L2, PSNR, codes), not the timings.
-        String::from_utf8(o.stdout).unwrap().lines().filter(|l| l.starts_with("step")).map(|l| l.split("frame ").next().unwrap().to_string()).collect::<Vec<_>>()
+        String::from_utf8(o.stdout)
+            .unwrap()
+            .lines()
+            .filter(|l| l.starts_with("step"))
+            .map(|l| l.split("frame ").next().unwrap().to_string())
+            .collect::<Vec<_>>()
     };
     let (a, b) = (run("a.rrd"), run("b.rrd"));
     assert_eq!(a.len(), 8, "stdin closed: runs to the end");
@@ -203,7 +232,9 @@ fn fails_without_partial(args: &[&str], dir: &Path, expect_in_stderr: &str) {
     assert!(!o.status.success(), "{args:?} should fail");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains(expect_in_stderr), "{args:?}: stderr `{err}` lacks `{expect_in_stderr}`");
-    let leftovers: Vec<_> = std::fs::read_dir(dir).map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.to_string_lossy().ends_with(".partial")).collect()).unwrap_or_default();
+    let leftovers: Vec<_> = std::fs::read_dir(dir)
+        .map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.to_string_lossy().ends_with(".partial")).collect())
+        .unwrap_or_default();
     assert!(leftovers.is_empty(), "partial files left: {leftovers:?}");
 }
 
@@ -243,7 +274,22 @@ fn compare_steps_two_schemes_side_by_side_aligned_in_time() {
     let dir = tempfile::tempdir().unwrap();
     let b = dir.path().join("tenhz.safetensors");
     let o = uniworld()
-        .args(["train", "--preset", "tiny", "--scheme", "B", "--steps", "1", "--warmup", "1", "--train-seeds", "0..2", "--val-seeds", "1000..1001", "--out"])
+        .args([
+            "train",
+            "--preset",
+            "tiny",
+            "--scheme",
+            "B",
+            "--steps",
+            "1",
+            "--warmup",
+            "1",
+            "--train-seeds",
+            "0..2",
+            "--val-seeds",
+            "1000..1001",
+            "--out",
+        ])
         .arg(&b)
         .output()
         .unwrap();
@@ -254,7 +300,13 @@ fn compare_steps_two_schemes_side_by_side_aligned_in_time() {
     let listing = String::from_utf8_lossy(&o.stdout);
     assert!(listing.contains("laid out in scheme B") && listing.contains("matches preset `tiny`"), "{listing}");
     let out = dir.path().join("schemes.rrd");
-    let o = uniworld().args(["compare", "--preset", "tiny", "--checkpoint", "random", "--b-checkpoint"]).arg(&b).arg("--out").arg(&out).output().unwrap();
+    let o = uniworld()
+        .args(["compare", "--preset", "tiny", "--checkpoint", "random", "--b-checkpoint"])
+        .arg(&b)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let e = read_back(&out);
     let steps = |p: &str| e.get(p).map(|x| x.steps.iter().copied().collect::<Vec<_>>()).unwrap_or_default();

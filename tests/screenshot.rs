@@ -21,7 +21,14 @@ fn demo_screenshot_in_the_headless_viewer_is_not_blank() {
     assert!(Command::new(env!("CARGO_BIN_EXE_uniworld")).args(["demo", "--out"]).arg(&rrd).status().unwrap().success());
     let port = (29000 + std::process::id() % 1000).to_string();
     // A viewer that never exits must fail the test, not stall the run.
-    let st = Watched::spawn(Command::new("rerun").args(["--headless", "--bind", "127.0.0.1", "--port", &port, "--window-size", "1600x900", "--screenshot-to"]).arg(&png).arg(&rrd), Duration::from_secs(600)).wait();
+    let st = Watched::spawn(
+        Command::new("rerun")
+            .args(["--headless", "--bind", "127.0.0.1", "--port", &port, "--window-size", "1600x900", "--screenshot-to"])
+            .arg(&png)
+            .arg(&rrd),
+        Duration::from_secs(600),
+    )
+    .wait();
     assert!(st.success());
     let img = image::open(&png).expect("screenshot decodes").into_rgb8();
     let (w, h) = img.dimensions();

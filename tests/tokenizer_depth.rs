@@ -4,16 +4,20 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use std::process::Command;
-use uniworld::codec::{DecodeContext, FrameCodec, TokenizerChoice};
-use uniworld::pipeline;
 use uniworld_model::depth::DepthMode;
+use uniworld_model::pipeline::codec::{DecodeContext, FrameCodec, TokenizerChoice};
+use uniworld_model::pipeline::{load, prepare as pipeline};
 use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
 use uniworld_model::vla::rollout::RolloutOptions;
 use uniworld_model::vla::Config;
 use uniworld_model::weights;
 
 /// Frames and waypoints of a whole rollout of `scene` in `mode`.
-fn rollout(model: &uniworld_model::vla::UniWorldVla, scene: &uniworld_model::world::Scene, mode: DepthMode) -> (Vec<Vec<u32>>, Vec<[f32; 3]>) {
+fn rollout(
+    model: &uniworld_model::vla::UniWorldVla,
+    scene: &uniworld_model::world::Scene,
+    mode: DepthMode,
+) -> (Vec<Vec<u32>>, Vec<[f32; 3]>) {
     let mut codec = FrameCodec::load(&TokenizerChoice::Placeholder, &model.config, 0, DecodeContext::Causal).unwrap();
     let prep = pipeline::prepare(scene, &model.config, &mut codec, mode).unwrap();
     let mut roll = pipeline::start_rollout(model, &prep, mode, RolloutOptions::default()).unwrap();
@@ -29,7 +33,7 @@ fn rollout(model: &uniworld_model::vla::UniWorldVla, scene: &uniworld_model::wor
 #[test]
 fn upstream_release_depth_equals_no_depth_and_paper_depth_changes_the_rollout() {
     let cfg = Config::small();
-    let (model, _) = pipeline::load(&cfg, None, 5, DType::F32).unwrap();
+    let (model, _) = load::load(&cfg, None, 5, DType::F32).unwrap();
     assert!(model.depth_encoder.is_some(), "small preset builds a depth encoder");
     let scene = uniworld_model::world::generate(2);
     let off = rollout(&model, &scene, DepthMode::Off);
@@ -61,7 +65,8 @@ fn small_tokenizer_tensors() -> std::collections::HashMap<String, Tensor> {
 #[test]
 fn tokenizer_round_trip_shapes_ranges_and_determinism() {
     let cfg = MagvitConfig::small();
-    let tok = CompressiveMagvit::load(&cfg, Parts::Full, VarBuilder::from_tensors(small_tokenizer_tensors(), DType::F32, &Device::Cpu)).unwrap();
+    let tok =
+        CompressiveMagvit::load(&cfg, Parts::Full, VarBuilder::from_tensors(small_tokenizer_tensors(), DType::F32, &Device::Cpu)).unwrap();
     let scene = uniworld_model::world::generate(4);
     let frames: Vec<&image::RgbImage> = scene.frames.iter().map(|f| &f.rgb).collect();
     let dynamic: Vec<image::RgbImage> = (0..scene.frames.len()).map(|i| scene.dynamic_frame(i).rgb).collect();
@@ -77,7 +82,7 @@ fn tokenizer_round_trip_shapes_ranges_and_determinism() {
     assert_ne!(a.prev_1s_dynamic[0], a.current_dynamic);
     let ctx = tok.decode_context(&[a.prev_2s_context.clone(), a.current_context.clone()]).unwrap();
     assert_eq!(ctx.image.dims(), &[2, 3, 256, 448]);
-    let img = tok.decode_dynamic(&[a.current_dynamic.clone()], &ctx.cond_features).unwrap();
+    let img = tok.decode_dynamic(std::slice::from_ref(&a.current_dynamic), &ctx.cond_features).unwrap();
     assert_eq!(img.dims(), &[1, 3, 128, 224]);
     // Wrong sizes and out-of-range codes are refused with what was expected.
     let err = tok.encode_context(&Tensor::zeros((1, 3, 128, 224), DType::F32, &Device::Cpu).unwrap()).unwrap_err().to_string();
@@ -95,7 +100,13 @@ fn tokenizer_files_load_by_preset_and_missing_tensors_are_named() {
     let good = dir.path().join("tok.safetensors");
     candle_core::safetensors::save(&t, &good).unwrap();
     let out = dir.path().join("demo.rrd");
-    let st = Command::new(env!("CARGO_BIN_EXE_uniworld")).args(["demo", "--decode-context", "causal", "--tokenizer"]).arg(&good).arg("--out").arg(&out).status().unwrap();
+    let st = Command::new(env!("CARGO_BIN_EXE_uniworld"))
+        .args(["demo", "--decode-context", "causal", "--tokenizer"])
+        .arg(&good)
+        .arg("--out")
+        .arg(&out)
+        .status()
+        .unwrap();
     assert!(st.success() && out.exists());
     t.remove("dynamic_vq_model.decoder.cross_att_blocks.1.kv_pos_emb");
     let bad = dir.path().join("bad.safetensors");
@@ -118,7 +129,12 @@ fn released_size_tokenizer_encodes_and_decodes_one_frame() {
     assert_eq!(expected.len(), 904, "spec §10.1: 904 tensors");
     let n: usize = expected.iter().map(|e| e.shape.iter().product::<usize>()).sum();
     assert!((n as f64 / 1e6 - 207.81).abs() < 0.01, "{n} elements");
-    let tok = CompressiveMagvit::load(&cfg, Parts::Full, VarBuilder::from_tensors(weights::random_tensors(&expected, 1).unwrap(), DType::F32, &Device::Cpu)).unwrap();
+    let tok = CompressiveMagvit::load(
+        &cfg,
+        Parts::Full,
+        VarBuilder::from_tensors(weights::random_tensors(&expected, 1).unwrap(), DType::F32, &Device::Cpu),
+    )
+    .unwrap();
     let ctx = tok.encode_context(&Tensor::rand(-1f32, 1.0, (2, 3, 256, 448), &Device::Cpu).unwrap()).unwrap();
     assert_eq!(ctx.codes[0].len(), 448);
     let dy = tok.encode_dynamic(&Tensor::rand(-1f32, 1.0, (1, 3, 128, 224), &Device::Cpu).unwrap(), &ctx.cond_features).unwrap();

@@ -2,13 +2,23 @@
 //! checkpoint loads with the strict loader under the upstream key names, and a resumed run
 //! continues from the saved optimizer state.
 
-use uniworld::codec::TokenizerChoice;
-use uniworld::train::{run, TrainSpec};
+use uniworld_model::pipeline::codec::TokenizerChoice;
+use uniworld_model::train::TrainSpec;
+
+fn run(spec: &TrainSpec) -> uniworld_model::error::Result<uniworld_model::train::Card> {
+    uniworld_model::train::vla::run(spec, &uniworld_model::progress::Silent)
+}
 use uniworld_model::train::TrainConfig;
 use uniworld_model::vla::Config;
 
 fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
-    TrainSpec { train_seeds: (0, 2), val_seeds: (1000, 1001), resume, log_every: 5, ..TrainSpec::new(Config::tiny(), TrainConfig { steps, batch: 2, lr: 3e-3, warmup: 5, ..Default::default() }, out.to_path_buf()) }
+    TrainSpec {
+        train_seeds: (0, 2),
+        val_seeds: (1000, 1001),
+        resume,
+        log_every: 5,
+        ..TrainSpec::new(Config::tiny(), TrainConfig { steps, batch: 2, lr: 3e-3, warmup: 5, ..Default::default() }, out.to_path_buf())
+    }
 }
 
 #[test]
@@ -20,7 +30,8 @@ fn tiny_training_lowers_the_loss_saves_a_loadable_checkpoint_and_resumes() {
     assert!(last < 0.6 * first, "loss {first} -> {last}");
     assert!(card.curve.windows(2).filter(|w| w[1].loss < w[0].loss).count() >= card.curve.len() / 2, "mostly decreasing: {:?}", card.curve);
     // The strict loader (key names and shapes of the preset) reads it back.
-    let model = uniworld_model::vla::checkpoint::load_model(&out, &Config::tiny(), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
+    let model =
+        uniworld_model::vla::checkpoint::load_model(&out, &Config::tiny(), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
     assert!(model.depth_encoder.is_none());
     let resumed = run(&spec(&out, 40, true)).unwrap();
     assert_eq!(resumed.steps_done, 40);
@@ -40,7 +51,7 @@ fn init_starts_from_a_trained_checkpoint_and_freezing_needs_depth() {
     assert!(warm < 0.5 * (fresh + trained), "initialised run starts near the trained loss: fresh {fresh}, trained {trained}, init {warm}");
     let mut s = spec(&dir.path().join("c.safetensors"), 2, false);
     s.freeze_backbone = true;
-    let err = run(&s).err().expect("stage 1 without depth is refused").to_string();
+    let err = run(&s).expect_err("stage 1 without depth is refused").to_string();
     assert!(err.contains("--depth"), "{err}");
 }
 
@@ -74,21 +85,27 @@ fn refitting_the_head_lowers_its_training_error_and_the_card_keeps_every_stage()
     // The refit output layer is what the saved checkpoint holds.
     let before = uniworld_model::vla::checkpoint::read_tensors(&trained).unwrap();
     let after = uniworld_model::vla::checkpoint::read_tensors(&dir.path().join("refit.safetensors")).unwrap();
-    let w = |m: &std::collections::HashMap<String, candle_core::Tensor>| m["pred_trajectory.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let w = |m: &std::collections::HashMap<String, candle_core::Tensor>| {
+        m["pred_trajectory.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
     assert_ne!(w(&before), w(&after));
-    assert_eq!(before["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(), after["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(), "only the output layer moves");
+    assert_eq!(
+        before["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        after["pred_act_mlps.0.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        "only the output layer moves"
+    );
 }
 
 #[test]
 fn scheme_examples_target_each_query_time_and_label_every_frame_slot() {
-    use uniworld::codec::{DecodeContext, FrameCodec};
-    use uniworld_model::vla::sequence::Scheme;
+    use uniworld_model::pipeline::codec::{DecodeContext, FrameCodec};
+    use uniworld_model::vla::scheme::Scheme;
     let scene = uniworld_model::world::generate(0);
     let meta = &scene.meta;
     for scheme in [Scheme::E, Scheme::B, Scheme::D] {
         let cfg = Config::tiny().with_scheme(scheme);
         let mut codec = FrameCodec::load(&TokenizerChoice::Placeholder, &cfg, 0, DecodeContext::Causal).unwrap();
-        let (ex, seq, _) = uniworld::train::build_example(&scene, &cfg, &mut codec, false).unwrap();
+        let (ex, seq, _) = uniworld_model::train::build_example(&scene, &cfg, &mut codec, false).unwrap();
         let times: Vec<u32> = cfg.plan().iter().flat_map(|p| p.waypoints.clone()).collect();
         assert_eq!(ex.waypoints.len(), times.len(), "scheme {scheme}: one target per query");
         for (w, &t) in ex.waypoints.iter().zip(&times) {

@@ -6,7 +6,7 @@
 
 use candle_core::{Device, Tensor};
 use std::time::Instant;
-use uniworld_model::attention::fused_attention;
+use uniworld_model::kernels::attention::fused_attention;
 
 const HEADS: usize = 32;
 const HEAD_DIM: usize = 64;
@@ -19,11 +19,15 @@ fn main() -> candle_core::Result<()> {
     // One shape alone, for a profiler.
     let only = arg("--only");
     let runs = |label: &str| only.as_deref().is_none_or(|o| label.starts_with(o));
-    if !uniworld_model::attention::available() {
+    if !uniworld_model::kernels::attention::available() {
         println!("fused attention: no AVX-512F or AVX2+FMA on this CPU, nothing to time");
         return Ok(());
     }
-    println!("fused attention ({} kernel), {HEADS} heads x {HEAD_DIM}, {} threads, best of {reps}", uniworld_model::simd::vector_isas()[0].name(), rayon::current_num_threads());
+    println!(
+        "fused attention ({} kernel), {HEADS} heads x {HEAD_DIM}, {} threads, best of {reps}",
+        uniworld_model::kernels::simd::vector_isas()[0].name(),
+        rayon::current_num_threads()
+    );
     // The prefill's key limits: causal, but each 30-token block (a dynamic frame's slot) sees
     // up to its end, as the omni-attention mask's image blocks do.
     let prefill = 1521;

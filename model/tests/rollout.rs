@@ -4,7 +4,8 @@ use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use uniworld_model::vla::checkpoint::{expected_tensors, load_model, load_model_from, save_safetensors};
 use uniworld_model::vla::rollout::{scored_waypoints, FrameDecode, Rollout, RolloutOptions};
-use uniworld_model::vla::sequence::{Scheme, SequenceBuilder, SequenceInputs};
+use uniworld_model::vla::scheme::Scheme;
+use uniworld_model::vla::sequence::{SequenceBuilder, SequenceInputs};
 use uniworld_model::vla::Config;
 
 fn random_weights(cfg: &Config) -> HashMap<String, Tensor> {
@@ -29,7 +30,18 @@ fn tiny_inputs(cfg: &Config) -> (uniworld_model::vla::sequence::Sequence, Tensor
     let ctx: Vec<u32> = (0..l.context_tokens as u32).map(|i| i % 64).collect();
     let slots: Vec<_> = (0..cfg.plan().len()).map(|i| code(i + 20)).collect();
     let seq = SequenceBuilder::new(cfg.tokens(), l)
-        .build(cfg.scheme, &SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &p1, prev_2s_context: &ctx, prev_2s_dynamic: &p2, current_context: &ctx, frame_slots: &slots })
+        .build(
+            cfg.scheme,
+            &SequenceInputs {
+                system_prompt: &sys,
+                user_prompt: &usr,
+                prev_1s_dynamic: &p1,
+                prev_2s_context: &ctx,
+                prev_2s_dynamic: &p2,
+                current_context: &ctx,
+                frame_slots: &slots,
+            },
+        )
         .unwrap();
     let ids = Tensor::new(seq.ids.as_slice(), &Device::Cpu).unwrap().unsqueeze(0).unwrap();
     let ego = Tensor::new(&[3.0f32, 0.1, 0.2, 0.0, 0.0, 1.0, 0.0, 0.0], &Device::Cpu).unwrap().unsqueeze(0).unwrap();
@@ -37,7 +49,13 @@ fn tiny_inputs(cfg: &Config) -> (uniworld_model::vla::sequence::Sequence, Tensor
 }
 
 /// Every frame-action pair of one rollout.
-fn all_steps(model: &uniworld_model::vla::UniWorldVla, seq: &uniworld_model::vla::sequence::Sequence, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Vec<uniworld_model::vla::rollout::StepOutput> {
+fn all_steps(
+    model: &uniworld_model::vla::UniWorldVla,
+    seq: &uniworld_model::vla::sequence::Sequence,
+    ids: &Tensor,
+    ego: &Tensor,
+    opts: RolloutOptions,
+) -> Vec<uniworld_model::vla::rollout::StepOutput> {
     let mut r = Rollout::prefill(model, seq, ids, ego, opts).unwrap();
     let mut out = vec![];
     while !r.is_done() {
@@ -68,7 +86,11 @@ fn kv_cache_rollout_equals_full_recompute() {
                 assert!((x - y).abs() < 1e-4, "scheme {scheme} step {}: {x} vs {y}", a.step);
             }
         }
-        assert_eq!(cached.last().unwrap().kv_len, seq.len(), "scheme {scheme}: the final KV cache covers the whole sequence (E: 1755 at real size)");
+        assert_eq!(
+            cached.last().unwrap().kv_len,
+            seq.len(),
+            "scheme {scheme}: the final KV cache covers the whole sequence (E: 1755 at real size)"
+        );
         assert_eq!(seq.len(), cfg.sequence_len(), "scheme {scheme}: Config::sequence_len");
         assert_eq!(scored_waypoints(&cfg, &cached)[0].len(), 8, "scheme {scheme}: 8 scored waypoints");
     }
@@ -91,7 +113,11 @@ fn bad_checkpoints_give_clear_errors() {
     let mut missing = good.clone();
     missing.remove("showo.lm_head.bias");
     missing.remove("ego_mlps.0.weight");
-    check("missing.safetensors", &missing, &["missing.safetensors", "missing  showo.lm_head.bias", "missing  ego_mlps.0.weight", "2 problem"]);
+    check(
+        "missing.safetensors",
+        &missing,
+        &["missing.safetensors", "missing  showo.lm_head.bias", "missing  ego_mlps.0.weight", "2 problem"],
+    );
     let mut shape = good.clone();
     shape.insert("pred_trajectory.weight".into(), Tensor::zeros((4, 16), DType::F32, &Device::Cpu).unwrap());
     check("shape.safetensors", &shape, &["pred_trajectory.weight", "expected [3, 16], found [4, 16]"]);
@@ -122,7 +148,10 @@ fn bad_checkpoints_give_clear_errors() {
     let e = load_model(&g, &other, DType::F32, &Device::Cpu).expect_err("config differs").to_string();
     assert!(e.contains("good.safetensors") && e.contains("`ego_in_action_queries`: checkpoint true, preset false"), "{e}");
     let listing = uniworld_model::vla::checkpoint::inspect(&g).unwrap();
-    assert!(listing.contains("records the model config it was trained with (`tiny`)") && listing.contains("matches preset `tiny`"), "{listing}");
+    assert!(
+        listing.contains("records the model config it was trained with (`tiny`)") && listing.contains("matches preset `tiny`"),
+        "{listing}"
+    );
     // Saved without depth, loaded by a preset with depth: a depth-free model, not a mismatch.
     let mut with_depth = cfg.clone();
     with_depth.depth = Config::small().depth;
@@ -146,7 +175,11 @@ fn ego_in_action_queries_adds_the_ego_embedding_to_every_query_only_when_on() {
         let model = load_model_from(w.clone(), "mem".as_ref(), cfg, DType::F32, &Device::Cpu).unwrap();
         let q = model.action_query_embeddings(&ego(v)).unwrap();
         let shift = model.ego_mlp.forward(&ego(v)).unwrap();
-        (q.squeeze(0).unwrap().to_vec2::<f32>().unwrap(), shift.squeeze(0).unwrap().to_vec1::<f32>().unwrap(), model.action_queries.to_vec2::<f32>().unwrap())
+        (
+            q.squeeze(0).unwrap().to_vec2::<f32>().unwrap(),
+            shift.squeeze(0).unwrap().to_vec1::<f32>().unwrap(),
+            model.action_queries.to_vec2::<f32>().unwrap(),
+        )
     };
     let (q, shift, base) = queries(&cfg, 3.0);
     for (k, row) in q.iter().enumerate() {
@@ -196,7 +229,11 @@ fn the_constant_velocity_prior_is_added_to_the_head_and_absent_upstream() {
     }
     cfg.waypoint_prior = uniworld_model::vla::config::WaypointPrior::None;
     assert!(rollout(&cfg).iter().all(|wp| wp == &[0.0; 3]), "no prior: the head alone");
-    assert_eq!(Config::uniworld_vla().waypoint_prior, uniworld_model::vla::config::WaypointPrior::None, "the released model regresses absolute waypoints");
+    assert_eq!(
+        Config::uniworld_vla().waypoint_prior,
+        uniworld_model::vla::config::WaypointPrior::None,
+        "the released model regresses absolute waypoints"
+    );
 }
 
 #[test]

@@ -1,5 +1,6 @@
 //! The synthetic world: determinism, geometry, expert safety, and the scene reader's errors.
 
+use geo::Intersects;
 use std::path::Path;
 use uniworld_model::world::geometry::{point_in_polygon, Pose2};
 use uniworld_model::world::io::{read_scene, write_scene};
@@ -8,7 +9,6 @@ use uniworld_model::world::road::RoadMap;
 use uniworld_model::world::scene::{SyntheticScene, WAYPOINTS};
 use uniworld_model::world::traffic::{box_polygon, ego_dims, ego_polygon};
 use uniworld_model::world::{generate, CameraModel};
-use geo::Intersects;
 
 fn drivable(meta: &uniworld_model::world::SceneMeta, x: f64, y: f64) -> bool {
     meta.map.polygons.iter().filter(|p| p.kind.is_drivable_area()).any(|p| {
@@ -27,7 +27,12 @@ fn expert_stays_on_drivable_area_and_never_touches_an_agent_over_200_scenes() {
         for (i, e) in m.ego_states.iter().enumerate() {
             let pose = e.pose();
             for (k, c) in pose.box_corners(ego_dims::REAR_AXLE_TO_CENTER, ego_dims::LENGTH, ego_dims::WIDTH).iter().enumerate() {
-                assert!(drivable(m, c.0, c.1), "seed {seed}: ego corner {k} off the drivable area at state {i} ({:?}, {:?})", c, m.maneuver);
+                assert!(
+                    drivable(m, c.0, c.1),
+                    "seed {seed}: ego corner {k} off the drivable area at state {i} ({:?}, {:?})",
+                    c,
+                    m.maneuver
+                );
             }
             let ego = ego_polygon(&pose, 0.0);
             for a in &m.agents {
@@ -100,7 +105,13 @@ fn flat_ground_depth_per_row_and_a_box_at_known_distance() {
     assert!(f.depth[10 * 448 + 224].is_infinite(), "sky has no depth");
     // A 2 m tall box whose rear face is 20 m ahead of the camera.
     let cam_x = cam.position[0];
-    let b = SolidBox { center: ego.compose(&Pose2::new(cam_x + 20.0 + 2.0, 0.0, 0.0)), length: 4.0, width: 2.0, height: 2.0, color: [200, 0, 0] };
+    let b = SolidBox {
+        center: ego.compose(&Pose2::new(cam_x + 20.0 + 2.0, 0.0, 0.0)),
+        length: 4.0,
+        width: 2.0,
+        height: 2.0,
+        color: [200, 0, 0],
+    };
     let f = render_frame(&map, &[b], &cam, &ego);
     let got = f.depth[120 * 448 + 224];
     assert!((got - 20.0).abs() < 1e-3, "box face depth {got}");
@@ -118,7 +129,7 @@ fn projected_future_path_lands_on_the_rendered_road() {
         let mut checked = 0;
         for p in &s.meta.future_trajectory {
             let Some((u, v, d)) = cam.project_world_point(&ego, p.x, p.y, 0.0) else { continue };
-            if d < 4.0 || d > 40.0 || u < 0.0 || v < 0.0 || u >= cam.width as f64 || v >= cam.height as f64 {
+            if !(4.0..=40.0).contains(&d) || u < 0.0 || v < 0.0 || u >= cam.width as f64 || v >= cam.height as f64 {
                 continue;
             }
             let idx = v as usize * cam.width as usize + u as usize;

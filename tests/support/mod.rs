@@ -97,7 +97,9 @@ impl Lines {
                 Some(line)
             }
             Err(RecvTimeoutError::Disconnected) => None,
-            Err(RecvTimeoutError::Timeout) => panic!("{} printed no further line before its deadline; so far:\n{}", self.what, self.seen.join("\n")),
+            Err(RecvTimeoutError::Timeout) => {
+                panic!("{} printed no further line before its deadline; so far:\n{}", self.what, self.seen.join("\n"))
+            }
         }
     }
 

@@ -1,59 +1,12 @@
 //! CDE / DDE and their projections to the LLM width (spec §8.2; upstream
 //! `DepthEncoder.prepare_depth_features`, `DepthCompressiveVQ.tokenize_depth`).
 
+use super::common::{normalize, DepthConfig, GeluMlp};
 use super::fusion::DepthCrossAttentionModule;
 use super::residual::ResidualNet;
-use crate::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
+use crate::tokenizer::{CompressiveMagvit, Parts};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
-use serde::{Deserialize, Serialize};
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DepthConfig {
-    /// LLM width W (2048 released; upstream hard-codes it).
-    pub width: usize,
-    /// Fusion attention heads (8 upstream).
-    pub heads: usize,
-    /// The depth tokenizer (`magvit_dual_encoder`), same class as the image tokenizer.
-    pub tokenizer: MagvitConfig,
-}
-
-impl DepthConfig {
-    pub fn released() -> Self {
-        Self { width: 2048, heads: 8, tokenizer: MagvitConfig::released() }
-    }
-    /// CDE channels C = the encoder's last level width (512 released).
-    pub fn cde_channels(&self) -> usize {
-        self.tokenizer.ch * self.tokenizer.encoder_ch_mult.last().copied().unwrap_or(1)
-    }
-    pub fn context_tokens(&self) -> usize {
-        self.tokenizer.context_tokens()
-    }
-    /// DDE tokens per frame: the (C, h, w) feature read as (4C, h/2, w/2).
-    pub fn dynamic_tokens(&self) -> usize {
-        let (h, w) = self.tokenizer.dynamic_latent_grid();
-        (h / 2) * (w / 2)
-    }
-}
-
-/// Linear -> exact GELU -> Linear, keys `0` and `2`.
-#[derive(Debug)]
-pub struct GeluMlp {
-    l0: Linear,
-    l2: Linear,
-}
-
-impl GeluMlp {
-    pub fn load(cin: usize, hidden: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { l0: linear(cin, hidden, vb.pp("0"))?, l2: linear(hidden, cout, vb.pp("2"))? })
-    }
-}
-
-impl Module for GeluMlp {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.l2.forward(&self.l0.forward(x)?.gelu_erf()?)
-    }
-}
+use candle_nn::VarBuilder;
 
 #[derive(Debug)]
 pub struct DepthEncoder {
@@ -94,7 +47,7 @@ impl DepthEncoder {
 
     /// Depth in metres (N, 1, H, W) -> the 3-channel normalised input the encoders see.
     fn encoder_input(depth_m: &Tensor) -> Result<Tensor> {
-        let n = super::normalize(depth_m)?;
+        let n = normalize(depth_m)?;
         Tensor::cat(&[&n, &n, &n], 1)
     }
 

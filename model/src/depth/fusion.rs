@@ -1,13 +1,11 @@
 //! Cross-attention fusion of depth tokens into visual token embeddings (spec §8.4; upstream
 //! `DepthCrossAttentionModule`, `DepthImageCrossAttention`).
 
-use super::encoder::{DepthConfig, GeluMlp};
-use candle_core::{Module, Result, Tensor};
+use super::common::{gather_rows, scatter_rows, DepthConfig, GeluMlp, LN_EPS};
 use crate::nn::{layer_norm, LayerNorm};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use std::ops::Range;
-
-pub const LN_EPS: f64 = 1e-5;
 
 /// x1 = Q + out_proj(MHA(LN_q(Q) Wq, LN_k(D) Wk, LN_v(D) Wv));
 /// x2 = LN_2(x1 + FFN(LN_1(x1))), FFN = Linear(W, 4W) -> GELU -> Linear(4W, W).
@@ -86,31 +84,18 @@ pub struct Fused {
     pub cross_attention_output: Tensor,
 }
 
-/// Gathers the rows of `intervals` from x (B, L, W) into (B, rows, W).
-pub fn gather_rows(x: &Tensor, intervals: &[Range<usize>]) -> Result<Tensor> {
-    let parts: Vec<Tensor> = intervals.iter().map(|r| x.narrow(1, r.start, r.len())).collect::<Result<_>>()?;
-    Tensor::cat(&parts, 1)
-}
-
-/// Writes (B, rows, W) back into the rows of `intervals` of x (B, L, W).
-pub fn scatter_rows(x: &Tensor, intervals: &[Range<usize>], rows: &Tensor) -> Result<Tensor> {
-    let (b, _, w) = x.dims3()?;
-    let mut out = x.clone();
-    let mut at = 0;
-    for r in intervals {
-        out = out.slice_assign(&[0..b, r.clone(), 0..w], &rows.narrow(1, at, r.len())?)?;
-        at += r.len();
-    }
-    Ok(out)
-}
-
 /// Upstream asserts the intervals match the depth frames one to one; we say what differs.
 pub fn check_intervals(intervals: &[Range<usize>], frames: usize, per_frame: usize, what: &str) -> Result<()> {
     if intervals.len() != frames {
         candle_core::bail!("{what} depth fusion: {} intervals in the sequence but {frames} depth frames", intervals.len());
     }
     if let Some(r) = intervals.iter().find(|r| r.len() != per_frame) {
-        candle_core::bail!("{what} depth fusion: interval at {}..{} holds {} tokens, depth frames have {per_frame}", r.start, r.end, r.len());
+        candle_core::bail!(
+            "{what} depth fusion: interval at {}..{} holds {} tokens, depth frames have {per_frame}",
+            r.start,
+            r.end,
+            r.len()
+        );
     }
     Ok(())
 }
@@ -130,7 +115,11 @@ impl DepthCrossAttentionModule {
     pub fn fuse(&self, dynamic: bool, embeddings: &Tensor, intervals: &[Range<usize>], depth_tokens: &Tensor) -> Result<Fused> {
         let (b, f, n, w) = depth_tokens.dims4()?;
         check_intervals(intervals, f, n, if dynamic { "dynamic" } else { "context" })?;
-        let (att, proj) = if dynamic { (&self.dynamic_cross_attention, &self.dynamic_projector) } else { (&self.context_cross_attention, &self.context_projector) };
+        let (att, proj) = if dynamic {
+            (&self.dynamic_cross_attention, &self.dynamic_projector)
+        } else {
+            (&self.context_cross_attention, &self.context_projector)
+        };
         let q = gather_rows(embeddings, intervals)?.reshape((b * f, n, w))?;
         let d = depth_tokens.reshape((b * f, n, w))?;
         let x2 = att.forward(&q, &d)?;

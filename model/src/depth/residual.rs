@@ -2,10 +2,9 @@
 //! `use_residual = 1`): after Phi's final LayerNorm, rows strictly inside each interval become
 //! h' = norm1(h + MLP(e)), e = the embedding fed to Phi at that row.
 
-use super::encoder::GeluMlp;
-use super::fusion::{gather_rows, scatter_rows, LN_EPS};
-use candle_core::{Module, Result, Tensor};
+use super::common::{gather_rows, scatter_rows, GeluMlp, LN_EPS};
 use crate::nn::{layer_norm, LayerNorm};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use std::ops::Range;
 
@@ -29,7 +28,10 @@ pub struct ResidualNet {
 
 impl ResidualNet {
     pub fn load(w: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { context_projector: ResidualMlpBlock::load(w, vb.pp("context_projector"))?, dynamic_projector: ResidualMlpBlock::load(w, vb.pp("dynamic_projector"))? })
+        Ok(Self {
+            context_projector: ResidualMlpBlock::load(w, vb.pp("context_projector"))?,
+            dynamic_projector: ResidualMlpBlock::load(w, vb.pp("dynamic_projector"))?,
+        })
     }
 
     /// Rewrites the interval rows of `hidden` (B, L, W) from `embeddings` (B, L, W).

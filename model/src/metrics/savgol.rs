@@ -28,7 +28,7 @@ pub fn savgol(x: &[f64], window: usize, order: usize, deriv: usize, delta: f64) 
     let n = x.len();
     assert!(window <= n && order < window, "savgol: window {window}, order {order}, {n} samples");
     let half = window / 2;
-    let pos = if window % 2 == 0 { half as f64 - 0.5 } else { half as f64 };
+    let pos = if window.is_multiple_of(2) { half as f64 - 0.5 } else { half as f64 };
     // Interior: dot-product coefficients of the fit evaluated at `pos` within the window.
     let offsets: Vec<f64> = (0..window).map(|m| m as f64 - pos).collect();
     let a = DMatrix::from_fn(order + 1, window, |p, m| offsets[m].powi(p as i32));
@@ -36,7 +36,7 @@ pub fn savgol(x: &[f64], window: usize, order: usize, deriv: usize, delta: f64) 
     rhs[deriv] = (1..=deriv).map(|k| k as f64).product::<f64>() / delta.powi(deriv as i32);
     let coeffs: Vec<f64> = a.svd(true, true).solve(&rhs, 1e-14).map(|c| c.iter().copied().collect()).unwrap_or_else(|_| vec![0.0; window]);
     // scipy's convolve1d puts the even kernel's window at i - half + 1 .. i + half.
-    let start_offset = if window % 2 == 0 { half - 1 } else { half };
+    let start_offset = if window.is_multiple_of(2) { half - 1 } else { half };
     let mut out = vec![0.0; n];
     for (i, o) in out.iter_mut().enumerate() {
         if i >= start_offset && i + window - start_offset <= n {
@@ -70,17 +70,45 @@ mod tests {
     /// Golden values from scipy 1.13.1 (metrics reference §1.11).
     #[test]
     fn matches_scipy_on_the_reference_signal() {
-        let x: Vec<f64> = (0..41).map(|i| {
-            let t = 0.1 * i as f64;
-            (1.3 * t).sin() + 0.2 * t * t
-        }).collect();
+        let x: Vec<f64> = (0..41)
+            .map(|i| {
+                let t = 0.1 * i as f64;
+                (1.3 * t).sin() + 0.2 * t * t
+            })
+            .collect();
         let idx = [0, 1, 3, 4, 5, 20, 36, 37, 39, 40];
         let cases: [((usize, usize, usize), [f64; 10]); 5] = [
-            ((8, 2, 0), [-0.00346697, 0.13417438, 0.39957480, 0.59257848, 0.71597388, 1.29915376, 1.66525051, 1.74288876, 2.10491408, 2.31681016]),
-            ((41, 2, 0), [0.42719868, 0.47836624, 0.57745040, 0.62536701, 0.67219997, 1.24465654, 1.58653202, 1.59868822, 1.61974968, 1.62865494]),
-            ((41, 2, 1), [0.51709379, 0.50625731, 0.48458433, 0.47374785, 0.46291136, 0.30036406, 0.12698028, 0.11614380, 0.09447082, 0.08363434]),
-            ((5, 2, 1), [1.33066708, 1.32749081, 1.31090411, 1.27739573, 1.22502993, -0.30332181, 1.39830355, 1.60548353, 2.01416254, 2.21777925]),
-            ((5, 3, 2), [0.39107806, 0.17965770, -0.23852033, -0.43450221, -0.61640084, -0.46577627, 2.07860308, 2.07148929, 1.98680072, 1.93743434]),
+            (
+                (8, 2, 0),
+                [-0.00346697, 0.13417438, 0.39957480, 0.59257848, 0.71597388, 1.29915376, 1.66525051, 1.74288876, 2.10491408, 2.31681016],
+            ),
+            (
+                (41, 2, 0),
+                [0.42719868, 0.47836624, 0.57745040, 0.62536701, 0.67219997, 1.24465654, 1.58653202, 1.59868822, 1.61974968, 1.62865494],
+            ),
+            (
+                (41, 2, 1),
+                [0.51709379, 0.50625731, 0.48458433, 0.47374785, 0.46291136, 0.30036406, 0.12698028, 0.11614380, 0.09447082, 0.08363434],
+            ),
+            (
+                (5, 2, 1),
+                [1.33066708, 1.32749081, 1.31090411, 1.27739573, 1.22502993, -0.30332181, 1.39830355, 1.60548353, 2.01416254, 2.21777925],
+            ),
+            (
+                (5, 3, 2),
+                [
+                    0.39107806,
+                    0.17965770,
+                    -0.23852033,
+                    -0.43450221,
+                    -0.61640084,
+                    -0.46577627,
+                    2.07860308,
+                    2.07148929,
+                    1.98680072,
+                    1.93743434,
+                ],
+            ),
         ];
         for ((w, p, d), want) in cases {
             let y = savgol(&x, w, p, d, 0.1);

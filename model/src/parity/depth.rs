@@ -4,8 +4,8 @@
 use super::tokenizer::fixture_magvit;
 use super::{get, load_st, num, read_json, Check, FixtureReport, Recorder, F32_TOL};
 use crate::depth::{self, encoder::UNREAD_PREFIXES, DepthConfig, DepthEncoder};
+use crate::error::Result;
 use crate::weights;
-use anyhow::{anyhow, Result};
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::VarBuilder;
 use std::collections::HashMap;
@@ -25,13 +25,20 @@ pub(super) fn run(json_path: &Path) -> Result<FixtureReport> {
     let mut tok = c["tokenizer"].clone();
     tok["context_image_hw"] = c["context_depth_hw"].clone();
     tok["dynamic_image_hw"] = c["dynamic_depth_hw"].clone();
-    let cfg = DepthConfig { width: num(c, "width_W", f)? as usize, heads: num(c, "heads", f)? as usize, tokenizer: fixture_magvit(&tok, "context_image_hw", "dynamic_image_hw", f)? };
-    let sp = |k: &str| -> Result<i64> { j["special_token_ids"][k].as_i64().ok_or_else(|| anyhow!("{}: special_token_ids.{k} missing", f.display())) };
+    let cfg = DepthConfig {
+        width: num(c, "width_W", f)? as usize,
+        heads: num(c, "heads", f)? as usize,
+        tokenizer: fixture_magvit(&tok, "context_image_hw", "dynamic_image_hw", f)?,
+    };
+    let sp = |k: &str| -> Result<i64> {
+        j["special_token_ids"][k].as_i64().ok_or_else(|| crate::err!("{}: special_token_ids.{k} missing", f.display()))
+    };
     let (soi, eoi, sod, eod) = (sp("<|soi|>")?, sp("<|eoi|>")?, sp("<|sod|>")?, sp("<|eod|>")?);
     let wfile = dir.join(j["files"]["weights"].as_str().unwrap_or("depth_weights.safetensors"));
     let iofile = dir.join(j["files"]["io"].as_str().unwrap_or("depth_io.safetensors"));
-    let all = crate::vla::checkpoint::read_tensors(&wfile)?;
-    let tensors: HashMap<String, Tensor> = all.into_iter().filter_map(|(k, v)| k.strip_prefix("depth_encoder.").map(|k| (k.to_string(), v))).collect();
+    let all = crate::weights::read_tensors(&wfile)?;
+    let tensors: HashMap<String, Tensor> =
+        all.into_iter().filter_map(|(k, v)| k.strip_prefix("depth_encoder.").map(|k| (k.to_string(), v))).collect();
     let mut rec = Recorder { checks: vec![] };
     let expected = weights::probe(|vb| DepthEncoder::load(&cfg, vb))?;
     match weights::report(&expected, &tensors, &UNREAD_PREFIXES) {
@@ -110,7 +117,11 @@ pub(super) fn run(json_path: &Path) -> Result<FixtureReport> {
     let ctx_iv = depth::intervals(&ids[0], soi, eoi);
     let dyn_iv = depth::intervals(&ids[0], sod, eod);
     for (r, row) in ids.iter().enumerate().skip(1) {
-        rec.exact(&format!("input_ids[{r}] has row 0's intervals"), &[depth::intervals(row, soi, eoi) == ctx_iv && depth::intervals(row, sod, eod) == dyn_iv], &[true]);
+        rec.exact(
+            &format!("input_ids[{r}] has row 0's intervals"),
+            &[depth::intervals(row, soi, eoi) == ctx_iv && depth::intervals(row, sod, eod) == dyn_iv],
+            &[true],
+        );
     }
     let e0 = t("fusion.input_embeddings")?;
     let fusion = &model.depth_cross_attention_module;

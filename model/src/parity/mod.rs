@@ -1,13 +1,14 @@
 //! Parity checks against golden tensors from the upstream PyTorch code
 //! (../shared/fixtures/parity format: `KIND.json` sidecars next to `KIND_*.safetensors`).
 
+use crate::bail;
+use crate::error::{Context, Result};
 use crate::vla::config::{Config, LayoutConfig, PhiConfig, VocabConfig};
 use crate::vla::losses;
 use crate::vla::mask::{AllowedMask, MaskVariant};
 use crate::vla::phi::Capture;
 use crate::vla::rollout::{Rollout, RolloutOptions};
-use crate::vla::sequence::{Sequence, SequenceBuilder, SequenceInputs, SegmentKind};
-use anyhow::{anyhow, bail, Context, Result};
+use crate::vla::sequence::{SegmentKind, Sequence, SequenceBuilder, SequenceInputs};
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::VarBuilder;
 use serde_json::Value;
@@ -18,6 +19,7 @@ use std::path::{Path, PathBuf};
 pub const KINDS: [&str; 5] = ["backbone", "mask", "losses", "tokenizer", "depth"];
 
 mod depth;
+pub mod pdm;
 mod tokenizer;
 
 /// One compared quantity.
@@ -62,7 +64,12 @@ impl Recorder {
         let got = got.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         let want = want.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         if got.len() != want.len() {
-            self.checks.push(Check { name: name.into(), max_abs_err: None, passed: false, note: format!("{} values, expected {}", got.len(), want.len()) });
+            self.checks.push(Check {
+                name: name.into(),
+                max_abs_err: None,
+                passed: false,
+                note: format!("{} values, expected {}", got.len(), want.len()),
+            });
             return Ok(());
         }
         let mut max = 0f64;
@@ -89,12 +96,17 @@ impl Recorder {
 
     fn scalar(&mut self, name: &str, got: f64, want: f64, tol: Tolerance) {
         let d = (got - want).abs();
-        self.checks.push(Check { name: name.into(), max_abs_err: Some(d), passed: d <= tol.atol + tol.rtol * want.abs(), note: format!("{got:.7} vs {want:.7}") });
+        self.checks.push(Check {
+            name: name.into(),
+            max_abs_err: Some(d),
+            passed: d <= tol.atol + tol.rtol * want.abs(),
+            note: format!("{got:.7} vs {want:.7}"),
+        });
     }
 }
 
 fn read_json(path: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = crate::files::read_text(path, crate::files::MAX_RESULTS_JSON, "fixture")?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
@@ -103,15 +115,15 @@ fn load_st(path: &Path) -> Result<HashMap<String, Tensor>> {
 }
 
 fn get<'a>(t: &'a HashMap<String, Tensor>, key: &str, file: &Path) -> Result<&'a Tensor> {
-    t.get(key).ok_or_else(|| anyhow!("{}: tensor `{key}` missing", file.display()))
+    t.get(key).ok_or_else(|| crate::err!("{}: tensor `{key}` missing", file.display()))
 }
 
 fn num(v: &Value, path: &str, file: &Path) -> Result<f64> {
     let mut cur = v;
     for part in path.split('.') {
-        cur = cur.get(part).ok_or_else(|| anyhow!("{}: field `{path}` missing", file.display()))?;
+        cur = cur.get(part).ok_or_else(|| crate::err!("{}: field `{path}` missing", file.display()))?;
     }
-    cur.as_f64().ok_or_else(|| anyhow!("{}: field `{path}` is not a number", file.display()))
+    cur.as_f64().ok_or_else(|| crate::err!("{}: field `{path}` is not a number", file.display()))
 }
 
 /// Runs every selected fixture found in `dir`.
@@ -125,7 +137,7 @@ pub fn run_dir(dir: &Path, only: Option<&[String]>) -> Result<Vec<FixtureReport>
     let mut reports = Vec::new();
     for json in entries {
         let stem = json.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
-        let Some(kind) = KINDS.iter().find(|k| stem.starts_with(*k)) else { continue };
+        let Some(kind) = KINDS.iter().chain(&pdm::KINDS).find(|k| stem.starts_with(*k)) else { continue };
         if only.is_some_and(|o| !o.iter().any(|k| k == kind)) {
             continue;
         }
@@ -135,7 +147,7 @@ pub fn run_dir(dir: &Path, only: Option<&[String]>) -> Result<Vec<FixtureReport>
             "losses" => losses_fixture(&json),
             "tokenizer" => tokenizer::run(&json),
             "depth" => depth::run(&json),
-            _ => unreachable!(),
+            pdm_kind => pdm::run(pdm_kind, &json),
         };
         reports.push(report.unwrap_or_else(|e| FixtureReport {
             kind: kind.to_string(),
@@ -144,14 +156,30 @@ pub fn run_dir(dir: &Path, only: Option<&[String]>) -> Result<Vec<FixtureReport>
         }));
     }
     if reports.is_empty() {
-        bail!("{}: no fixtures of kinds {:?} found", dir.display(), only.map(|o| o.to_vec()).unwrap_or(KINDS.iter().map(|s| s.to_string()).collect()));
+        bail!(
+            "{}: no fixtures of kinds {:?} found",
+            dir.display(),
+            only.map(|o| o.to_vec()).unwrap_or(KINDS.iter().chain(&pdm::KINDS).map(|s| s.to_string()).collect())
+        );
     }
     Ok(reports)
 }
 
 /// Layout + vocabulary from a fixture's counts.
 fn fixture_config(text_vocab: u32, endoftext: u32, codebook: u32, dynamic: u32, layout: LayoutConfig, phi: PhiConfig) -> Config {
-    Config { name: "fixture".into(), phi, vocab: VocabConfig { text_vocab, endoftext_id: endoftext, codebook_size: codebook, dynamic_size: dynamic }, layout, ego_dim: 8, waypoint_dim: 3, action_queries: 8, depth: None, waypoint_prior: crate::vla::config::WaypointPrior::None, ego_in_action_queries: false, scheme: crate::vla::sequence::Scheme::E }
+    Config {
+        name: "fixture".into(),
+        phi,
+        vocab: VocabConfig { text_vocab, endoftext_id: endoftext, codebook_size: codebook, dynamic_size: dynamic },
+        layout,
+        ego_dim: 8,
+        waypoint_dim: 3,
+        action_queries: 8,
+        depth: None,
+        waypoint_prior: crate::vla::config::WaypointPrior::None,
+        ego_in_action_queries: false,
+        scheme: crate::vla::scheme::Scheme::E,
+    }
 }
 
 /// Reads the codes and prompt ids of a fixture row back out of its ids, using our layout's
@@ -168,14 +196,23 @@ fn rebuild(cfg: &Config, ids: &[i64]) -> Result<Sequence> {
     let p2 = vec![zeros_d.clone(); l.prev_2s_dynamic_frames];
     let slots = vec![zeros_d.clone(); l.actions];
     let skeleton = SequenceBuilder::new(t, l)
-        .scheme_e(&SequenceInputs { system_prompt: &sys, user_prompt: &usr, prev_1s_dynamic: &p1, prev_2s_context: &zeros_c, prev_2s_dynamic: &p2, current_context: &zeros_c, frame_slots: &slots })
-        .map_err(|e| anyhow!(e))?;
+        .scheme_e(&SequenceInputs {
+            system_prompt: &sys,
+            user_prompt: &usr,
+            prev_1s_dynamic: &p1,
+            prev_2s_context: &zeros_c,
+            prev_2s_dynamic: &p2,
+            current_context: &zeros_c,
+            frame_slots: &slots,
+        })
+        .map_err(crate::error::Error::msg)?;
     if skeleton.len() != ids.len() {
         bail!("layout gives {} positions, fixture has {}", skeleton.len(), ids.len());
     }
     let inner = |s: &crate::vla::sequence::Segment| &ids[s.start + 1..s.end() - 1];
-    let dyn_codes = |s| inner(s).iter().map(|&id| (id as i64 - t.dynamic_id(0) as i64).max(0) as u32).collect::<Vec<_>>();
-    let ctx_codes = |s| inner(s).iter().map(|&id| if id == 0 { 0 } else { (id - t.tokenizer_len() as i64).max(0) as u32 }).collect::<Vec<_>>();
+    let dyn_codes = |s| inner(s).iter().map(|&id| (id - t.dynamic_id(0) as i64).max(0) as u32).collect::<Vec<_>>();
+    let ctx_codes =
+        |s| inner(s).iter().map(|&id| if id == 0 { 0 } else { (id - t.tokenizer_len() as i64).max(0) as u32 }).collect::<Vec<_>>();
     let segs = &skeleton.segments;
     let text = |k: SegmentKind| -> Vec<u32> {
         let s = segs.iter().find(|s| s.kind == k).expect("segment");
@@ -195,7 +232,7 @@ fn rebuild(cfg: &Config, ids: &[i64]) -> Result<Sequence> {
             current_context: &ctx[1],
             frame_slots: &slot_codes,
         })
-        .map_err(|e| anyhow!(e))
+        .map_err(crate::error::Error::msg)
 }
 
 fn backbone(json_path: &Path) -> Result<FixtureReport> {
@@ -221,7 +258,13 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
     let dyn_tokens = num(lay, "dynamic_tokens_per_frame", f)? as usize;
     let actions = num(lay, "action_num", f)? as usize;
     let ego_pos = num(lay, "ego_placeholder_position", f)? as usize;
-    let sots: Vec<usize> = lay["sot_positions"].as_array().ok_or_else(|| anyhow!("{}: layout.sot_positions missing", f.display()))?.iter().filter_map(|v| v.as_u64()).map(|v| v as usize).collect();
+    let sots: Vec<usize> = lay["sot_positions"]
+        .as_array()
+        .ok_or_else(|| crate::err!("{}: layout.sot_positions missing", f.display()))?
+        .iter()
+        .filter_map(|v| v.as_u64())
+        .map(|v| v as usize)
+        .collect();
     let sys_len = ego_pos - (2 + (dyn_tokens + 2) * (n1 + n2) + 2 * (ctx_tokens + 2));
     let layout = LayoutConfig {
         system_prompt_len: sys_len,
@@ -235,7 +278,8 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
         dynamic_grid: (0, 0),
     };
     let ctor = &j["showo_ctor"];
-    let sot = j["special_token_ids"]["<|sot|>"].as_u64().ok_or_else(|| anyhow!("{}: special_token_ids.<|sot|> missing", f.display()))? as u32;
+    let sot =
+        j["special_token_ids"]["<|sot|>"].as_u64().ok_or_else(|| crate::err!("{}: special_token_ids.<|sot|> missing", f.display()))? as u32;
     let cfg = fixture_config(
         num(ctor, "llm_vocab_size", f)? as u32,
         sot,
@@ -246,9 +290,21 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
     );
     let mut rec = Recorder { checks: vec![] };
     let t = cfg.tokens();
-    let specials: Vec<(String, u32)> = j["special_token_ids"].as_object().map(|o| o.iter().filter_map(|(k, v)| v.as_u64().map(|v| (k.clone(), v as u32))).collect()).unwrap_or_default();
+    let specials: Vec<(String, u32)> = j["special_token_ids"]
+        .as_object()
+        .map(|o| o.iter().filter_map(|(k, v)| v.as_u64().map(|v| (k.clone(), v as u32))).collect())
+        .unwrap_or_default();
     use crate::vla::tokens::Special::*;
-    let ours = [("<|soi|>", Soi), ("<|eoi|>", Eoi), ("<|sod|>", Sod), ("<|eod|>", Eod), ("<|mmu|>", Mmu), ("<|t2d|>", T2d), ("<|act|>", Act), ("<|pad|>", Pad)];
+    let ours = [
+        ("<|soi|>", Soi),
+        ("<|eoi|>", Eoi),
+        ("<|sod|>", Sod),
+        ("<|eod|>", Eod),
+        ("<|mmu|>", Mmu),
+        ("<|t2d|>", T2d),
+        ("<|act|>", Act),
+        ("<|pad|>", Pad),
+    ];
     let mut got = vec![];
     let mut want = vec![];
     for (name, s) in ours {
@@ -262,7 +318,7 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
 
     let wfile = dir.join(j["weights_file"].as_str().unwrap_or("backbone_weights.safetensors"));
     let iofile = dir.join(j["io_file"].as_str().unwrap_or("backbone_io.safetensors"));
-    let weights = crate::vla::checkpoint::read_tensors(&wfile)?;
+    let weights = crate::weights::read_tensors(&wfile)?;
     let model = crate::vla::checkpoint::load_model_from(weights, &wfile, &cfg, DType::F32, &Device::Cpu)?;
     let io = load_st(&iofile)?;
     let ids_t = get(&io, "input_ids", &iofile)?;
@@ -291,14 +347,23 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
     let logits = model.logits(&out.hidden)?;
     rec.close("train.logits", &logits, get(&io, "train.logits", &iofile)?, F32_TOL)?;
     let act: Vec<usize> = seq.action_query_positions();
-    rec.exact("train.act_index", &act.iter().map(|&v| v as i64).collect::<Vec<_>>(), &get(&io, "train.act_index", &iofile)?.to_vec1::<i64>()?);
+    rec.exact(
+        "train.act_index",
+        &act.iter().map(|&v| v as i64).collect::<Vec<_>>(),
+        &get(&io, "train.act_index", &iofile)?.to_vec1::<i64>()?,
+    );
     let act_t = Tensor::from_vec(act.iter().map(|&v| v as u32).collect::<Vec<_>>(), act.len(), &dev)?;
     let wp = model.waypoints(&out.hidden.index_select(&act_t, 1)?)?;
     rec.close("train.waypoints", &wp, get(&io, "train.waypoints", &iofile)?, F32_TOL)?;
     let labels = get(&io, "labels", &iofile)?.to_vec2::<i64>()?;
     let positions = losses::frame_positions(&ids[0], t.sot() as i64, t.special(Sod) as i64, t.special(Eod) as i64);
     let ld = losses::dynamic_weighted_loss(&logits, &labels, &ids, &positions, 1.0, 0.4)?;
-    rec.scalar("train.loss_dynamic", ld as f64, get(&io, "train.loss_dynamic", &iofile)?.flatten_all()?.to_vec1::<f32>()?[0] as f64, LOSS_TOL);
+    rec.scalar(
+        "train.loss_dynamic",
+        ld as f64,
+        get(&io, "train.loss_dynamic", &iofile)?.flatten_all()?.to_vec1::<f32>()?[0] as f64,
+        LOSS_TOL,
+    );
     let gt = get(&io, "gt_trajectory", &iofile)?;
     let lt = losses::trajectory_l1(&wp, gt)?.to_scalar::<f32>()?;
     rec.scalar("train.loss_tj", lt as f64, get(&io, "train.loss_tj", &iofile)?.flatten_all()?.to_vec1::<f32>()?[0] as f64, LOSS_TOL);
@@ -326,9 +391,9 @@ fn backbone(json_path: &Path) -> Result<FixtureReport> {
         }
     }
     let frames_want = get(&io, "gen.frames", &iofile)?.to_vec2::<i64>()?;
-    for r in 0..b {
+    for (r, want) in frames_want.iter().enumerate().take(b) {
         let got: Vec<i64> = steps.iter().flat_map(|s| s.frame_ids[r].iter().map(|&v| v as i64)).collect();
-        rec.exact(&format!("gen.frames[{r}]"), &got, &frames_want[r]);
+        rec.exact(&format!("gen.frames[{r}]"), &got, want);
     }
     let wps: Vec<f32> = (0..b).flat_map(|r| steps.iter().flat_map(move |s| s.waypoints[r].iter().flatten().copied())).collect();
     let wps = Tensor::from_vec(wps, (b, actions, 3), &dev)?;
@@ -343,8 +408,8 @@ fn mask(json_path: &Path) -> Result<FixtureReport> {
     let st = dir.join(format!("{}.safetensors", json_path.file_stem().and_then(|s| s.to_str()).unwrap_or("mask_real")));
     let io = load_st(&st)?;
     let specials = &j["special_token_ids"];
-    let pad = specials["<|pad|>"].as_u64().ok_or_else(|| anyhow!("{}: special_token_ids.<|pad|> missing", f.display()))? as u32;
-    let sot = specials["<|sot|>"].as_u64().ok_or_else(|| anyhow!("{}: special_token_ids.<|sot|> missing", f.display()))? as u32;
+    let pad = specials["<|pad|>"].as_u64().ok_or_else(|| crate::err!("{}: special_token_ids.<|pad|> missing", f.display()))? as u32;
+    let sot = specials["<|sot|>"].as_u64().ok_or_else(|| crate::err!("{}: special_token_ids.<|sot|> missing", f.display()))? as u32;
     let layout = LayoutConfig {
         system_prompt_len: num(&j, "n_system_prompt_tokens", f)? as usize,
         user_prompt_len: num(&j, "n_conversation_tokens", f)? as usize,
@@ -373,8 +438,10 @@ fn mask(json_path: &Path) -> Result<FixtureReport> {
     }
     // Segment boundaries of image blocks as the fixture lists them.
     if let Some(segs) = j["segments"].as_array() {
-        let want: Vec<(u64, u64)> = segs.iter().filter(|s| s["kind"] == "image_block").filter_map(|s| Some((s["start"].as_u64()?, s["end"].as_u64()?))).collect();
-        let got: Vec<(u64, u64)> = seq.segments.iter().filter(|s| s.kind.is_image_block()).map(|s| (s.start as u64, (s.end() - 1) as u64)).collect();
+        let want: Vec<(u64, u64)> =
+            segs.iter().filter(|s| s["kind"] == "image_block").filter_map(|s| Some((s["start"].as_u64()?, s["end"].as_u64()?))).collect();
+        let got: Vec<(u64, u64)> =
+            seq.segments.iter().filter(|s| s.kind.is_image_block()).map(|s| (s.start as u64, (s.end() - 1) as u64)).collect();
         rec.exact("image-block segments", &got, &want);
     }
     Ok(FixtureReport { kind: "mask".into(), file: json_path.to_path_buf(), checks: rec.checks })
@@ -386,7 +453,9 @@ fn losses_fixture(json_path: &Path) -> Result<FixtureReport> {
     let f = json_path;
     let st = dir.join(format!("{}.safetensors", json_path.file_stem().and_then(|s| s.to_str()).unwrap_or("losses")));
     let io = load_st(&st)?;
-    let sp = |k: &str| -> Result<i64> { j["special_token_ids"][k].as_i64().ok_or_else(|| anyhow!("{}: special_token_ids.{k} missing", f.display())) };
+    let sp = |k: &str| -> Result<i64> {
+        j["special_token_ids"][k].as_i64().ok_or_else(|| crate::err!("{}: special_token_ids.{k} missing", f.display()))
+    };
     let (sot, act, sod, eod) = (sp("<|sot|>")?, sp("<|act|>")?, sp("<|sod|>")?, sp("<|eod|>")?);
     let alpha = num(&j, "alpha_coffe", f)? as f32;
     let beta = num(&j, "beta_coffe", f)? as f32;
@@ -399,13 +468,28 @@ fn losses_fixture(json_path: &Path) -> Result<FixtureReport> {
     let mut rec = Recorder { checks: vec![] };
     let positions = losses::frame_positions(&ids[0], sot, sod, eod);
     if let Some(want) = j["frame_ids"].as_array() {
-        rec.exact("frame positions", &positions.iter().map(|&p| p as i64).collect::<Vec<_>>(), &want.iter().filter_map(|v| v.as_i64()).collect::<Vec<_>>());
+        rec.exact(
+            "frame positions",
+            &positions.iter().map(|&p| p as i64).collect::<Vec<_>>(),
+            &want.iter().filter_map(|v| v.as_i64()).collect::<Vec<_>>(),
+        );
     }
     let scalar = |k: &str| -> Result<f64> { Ok(get(&io, k, &st)?.flatten_all()?.to_vec1::<f32>()?[0] as f64) };
-    rec.scalar("loss_dynamic_weighted", losses::dynamic_weighted_loss(logits, &labels, &ids, &positions, alpha, beta)? as f64, scalar("expected.loss_dynamic_weighted")?, LOSS_TOL);
-    rec.scalar("loss_dynamic_plain", losses::plain_frame_loss(logits, &labels, &positions)? as f64, scalar("expected.loss_dynamic_plain")?, LOSS_TOL);
+    rec.scalar(
+        "loss_dynamic_weighted",
+        losses::dynamic_weighted_loss(logits, &labels, &ids, &positions, alpha, beta)? as f64,
+        scalar("expected.loss_dynamic_weighted")?,
+        LOSS_TOL,
+    );
+    rec.scalar(
+        "loss_dynamic_plain",
+        losses::plain_frame_loss(logits, &labels, &positions)? as f64,
+        scalar("expected.loss_dynamic_plain")?,
+        LOSS_TOL,
+    );
     // Action head on the middle <|act|> of each triple.
-    let heads: HashMap<String, Tensor> = io.iter().filter_map(|(k, v)| k.strip_prefix("heads.").map(|k| (k.to_string(), v.clone()))).collect();
+    let heads: HashMap<String, Tensor> =
+        io.iter().filter_map(|(k, v)| k.strip_prefix("heads.").map(|k| (k.to_string(), v.clone()))).collect();
     let mut cfg = Config::tiny();
     cfg.phi.hidden_size = h;
     cfg.layout.actions = a;
@@ -413,13 +497,19 @@ fn losses_fixture(json_path: &Path) -> Result<FixtureReport> {
     let head = crate::vla::model::ActionHead::load(&cfg, vb)?;
     let mut wps = Vec::new();
     for (r, row) in ids.iter().enumerate() {
-        let mids: Vec<u32> = (1..row.len() - 1).filter(|&p| row[p - 1] == act && row[p] == act && row[p + 1] == act).map(|p| p as u32).collect();
+        let mids: Vec<u32> =
+            (1..row.len() - 1).filter(|&p| row[p - 1] == act && row[p] == act && row[p + 1] == act).map(|p| p as u32).collect();
         let idx = Tensor::from_vec(mids.clone(), mids.len(), &Device::Cpu)?;
         wps.push(head.forward(&hidden.i(r)?.index_select(&idx, 0)?)?);
     }
     let wps = Tensor::stack(&wps, 0)?;
     rec.close("waypoints", &wps, get(&io, "expected.waypoints", &st)?, F32_TOL)?;
-    rec.scalar("loss_tj", losses::trajectory_l1(&wps, get(&io, "gt_trajectory", &st)?)?.to_scalar::<f32>()? as f64, scalar("expected.loss_tj")?, LOSS_TOL);
+    rec.scalar(
+        "loss_tj",
+        losses::trajectory_l1(&wps, get(&io, "gt_trajectory", &st)?)?.to_scalar::<f32>()? as f64,
+        scalar("expected.loss_tj")?,
+        LOSS_TOL,
+    );
     let g = losses::token_weighted_group_loss(logits, &labels, &ids, sod, eod, 1.0, 0.4)?;
     let per = Tensor::from_vec(g.per_token.concat(), (ids.len(), ids[0].len()), &Device::Cpu)?;
     rec.close("twce_per_token_weighted_loss", &per, get(&io, "expected.twce_per_token_weighted_loss", &st)?, LOSS_TOL)?;
@@ -442,4 +532,3 @@ pub fn format_reports(reports: &[FixtureReport]) -> String {
     }
     out
 }
-

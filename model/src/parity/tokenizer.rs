@@ -2,22 +2,25 @@
 //! outputs and reconstructions of the dual-branch MagVIT-v2 on a tiny random config.
 
 use super::{get, load_st, num, read_json, Check, FixtureReport, Recorder, F32_TOL};
+use crate::error::Result;
 use crate::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
 use crate::weights;
-use anyhow::{anyhow, Result};
 use candle_core::{DType, Device, IndexOp};
 use candle_nn::VarBuilder;
 use serde_json::Value;
 use std::path::Path;
 
 fn usizes(v: &Value, key: &str, file: &Path) -> Result<Vec<usize>> {
-    v.get(key).and_then(|a| a.as_array()).map(|a| a.iter().filter_map(|x| x.as_u64().map(|x| x as usize)).collect()).ok_or_else(|| anyhow!("{}: field `{key}` missing or not a list", file.display()))
+    v.get(key)
+        .and_then(|a| a.as_array())
+        .map(|a| a.iter().filter_map(|x| x.as_u64().map(|x| x as usize)).collect())
+        .ok_or_else(|| crate::err!("{}: field `{key}` missing or not a list", file.display()))
 }
 
 fn hw(v: &Value, key: &str, file: &Path) -> Result<(usize, usize)> {
     match usizes(v, key, file)?.as_slice() {
         [h, w] => Ok((*h, *w)),
-        other => Err(anyhow!("{}: field `{key}` should be [h, w], found {other:?}", file.display())),
+        other => Err(crate::err!("{}: field `{key}` should be [h, w], found {other:?}", file.display())),
     }
 }
 
@@ -46,7 +49,7 @@ pub(crate) fn fixture_magvit(c: &Value, context_key: &str, dynamic_key: &str, fi
         cond_encoder_max_att: opt("conditional_encoder.max_att_resolution").unwrap_or(dynamic_hw.0 / 16),
         cond_decoder_max_att: opt("conditional_decoder.max_att_resolution").unwrap_or(dynamic_hw.0 / 8),
     };
-    cfg.validate().map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    cfg.validate().map_err(|e| crate::err!("{}: {e}", file.display()))?;
     Ok(cfg)
 }
 
@@ -76,11 +79,13 @@ pub(super) fn run(json_path: &Path) -> Result<FixtureReport> {
     let j = read_json(json_path)?;
     let f = json_path;
     let cfg = fixture_magvit(&j["config"], "context_image_hw", "dynamic_image_hw", f)?;
-    let sp = |k: &str| -> Result<i64> { j["special_token_ids"][k].as_i64().ok_or_else(|| anyhow!("{}: special_token_ids.{k} missing", f.display())) };
+    let sp = |k: &str| -> Result<i64> {
+        j["special_token_ids"][k].as_i64().ok_or_else(|| crate::err!("{}: special_token_ids.{k} missing", f.display()))
+    };
     let (soi, eoi, sod, eod) = (sp("<|soi|>")?, sp("<|eoi|>")?, sp("<|sod|>")?, sp("<|eod|>")?);
     let wfile = dir.join("tokenizer_weights.safetensors");
     let iofile = dir.join("tokenizer_io.safetensors");
-    let tensors = crate::vla::checkpoint::read_tensors(&wfile)?;
+    let tensors = crate::weights::read_tensors(&wfile)?;
     let mut rec = Recorder { checks: vec![] };
     let expected = weights::probe(|vb| CompressiveMagvit::load(&cfg, Parts::Full, vb))?;
     match weights::report(&expected, &tensors, &[]) {
@@ -102,8 +107,16 @@ pub(super) fn run(json_path: &Path) -> Result<FixtureReport> {
     rec.close("dynamic_latent_prequant", &dy.latent, get(&io, "dynamic_latent_prequant", &iofile)?, F32_TOL)?;
     rec.close("dynamic_encoder_feature", &dy.feature, get(&io, "dynamic_encoder_feature", &iofile)?, F32_TOL)?;
     let t = dy.codes.len();
-    rec.exact("dynamic_ids (frames 0..T-1)", &wrap(&dy.codes[..t - 1], sod, eod, codebook), &get(&io, "dynamic_ids", &iofile)?.i(0)?.to_vec1::<i64>()?);
-    rec.exact("dynamic_labels (frames 1..T)", &wrap(&dy.codes[1..], sod, eod, codebook), &get(&io, "dynamic_labels", &iofile)?.i(0)?.to_vec1::<i64>()?);
+    rec.exact(
+        "dynamic_ids (frames 0..T-1)",
+        &wrap(&dy.codes[..t - 1], sod, eod, codebook),
+        &get(&io, "dynamic_ids", &iofile)?.i(0)?.to_vec1::<i64>()?,
+    );
+    rec.exact(
+        "dynamic_labels (frames 1..T)",
+        &wrap(&dy.codes[1..], sod, eod, codebook),
+        &get(&io, "dynamic_labels", &iofile)?.i(0)?.to_vec1::<i64>()?,
+    );
 
     let ctx_ids = get(&io, "context_ids", &iofile)?.i(0)?.to_vec1::<i64>()?;
     let dyn_ids = get(&io, "decode_dynamic_ids", &iofile)?.i(0)?.to_vec1::<i64>()?;

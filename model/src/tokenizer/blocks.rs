@@ -91,7 +91,8 @@ impl Module for Upsample {
 fn single_head_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let c = q.dim(D::Minus1)?;
     let b = q.dim(0)?;
-    let (k, v) = if k.dim(0)? != b { (k.broadcast_as((b, k.dim(1)?, c))?, v.broadcast_as((b, v.dim(1)?, c))?) } else { (k.clone(), v.clone()) };
+    let (k, v) =
+        if k.dim(0)? != b { (k.broadcast_as((b, k.dim(1)?, c))?, v.broadcast_as((b, v.dim(1)?, c))?) } else { (k.clone(), v.clone()) };
     let scores = (q.matmul(&k.t()?)? * (c as f64).powf(-0.5))?;
     crate::nn::softmax_last_dim(&scores)?.matmul(&v.contiguous()?)
 }
@@ -120,7 +121,13 @@ struct Projections {
 
 impl Projections {
     fn load(c: usize, vb: &VarBuilder) -> Result<Self> {
-        Ok(Self { norm: norm(c, vb.pp("norm"))?, q: conv1x1(c, c, vb.pp("q"))?, k: conv1x1(c, c, vb.pp("k"))?, v: conv1x1(c, c, vb.pp("v"))?, proj_out: conv1x1(c, c, vb.pp("proj_out"))? })
+        Ok(Self {
+            norm: norm(c, vb.pp("norm"))?,
+            q: conv1x1(c, c, vb.pp("q"))?,
+            k: conv1x1(c, c, vb.pp("k"))?,
+            v: conv1x1(c, c, vb.pp("v"))?,
+            proj_out: conv1x1(c, c, vb.pp("proj_out"))?,
+        })
     }
 }
 

@@ -92,7 +92,12 @@ impl Decoder {
             }
             let ctx = context_cond_shapes(cfg);
             if ctx.len() < sites.len() {
-                candle_core::bail!("tokenizer `{}`: {} conditional decoder stages but only {} context cond features", cfg.name, sites.len(), ctx.len());
+                candle_core::bail!(
+                    "tokenizer `{}`: {} conditional decoder stages but only {} context cond features",
+                    cfg.name,
+                    sites.len(),
+                    ctx.len()
+                );
             }
             for (k, (level, c, hq, wq)) in sites.into_iter().enumerate() {
                 let (_, hk, wk) = ctx[k];
@@ -123,7 +128,9 @@ impl Decoder {
     pub fn forward(&self, z: &Tensor, context: Option<&[Tensor]>) -> Result<DecoderOutput> {
         let ctx_for = |k: usize| -> Result<&Tensor> {
             let ctx = context.ok_or_else(|| candle_core::Error::Msg("the conditional decoder needs context cond features".into()))?;
-            ctx.get(k).ok_or_else(|| candle_core::Error::Msg(format!("conditional decoder: context cond feature {k} missing ({} given)", ctx.len())))
+            ctx.get(k).ok_or_else(|| {
+                candle_core::Error::Msg(format!("conditional decoder: context cond feature {k} missing ({} given)", ctx.len()))
+            })
         };
         let conditional = self.is_conditional();
         let z = if conditional { z.clone() } else { self.post_quant_conv.forward(z)? };

@@ -30,7 +30,10 @@ pub struct EncoderOutput {
 pub fn context_cond_shapes(cfg: &MagvitConfig) -> Vec<(usize, usize, usize)> {
     let (h, w) = cfg.context_hw;
     let n = cfg.levels();
-    let mut out: Vec<_> = (0..n - 1).map(|i| (cfg.ch * cfg.encoder_ch_mult[i], h >> (i + 1), w >> (i + 1))).filter(|s| s.1 <= cfg.context_encoder_max_att).collect();
+    let mut out: Vec<_> = (0..n - 1)
+        .map(|i| (cfg.ch * cfg.encoder_ch_mult[i], h >> (i + 1), w >> (i + 1)))
+        .filter(|s| s.1 <= cfg.context_encoder_max_att)
+        .collect();
     out.push((cfg.ch * cfg.encoder_ch_mult[n - 1], h >> (n - 1), w >> (n - 1)));
     out
 }
@@ -83,12 +86,19 @@ impl Encoder {
         let mut triples = Vec::new();
         if conditional {
             let (h, w) = cfg.dynamic_hw;
-            let mut sites: Vec<(Option<usize>, usize, usize, usize)> =
-                (0..n - 1).map(|i| (Some(i), ch * cfg.encoder_ch_mult[i], h >> (i + 1), w >> (i + 1))).filter(|s| s.2 <= cfg.cond_encoder_max_att).collect();
+            let mut sites: Vec<(Option<usize>, usize, usize, usize)> = (0..n - 1)
+                .map(|i| (Some(i), ch * cfg.encoder_ch_mult[i], h >> (i + 1), w >> (i + 1)))
+                .filter(|s| s.2 <= cfg.cond_encoder_max_att)
+                .collect();
             sites.push((None, c, h >> (n - 1), w >> (n - 1)));
             let ctx = context_cond_shapes(cfg);
             if ctx.len() < sites.len() {
-                candle_core::bail!("tokenizer `{}`: {} conditional encoder stages but only {} context cond features", cfg.name, sites.len(), ctx.len());
+                candle_core::bail!(
+                    "tokenizer `{}`: {} conditional encoder stages but only {} context cond features",
+                    cfg.name,
+                    sites.len(),
+                    ctx.len()
+                );
             }
             let first = ctx.len() - sites.len();
             for (k, (level, cq, hq, wq)) in sites.into_iter().enumerate() {

@@ -41,10 +41,21 @@ pub fn decode_pair_second(tenths: u32) -> usize {
 
 /// Tokenises the history as upstream's dataset lists do. `context` / `dynamic` are the frames
 /// at the two resolutions, indexed by frame; `now` is the current frame (h[19] upstream).
-pub fn tokenize_history(tok: &CompressiveMagvit, context: &[&RgbImage], dynamic: &[&RgbImage], now: usize, n1: usize, n2: usize, device: &Device) -> Result<HistoryCodes> {
+pub fn tokenize_history(
+    tok: &CompressiveMagvit,
+    context: &[&RgbImage],
+    dynamic: &[&RgbImage],
+    now: usize,
+    n1: usize,
+    n2: usize,
+    device: &Device,
+) -> Result<HistoryCodes> {
     let cfg = &tok.config;
     if now < 19 || context.len() <= now || dynamic.len() <= now {
-        candle_core::bail!("tokenizing the history needs 20 frames up to the current one (now = {now}, {} frames given)", context.len().min(dynamic.len()));
+        candle_core::bail!(
+            "tokenizing the history needs 20 frames up to the current one (now = {now}, {} frames given)",
+            context.len().min(dynamic.len())
+        );
     }
     let start_2s = now - 9;
     // Context pairs: prev-1s (h0, h1), prev-2s (h10, h11), current (h18, h19).

@@ -33,7 +33,10 @@ impl Lfq {
             candle_core::bail!("LFQ: latent has {c} channels, expected {}", self.bits);
         }
         let v = latent.to_dtype(DType::F32)?.permute((0, 2, 3, 1))?.flatten_all()?.to_vec1::<f32>()?;
-        Ok(v.chunks(h * w * c).map(|frame| frame.chunks(c).map(|z| z.iter().zip(&self.power_vals).filter(|(x, _)| **x > 0.0).map(|(_, p)| p).sum()).collect()).take(n).collect())
+        Ok(v.chunks(h * w * c)
+            .map(|frame| frame.chunks(c).map(|z| z.iter().zip(&self.power_vals).filter(|(x, _)| **x > 0.0).map(|(_, p)| p).sum()).collect())
+            .take(n)
+            .collect())
     }
 
     /// Quantised latents (N, bits, h, w) of ±1 for codes laid out row-major on an h x w grid.
@@ -53,7 +56,8 @@ impl Lfq {
         let rows = match &self.embedding {
             Some(e) => e.forward(&Tensor::from_vec(flat, n * h * w, device)?)?.to_dtype(dtype)?,
             None => {
-                let bits: Vec<f32> = flat.iter().flat_map(|&code| self.power_vals.iter().map(move |&p| if code & p != 0 { 1.0 } else { -1.0 })).collect();
+                let bits: Vec<f32> =
+                    flat.iter().flat_map(|&code| self.power_vals.iter().map(move |&p| if code & p != 0 { 1.0 } else { -1.0 })).collect();
                 Tensor::from_vec(bits, (n * h * w, self.bits), device)?.to_dtype(dtype)?
             }
         };

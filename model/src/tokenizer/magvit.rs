@@ -64,7 +64,8 @@ impl CompressiveMagvit {
         let patch = z * cfg.patch_size * cfg.patch_size;
         let branch = |name: &str, dynamic: bool| -> Result<VqBranch> {
             let vb = vb.pp(name);
-            let encoder = if dynamic { Encoder::load_dynamic(cfg, vb.pp("encoder"))? } else { Encoder::load_context(cfg, vb.pp("encoder"))? };
+            let encoder =
+                if dynamic { Encoder::load_dynamic(cfg, vb.pp("encoder"))? } else { Encoder::load_context(cfg, vb.pp("encoder"))? };
             let decoder = match (full, dynamic) {
                 (false, _) => None,
                 (true, false) => Some(Decoder::load_context(cfg, vb.pp("decoder"))?),
@@ -99,7 +100,12 @@ impl CompressiveMagvit {
     pub fn encode_context(&self, pixels: &Tensor) -> Result<ContextEncoding> {
         let out = self.context_features(pixels)?;
         let latent = self.context_vq_model.encoder.quant_conv.forward(&out.latent)?;
-        Ok(ContextEncoding { codes: self.context_vq_model.quantize.codes(&latent)?, latent, feature: out.feature, cond_features: out.cond_features })
+        Ok(ContextEncoding {
+            codes: self.context_vq_model.quantize.codes(&latent)?,
+            latent,
+            feature: out.feature,
+            cond_features: out.cond_features,
+        })
     }
 
     /// Runs the conditional encoder only (DDE): `context_cond` are the cond features of the
@@ -117,7 +123,10 @@ impl CompressiveMagvit {
     /// Patch compression of a dynamic latent (N, z, h, w) -> (N, z, h/p, w/p): 2x2 patches
     /// flattened (row in patch, col in patch, channel), `dy_quant_l_in`, `quant_conv`.
     fn compress(&self, latent: &Tensor) -> Result<Tensor> {
-        let l_in = self.dy_quant_l_in.as_ref().ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_in (encoders only)".into()))?;
+        let l_in = self
+            .dy_quant_l_in
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_in (encoders only)".into()))?;
         let p = self.config.patch_size;
         let (n, z, h, w) = latent.dims4()?;
         let (gh, gw) = (h / p, w / p);
@@ -129,7 +138,8 @@ impl CompressiveMagvit {
     /// The inverse on quantised latents (N, z, h/p, w/p): `post_quant_conv`, `dy_quant_l_out`,
     /// value [r, c, ch] of cell (i, j) -> pixel (p*i + r, p*j + c).
     fn decompress(&self, dec: &Decoder, zq: &Tensor) -> Result<Tensor> {
-        let l_out = self.dy_quant_l_out.as_ref().ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_out".into()))?;
+        let l_out =
+            self.dy_quant_l_out.as_ref().ok_or_else(|| candle_core::Error::Msg("tokenizer loaded without dy_quant_l_out".into()))?;
         let p = self.config.patch_size;
         let zc = self.config.z_channels;
         let (n, _, gh, gw) = zq.dims4()?;

@@ -9,23 +9,16 @@ use candle_nn::VarBuilder;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-#[derive(Debug, thiserror::Error)]
-pub enum CheckpointError {
-    #[error("{path}: cannot read checkpoint: {message}")]
-    Unreadable { path: PathBuf, message: String },
-    #[error("{path}: {message}")]
-    NotACheckpoint { path: PathBuf, message: String },
-    #[error("{path}: does not match preset `{preset}`:\n{report}")]
-    Mismatch { path: PathBuf, preset: String, report: String },
-    #[error("{path}: {source}")]
-    Build { path: PathBuf, source: candle_core::Error },
-    #[error("{path}: was saved with a model config that differs from preset `{preset}` ({differences}); load it with the config it was trained with, or retrain")]
-    ConfigMismatch { path: PathBuf, preset: String, differences: String },
-}
+pub use crate::weights::{read_tensors, CheckpointError};
 
 /// The safetensors metadata key under which uniworld's checkpoints record the model `Config`
 /// they were trained with (JSON). Options such as `ego_in_action_queries` change no tensor, so
 /// the key check alone cannot tell a checkpoint from another config apart.
+/// The card a training run writes beside its checkpoint (`FILE.card.json`).
+pub fn card_path(ckpt: &Path) -> PathBuf {
+    ckpt.with_extension("card.json")
+}
+
 pub const CONFIG_METADATA_KEY: &str = "uniworld.model_config";
 
 /// Every tensor the backbone and heads need, with its shape (PyTorch order).
@@ -69,43 +62,6 @@ pub fn expected_tensors(cfg: &Config) -> Vec<(String, Vec<usize>)> {
     out
 }
 
-/// Reads every tensor of a `.safetensors` or PyTorch `.bin`/`.pt` file.
-pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>, CheckpointError> {
-    let unreadable = |message: String| CheckpointError::Unreadable { path: path.to_path_buf(), message };
-    let bytes_head = {
-        use std::io::Read;
-        let mut f = std::fs::File::open(path).map_err(|e| unreadable(e.to_string()))?;
-        let mut head = [0u8; 8];
-        let n = f.read(&mut head).map_err(|e| unreadable(e.to_string()))?;
-        head[..n].to_vec()
-    };
-    let is_zip = bytes_head.starts_with(b"PK");
-    if is_zip {
-        let tensors = candle_core::pickle::read_all(path).map_err(|e| unreadable(format!("PyTorch pickle: {e}")))?;
-        if tensors.is_empty() {
-            // A state dict nested under a key reads as zero tensors: say so.
-            let keys = candle_core::pickle::read_pth_tensor_info(path, false, None).map(|v| v.len()).unwrap_or(0);
-            return Err(CheckpointError::NotACheckpoint {
-                path: path.to_path_buf(),
-                message: format!("no tensors at the top level ({keys} found nested); the state dict may be wrapped under a key such as `module` or `state_dict`"),
-            });
-        }
-        return Ok(tensors.into_iter().collect());
-    }
-    if bytes_head.len() < 8 {
-        return Err(CheckpointError::NotACheckpoint { path: path.to_path_buf(), message: "file is too short to be a checkpoint".into() });
-    }
-    let header_len = u64::from_le_bytes(bytes_head[..8].try_into().expect("8 bytes"));
-    let file_len = std::fs::metadata(path).map_err(|e| unreadable(e.to_string()))?.len();
-    if header_len == 0 || header_len > file_len.saturating_sub(8) {
-        return Err(CheckpointError::NotACheckpoint {
-            path: path.to_path_buf(),
-            message: format!("neither a safetensors file (header length {header_len} does not fit the file's {file_len} bytes) nor a PyTorch zip"),
-        });
-    }
-    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| unreadable(format!("safetensors: {e}")))
-}
-
 /// Every tensor of the depth encoder for `cfg`, under `depth_encoder.`.
 pub fn expected_depth_tensors(cfg: &crate::depth::DepthConfig) -> candle_core::Result<Vec<crate::weights::Expected>> {
     let mut e = crate::weights::probe(|vb| crate::depth::DepthEncoder::load(cfg, vb))?;
@@ -116,10 +72,11 @@ pub fn expected_depth_tensors(cfg: &crate::depth::DepthConfig) -> candle_core::R
 /// Compares tensors against a preset; returns a report of every problem, or `None` if it fits.
 /// Depth tensors are checked when the file has any (they are optional: released inference
 /// does not need them).
-pub fn check_against(tensors: &HashMap<String, Tensor>, cfg: &Config) -> Option<String> {
+pub fn check_against(tensors: &impl crate::weights::Shapes, cfg: &Config) -> Option<String> {
     use crate::weights::{report, Expected};
-    let mut expected: Vec<Expected> = expected_tensors(cfg).into_iter().map(|(key, shape)| Expected { key, shape, dtype: DType::F32 }).collect();
-    let has_depth = tensors.keys().any(|k| k.starts_with("depth_encoder."));
+    let mut expected: Vec<Expected> =
+        expected_tensors(cfg).into_iter().map(|(key, shape)| Expected { key, shape, dtype: DType::F32 }).collect();
+    let has_depth = tensors.names().iter().any(|k| k.starts_with("depth_encoder."));
     let mut tolerated: Vec<String> = vec!["depth_encoder.".into()];
     if let (Some(d), true) = (&cfg.depth, has_depth) {
         match expected_depth_tensors(d) {
@@ -134,19 +91,38 @@ pub fn check_against(tensors: &HashMap<String, Tensor>, cfg: &Config) -> Option<
 
 /// Loads the backbone + heads from a checkpoint after validating it against `cfg`.
 pub fn load_model(path: &Path, cfg: &Config, dtype: DType, device: &Device) -> Result<UniWorldVla, CheckpointError> {
-    let tensors = read_tensors(path)?;
+    // Cast as read: one copy of the weights in the run dtype.
+    let tensors = crate::weights::read_tensors_as(path, Some(dtype))?;
     if let Some(saved) = recorded_config(path)? {
         let differences = config_differences(&saved, cfg);
         if !differences.is_empty() {
-            return Err(CheckpointError::ConfigMismatch { path: path.to_path_buf(), preset: cfg.name.clone(), differences: differences.join("; ") });
+            return Err(CheckpointError::ConfigMismatch {
+                path: path.to_path_buf(),
+                preset: cfg.name.clone(),
+                differences: differences.join("; "),
+            });
         }
     }
     load_model_from(tensors, path, cfg, dtype, device)
 }
 
-pub fn load_model_from(tensors: HashMap<String, Tensor>, path: &Path, cfg: &Config, dtype: DType, device: &Device) -> Result<UniWorldVla, CheckpointError> {
+pub fn load_model_from(
+    tensors: HashMap<String, Tensor>,
+    path: &Path,
+    cfg: &Config,
+    dtype: DType,
+    device: &Device,
+) -> Result<UniWorldVla, CheckpointError> {
     if let Some(report) = check_against(&tensors, cfg) {
         return Err(CheckpointError::Mismatch { path: path.to_path_buf(), preset: cfg.name.clone(), report });
+    }
+    let bad = crate::weights::non_finite(&tensors).map_err(|source| CheckpointError::Build { path: path.to_path_buf(), source })?;
+    if !bad.is_empty() {
+        return Err(CheckpointError::NotFinite {
+            path: path.to_path_buf(),
+            count: bad.len(),
+            keys: bad.into_iter().take(10).collect::<Vec<_>>().join(", "),
+        });
     }
     // Cast one tensor at a time, dropping each original as it goes: the VarBuilder would keep
     // every f32 tensor alive beside its cast (peak = both copies).
@@ -162,7 +138,8 @@ pub fn load_model_from(tensors: HashMap<String, Tensor>, path: &Path, cfg: &Conf
 
 /// A human-readable listing: tensors grouped by module, element counts, and which presets fit.
 pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
-    let tensors = read_tensors(path)?;
+    // The index alone: names, shapes and dtypes, no tensor data.
+    let tensors = crate::weights::read_index(path)?;
     let mut groups: BTreeMap<String, (usize, usize, BTreeMap<String, usize>)> = BTreeMap::new();
     for (k, t) in &tensors {
         let parts: Vec<&str> = k.split('.').collect();
@@ -174,10 +151,10 @@ pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
         };
         let e = groups.entry(group).or_default();
         e.0 += 1;
-        e.1 += t.elem_count();
-        *e.2.entry(format!("{:?}", t.dtype())).or_default() += 1;
+        e.1 += t.shape.iter().product::<usize>();
+        *e.2.entry(format!("{:?}", t.dtype)).or_default() += 1;
     }
-    let total: usize = tensors.values().map(|t| t.elem_count()).sum();
+    let total: usize = tensors.values().map(|t| t.shape.iter().product::<usize>()).sum();
     let mut out = format!("{}: {} tensors, {:.3} M elements\n", path.display(), tensors.len(), total as f64 / 1e6);
     for (g, (n, elems, dtypes)) in &groups {
         let dt: Vec<String> = dtypes.iter().map(|(d, c)| format!("{d}x{c}")).collect();
@@ -185,7 +162,10 @@ pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
     }
     let recorded = recorded_config(path)?;
     if let Some(c) = &recorded {
-        out.push_str(&format!("records the model config it was trained with (`{}`)\n", c.get("name").and_then(|n| n.as_str()).unwrap_or("?")));
+        out.push_str(&format!(
+            "records the model config it was trained with (`{}`)\n",
+            c.get("name").and_then(|n| n.as_str()).unwrap_or("?")
+        ));
     }
     let scheme = recorded_scheme(path)?;
     if let Some(s) = scheme {
@@ -201,7 +181,12 @@ pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
         match check_against(&tensors, &cfg) {
             None if differences.is_empty() => out.push_str(&format!("matches preset `{name}`\n")),
             None => out.push_str(&format!("has the tensors of preset `{name}` but another config: {}\n", differences.join("; "))),
-            Some(r) => out.push_str(&format!("does not match `{name}` ({})\n", r.lines().next().unwrap_or(""))),
+            Some(r) => {
+                let mut lines = r.lines();
+                let count = lines.next().unwrap_or("");
+                let first = lines.next().unwrap_or("").trim();
+                out.push_str(&format!("does not match `{name}` ({count} first: {first})\n"))
+            }
         }
     }
     Ok(out)
@@ -211,7 +196,10 @@ pub fn inspect(path: &Path) -> Result<String, CheckpointError> {
 /// recorded under `CONFIG_METADATA_KEY` when given.
 pub fn save_safetensors(tensors: &HashMap<String, Tensor>, cfg: Option<&Config>, path: &Path) -> candle_core::Result<()> {
     let metadata = match cfg {
-        Some(cfg) => Some(HashMap::from([(CONFIG_METADATA_KEY.to_string(), serde_json::to_string(cfg).map_err(|e| candle_core::Error::Msg(format!("config to JSON: {e}")))?)])),
+        Some(cfg) => Some(HashMap::from([(
+            CONFIG_METADATA_KEY.to_string(),
+            serde_json::to_string(cfg).map_err(|e| candle_core::Error::Msg(format!("config to JSON: {e}")))?,
+        )])),
         None => None,
     };
     let mut sorted: Vec<(&String, &Tensor)> = tensors.iter().collect();
@@ -222,32 +210,23 @@ pub fn save_safetensors(tensors: &HashMap<String, Tensor>, cfg: Option<&Config>,
 /// The model config a safetensors checkpoint recorded (`CONFIG_METADATA_KEY`), as JSON; `None`
 /// for files without it (PyTorch checkpoints, released or older files).
 pub fn recorded_config(path: &Path) -> Result<Option<serde_json::Value>, CheckpointError> {
-    use std::io::Read;
     let unreadable = |message: String| CheckpointError::Unreadable { path: path.to_path_buf(), message };
-    let mut f = std::fs::File::open(path).map_err(|e| unreadable(e.to_string()))?;
-    let mut len = [0u8; 8];
-    if f.read_exact(&mut len).is_err() {
-        return Ok(None);
-    }
-    let n = u64::from_le_bytes(len);
-    let file_len = f.metadata().map_err(|e| unreadable(e.to_string()))?.len();
-    if n == 0 || n > file_len.saturating_sub(8) {
-        return Ok(None); // not safetensors (read_tensors says what it is)
-    }
-    let mut header = vec![0u8; n as usize];
-    f.read_exact(&mut header).map_err(|e| unreadable(e.to_string()))?;
-    let Ok(header) = serde_json::from_slice::<serde_json::Value>(&header) else { return Ok(None) };
+    // Only uniworld's own safetensors record a config; anything else reads as none here.
+    let Ok(header) = crate::weights::safetensors_header(path) else { return Ok(None) };
     let Some(text) = header.get("__metadata__").and_then(|m| m.get(CONFIG_METADATA_KEY)).and_then(|v| v.as_str()) else { return Ok(None) };
     serde_json::from_str(text).map(Some).map_err(|e| unreadable(format!("metadata `{CONFIG_METADATA_KEY}` is not JSON: {e}")))
 }
 
 /// The scheme a checkpoint recorded in its config (`None`: no recorded config, or one from
 /// before schemes, i.e. E).
-pub fn recorded_scheme(path: &Path) -> Result<Option<super::sequence::Scheme>, CheckpointError> {
+pub fn recorded_scheme(path: &Path) -> Result<Option<super::scheme::Scheme>, CheckpointError> {
     let Some(saved) = recorded_config(path)? else { return Ok(None) };
     match saved.get("scheme") {
         None => Ok(None),
-        Some(v) => serde_json::from_value(v.clone()).map(Some).map_err(|e| CheckpointError::NotACheckpoint { path: path.to_path_buf(), message: format!("recorded config field `scheme` is {v}, expected one of \"a\"..\"e\": {e}") }),
+        Some(v) => serde_json::from_value(v.clone()).map(Some).map_err(|e| CheckpointError::NotACheckpoint {
+            path: path.to_path_buf(),
+            message: format!("recorded config field `scheme` is {v}, expected one of \"a\"..\"e\": {e}"),
+        }),
     }
 }
 
@@ -270,7 +249,8 @@ pub fn config_differences(saved: &serde_json::Value, cfg: &Config) -> Vec<String
     }
     let mut ours = serde_json::to_value(cfg).expect("Config serialises");
     // A field the checkpoint predates reads as its serde default (the round trip needs `name`).
-    let mut saved = serde_json::from_value::<Config>(saved.clone()).ok().and_then(|c| serde_json::to_value(c).ok()).unwrap_or_else(|| saved.clone());
+    let mut saved =
+        serde_json::from_value::<Config>(saved.clone()).ok().and_then(|c| serde_json::to_value(c).ok()).unwrap_or_else(|| saved.clone());
     for v in [&mut ours, &mut saved] {
         if let Some(o) = v.as_object_mut() {
             o.remove("name");

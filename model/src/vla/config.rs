@@ -1,7 +1,9 @@
 //! Model configuration: Phi backbone, unified vocabulary and sequence layout, as one plain
 //! struct with presets (upstream: Showo + microsoft/phi-1_5 config, configs/sft_navsim).
 
-use super::sequence::{Scheme, StepPlan};
+use super::scheme::{Scheme, StepPlan};
+pub use super::sequence::LayoutConfig;
+pub use super::tokens::VocabConfig;
 use serde::{Deserialize, Serialize};
 
 /// Phi decoder hyper-parameters (HF `PhiConfig` names).
@@ -26,35 +28,6 @@ impl PhiConfig {
     pub fn rotary_dim(&self) -> usize {
         (self.head_dim() as f64 * self.partial_rotary_factor) as usize
     }
-}
-
-/// Sizes that define the unified token space (see [`crate::vla::tokens::TokenSpace`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct VocabConfig {
-    /// Stock text tokenizer length (phi-1_5: 50295), before `[PAD]` and the 9 specials.
-    pub text_vocab: u32,
-    /// `<|endoftext|>` id, used as both `<|sot|>` and `<|eot|>`.
-    pub endoftext_id: u32,
-    /// Contextual codebook size (num_vq_embeddings).
-    pub codebook_size: u32,
-    /// Dynamic codebook rows appended by `resize_dynamic_size`.
-    pub dynamic_size: u32,
-}
-
-/// Sequence layout of scheme E (`navsim_alt`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LayoutConfig {
-    pub system_prompt_len: usize,
-    pub user_prompt_len: usize,
-    pub prev_1s_dynamic_frames: usize,
-    pub prev_2s_dynamic_frames: usize,
-    pub context_tokens: usize,
-    pub dynamic_tokens: usize,
-    /// 2 Hz waypoints of the rollout (8 = 4 s); scheme E has one frame-action pair per waypoint.
-    pub actions: usize,
-    /// Contextual latent grid (rows, cols) and dynamic grid after patch compression.
-    pub context_grid: (usize, usize),
-    pub dynamic_grid: (usize, usize),
 }
 
 /// The whole model.
@@ -201,7 +174,12 @@ impl Config {
     /// slot and an action group.
     pub fn sequence_len(&self) -> usize {
         let l = &self.layout;
-        let prefix = 2 + l.system_prompt_len + (l.dynamic_tokens + 2) * (l.prev_1s_dynamic_frames + l.prev_2s_dynamic_frames) + 2 * (l.context_tokens + 2) + 3 + l.user_prompt_len;
+        let prefix = 2
+            + l.system_prompt_len
+            + (l.dynamic_tokens + 2) * (l.prev_1s_dynamic_frames + l.prev_2s_dynamic_frames)
+            + 2 * (l.context_tokens + 2)
+            + 3
+            + l.user_prompt_len;
         prefix + self.plan().iter().map(|s| l.dynamic_tokens + 2 + s.waypoints.len() + 2).sum::<usize>()
     }
 

@@ -50,7 +50,14 @@ pub fn weighted_frame_ce(frame_logits: &Tensor, labels: &[Vec<i64>], weights: &[
 
 /// Dynamic-weighted CE: Σ w·CE / (B × positions), w = beta where label == input id, else
 /// alpha; positions taken from row 0 and used for every row.
-pub fn dynamic_weighted_loss(logits: &Tensor, labels: &[Vec<i64>], ids: &[Vec<i64>], positions: &[usize], alpha: f32, beta: f32) -> Result<f32> {
+pub fn dynamic_weighted_loss(
+    logits: &Tensor,
+    labels: &[Vec<i64>],
+    ids: &[Vec<i64>],
+    positions: &[usize],
+    alpha: f32,
+    beta: f32,
+) -> Result<f32> {
     let rows = Tensor::from_vec(positions.iter().map(|&p| p as u32).collect::<Vec<_>>(), positions.len(), logits.device())?;
     let frame_logits = logits.index_select(&rows, 1)?;
     let (lab, w) = frame_labels(labels, ids, positions, alpha, beta);
@@ -63,7 +70,9 @@ pub fn frame_labels(labels: &[Vec<i64>], ids: &[Vec<i64>], positions: &[usize], 
     labels
         .iter()
         .zip(ids)
-        .map(|(lab, inp)| (positions.iter().map(|&p| lab[p]).collect(), positions.iter().map(|&p| if lab[p] == inp[p] { beta } else { alpha }).collect()))
+        .map(|(lab, inp)| {
+            (positions.iter().map(|&p| lab[p]).collect(), positions.iter().map(|&p| if lab[p] == inp[p] { beta } else { alpha }).collect())
+        })
         .unzip()
 }
 
@@ -104,7 +113,15 @@ pub struct GroupLoss {
 
 /// `token_weighted_cross_entropy_loss` with one group [start, end, g, alpha, beta]: group
 /// positions per row over the whole sequence, `<|sod|>`..first `<|eod|>`, delimiters included.
-pub fn token_weighted_group_loss(logits: &Tensor, labels: &[Vec<i64>], ids: &[Vec<i64>], start: i64, end: i64, alpha: f32, beta: f32) -> Result<GroupLoss> {
+pub fn token_weighted_group_loss(
+    logits: &Tensor,
+    labels: &[Vec<i64>],
+    ids: &[Vec<i64>],
+    start: i64,
+    end: i64,
+    alpha: f32,
+    beta: f32,
+) -> Result<GroupLoss> {
     let mut per_token = Vec::new();
     let (mut num, mut den, mut count) = (0f32, 0f32, 0usize);
     for (b, (lab, inp)) in labels.iter().zip(ids).enumerate() {

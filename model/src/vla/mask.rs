@@ -33,8 +33,8 @@ impl AllowedMask {
         for s in segments {
             let bidirectional = s.kind.is_image_block()
                 || matches!(variant, MaskVariant::Inference { prefix_len } if s.start >= prefix_len && s.kind == SegmentKind::ActionGroup);
-            for p in s.start..s.end() {
-                last[p] = if bidirectional { s.end() - 1 } else { p };
+            for (p, l) in last.iter_mut().enumerate().take(s.end()).skip(s.start) {
+                *l = if bidirectional { s.end() - 1 } else { p };
             }
         }
         let mut allowed = vec![false; len * len];

@@ -1,14 +1,17 @@
-//! The Uni-World VLA backbone and its interleaved rollout.
+//! The Uni-World VLA backbone and its interleaved rollout: `tokens` (the unified vocabulary),
+//! `scheme` (paper Table 4's plans), `sequence` (layout and segments), `mask`, `config`, `prompts` (the text prompt ids),
+//! `phi` (the Phi-1.5 decoder), `model` (embeddings, heads, depth hooks), `losses`, `rollout`
+//! (the KV-cached frame-action loop) and `checkpoint` (files under upstream's key names).
 
 pub mod checkpoint;
 pub mod config;
 pub mod losses;
 pub mod mask;
 pub mod model;
-pub mod patch_codes;
-pub mod patch_decoder;
 pub mod phi;
+pub mod prompts;
 pub mod rollout;
+pub mod scheme;
 pub mod sequence;
 pub mod tokens;
 

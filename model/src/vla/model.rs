@@ -5,9 +5,9 @@ use super::config::{Config, WaypointPrior};
 use super::phi::{Cache, Capture, PassOutput, PhiModel};
 use super::sequence::Sequence;
 use super::tokens::Special;
-use candle_core::{DType, Device, Module, Result, Tensor, D};
 use crate::depth::DepthEncoder;
-use crate::small_m::{linear, Linear};
+use crate::nn::{linear, Linear};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 /// `ego_mlps`: Linear(8, H/2) -> SiLU -> Linear(H/2, H).
@@ -78,7 +78,11 @@ impl UniWorldVla {
         Ok(Self {
             phi: PhiModel::load(&cfg.phi, rows, showo.pp("model"))?,
             lm_head: linear(h, rows, showo.pp("lm_head"))?,
-            action_queries: vb.pp("action_queries").get_with_hints((cfg.action_queries, h), "weight", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            action_queries: vb.pp("action_queries").get_with_hints(
+                (cfg.action_queries, h),
+                "weight",
+                candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 },
+            )?,
             ego_mlp: EgoMlp::load(cfg, vb.pp("ego_mlps"))?,
             action_head: ActionHead::load(cfg, vb.clone())?,
             depth_encoder: match &cfg.depth {
@@ -170,15 +174,21 @@ impl UniWorldVla {
     /// The fused context embeddings of spec §8.4: the rows inside each context interval of
     /// `embeds` replaced by the cross-attention fusion with `depth_tokens` (B, F, n, H).
     pub fn fuse_context_depth(&self, embeds: &Tensor, seq: &Sequence, depth_tokens: &Tensor) -> Result<Tensor> {
-        let intervals: Vec<std::ops::Range<usize>> =
-            seq.segments.iter().filter(|s| s.kind == super::sequence::SegmentKind::ContextFrame).map(|s| s.start + 1..s.end() - 1).collect();
+        let intervals: Vec<std::ops::Range<usize>> = seq
+            .segments
+            .iter()
+            .filter(|s| s.kind == super::sequence::SegmentKind::ContextFrame)
+            .map(|s| s.start + 1..s.end() - 1)
+            .collect();
         let b = embeds.dim(0)?;
         let tokens = depth_tokens.broadcast_as((b, depth_tokens.dim(1)?, depth_tokens.dim(2)?, depth_tokens.dim(3)?))?.contiguous()?;
         Ok(self.depth()?.depth_cross_attention_module.fuse(false, embeds, &intervals, &tokens)?.embeddings)
     }
 
     fn depth(&self) -> Result<&DepthEncoder> {
-        self.depth_encoder.as_ref().ok_or_else(|| candle_core::Error::Msg("this model has no depth encoder (no `depth_encoder.*` tensors in the checkpoint)".into()))
+        self.depth_encoder.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg("this model has no depth encoder (no `depth_encoder.*` tensors in the checkpoint)".into())
+        })
     }
 
     /// Embeddings of an action pass over queries `first..first + n`: [E(<|act|>), query…,
@@ -214,7 +224,10 @@ impl UniWorldVla {
         match logits.dim(D::Minus1)? {
             v if v == self.config.total_vocab() => logits.narrow(D::Minus1, range.start as usize, codes),
             v if v == codes => Ok(logits.clone()),
-            v => candle_core::bail!("logits have {v} columns, expected the vocabulary's {} or its {codes} image codes", self.config.total_vocab()),
+            v => candle_core::bail!(
+                "logits have {v} columns, expected the vocabulary's {} or its {codes} image codes",
+                self.config.total_vocab()
+            ),
         }
     }
 
@@ -263,10 +276,17 @@ impl UniWorldVla {
             }
             // Only the max and the current id's logit matter: argmax(l + bonus·onehot(cur)) is
             // cur when l[cur] + bonus beats the max (a tie goes to the lower index).
-            let cur: Vec<Vec<u32>> = input.iter().map(|r| r[1..=n].iter().map(|&id| id.saturating_sub(range.start).min(range.end - range.start - 1)).collect()).collect();
+            let cur: Vec<Vec<u32>> = input
+                .iter()
+                .map(|r| r[1..=n].iter().map(|&id| id.saturating_sub(range.start).min(range.end - range.start - 1)).collect())
+                .collect();
             let inner = inner.to_dtype(DType::F32)?;
             let max = inner.max(D::Minus1)?.to_vec2::<f32>()?;
-            let at_cur = inner.contiguous()?.gather(&Tensor::new(cur.clone(), inner.device())?.unsqueeze(D::Minus1)?, D::Minus1)?.squeeze(D::Minus1)?.to_vec2::<f32>()?;
+            let at_cur = inner
+                .contiguous()?
+                .gather(&Tensor::new(cur.clone(), inner.device())?.unsqueeze(D::Minus1)?, D::Minus1)?
+                .squeeze(D::Minus1)?
+                .to_vec2::<f32>()?;
             for b in 0..idx.len() {
                 for j in 0..n {
                     let biased = at_cur[b][j] + copy_bonus;
@@ -279,7 +299,10 @@ impl UniWorldVla {
         Ok(idx
             .into_iter()
             .map(|row| {
-                std::iter::once(t.special(Special::Sod)).chain(row.into_iter().map(|j| j + range.start)).chain(std::iter::once(t.special(Special::Eod))).collect()
+                std::iter::once(t.special(Special::Sod))
+                    .chain(row.into_iter().map(|j| j + range.start))
+                    .chain(std::iter::once(t.special(Special::Eod)))
+                    .collect()
             })
             .collect())
     }

@@ -4,9 +4,9 @@
 //! Layer: `x + Attn(LN(x)) + MLP(LN(x))` — attention and MLP in parallel from one LayerNorm.
 
 use super::config::PhiConfig;
-use candle_core::{DType, Device, Module, Result, Tensor, D};
 use crate::nn::{layer_norm, LayerNorm};
-use crate::small_m::{linear, Linear};
+use crate::nn::{linear, Linear};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{kv_cache::KvCache, Embedding, VarBuilder};
 
 /// cos/sin tables for the rotary channels of every position.
@@ -22,7 +22,9 @@ impl Rotary {
         let dim = cfg.rotary_dim();
         let inv: Vec<f32> = (0..dim / 2).map(|i| 1.0 / (cfg.rope_theta.powf(2.0 * i as f64 / dim as f64)) as f32).collect();
         let inv = Tensor::from_vec(inv, (1, dim / 2), dev)?;
-        let pos = Tensor::arange(0u32, cfg.max_position_embeddings as u32, dev)?.to_dtype(DType::F32)?.reshape((cfg.max_position_embeddings, 1))?;
+        let pos = Tensor::arange(0u32, cfg.max_position_embeddings as u32, dev)?
+            .to_dtype(DType::F32)?
+            .reshape((cfg.max_position_embeddings, 1))?;
         let freqs = pos.matmul(&inv)?;
         Ok(Self { cos: freqs.cos()?.to_dtype(dtype)?, sin: freqs.sin()?.to_dtype(dtype)?, dim })
     }
@@ -66,7 +68,10 @@ impl Attention {
         let h = cfg.hidden_size;
         let hd = cfg.head_dim();
         let (q_layernorm, k_layernorm) = if cfg.qk_layernorm {
-            (Some(layer_norm(hd, cfg.layer_norm_eps, vb.pp("q_layernorm"))?), Some(layer_norm(hd, cfg.layer_norm_eps, vb.pp("k_layernorm"))?))
+            (
+                Some(layer_norm(hd, cfg.layer_norm_eps, vb.pp("q_layernorm"))?),
+                Some(layer_norm(hd, cfg.layer_norm_eps, vb.pp("k_layernorm"))?),
+            )
         } else {
             (None, None)
         };
@@ -84,7 +89,16 @@ impl Attention {
 
     /// `limits`: `mask` as per-query key limits (`attention::key_limits`), when it has that form.
     #[allow(clippy::too_many_arguments)]
-    fn forward(&self, x: &Tensor, pos: usize, mask: Option<&Tensor>, limits: Option<&[u32]>, rotary: &Rotary, cache: Option<&mut KvCache>, capture: Capture) -> Result<(Tensor, Option<Tensor>)> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        pos: usize,
+        mask: Option<&Tensor>,
+        limits: Option<&[u32]>,
+        rotary: &Rotary,
+        cache: Option<&mut KvCache>,
+        capture: Capture,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let (b, t, _) = x.dims3()?;
         let split = |y: Tensor, ln: &Option<LayerNorm>| -> Result<Tensor> {
             let y = y.reshape((b, t, self.heads, self.head_dim))?;
@@ -110,7 +124,9 @@ impl Attention {
         // per query (the omni-attention mask, as `limits`): both go through the fused kernel
         // unless their attention is captured; any other mask stays on candle's path.
         let fused = match capture {
-            Capture::None if mask.is_none() || limits.is_some() => crate::attention::fused_attention(&q, &k, &v, scale as f32, limits)?,
+            Capture::None if mask.is_none() || limits.is_some() => {
+                crate::kernels::attention::fused_attention(&q, &k, &v, scale as f32, limits)?
+            }
             _ => None,
         };
         let (out, captured) = match fused {
@@ -145,7 +161,10 @@ struct Mlp {
 
 impl Mlp {
     fn load(cfg: &PhiConfig, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { fc1: linear(cfg.hidden_size, cfg.intermediate_size, vb.pp("fc1"))?, fc2: linear(cfg.intermediate_size, cfg.hidden_size, vb.pp("fc2"))? })
+        Ok(Self {
+            fc1: linear(cfg.hidden_size, cfg.intermediate_size, vb.pp("fc1"))?,
+            fc2: linear(cfg.intermediate_size, cfg.hidden_size, vb.pp("fc2"))?,
+        })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // gelu_new = tanh approximation (candle's `gelu`).
@@ -222,13 +241,19 @@ impl PhiModel {
 
     /// One pass over `embeds` (B, T, H) at positions `cache.len() ..`, with an additive mask
     /// (1 or B, 1, T, past + T); `None` = everything allowed.
-    pub fn forward_embeds(&self, embeds: &Tensor, mask: Option<&Tensor>, mut cache: Option<&mut Cache>, capture: Capture) -> Result<PassOutput> {
+    pub fn forward_embeds(
+        &self,
+        embeds: &Tensor,
+        mask: Option<&Tensor>,
+        mut cache: Option<&mut Cache>,
+        capture: Capture,
+    ) -> Result<PassOutput> {
         let pos = cache.as_ref().map(|c| c.len()).unwrap_or(0);
         let mut x = embeds.clone();
         let mut attention = Vec::new();
         // Once per pass, not per layer (training keeps candle's differentiable path).
         let limits = match mask {
-            Some(m) if !embeds.track_op() => crate::attention::key_limits(m)?,
+            Some(m) if !embeds.track_op() => crate::kernels::attention::key_limits(m)?,
             _ => None,
         };
         for (i, layer) in self.layers.iter().enumerate() {

@@ -140,7 +140,7 @@ pub struct Rollout<'m> {
     /// `waypoint_prior` of the ego status, (B, queries, 3), added to the head's output.
     prior: Option<Tensor>,
     /// The scheme's steps (`Config::plan`).
-    plan: Vec<super::sequence::StepPlan>,
+    plan: Vec<super::scheme::StepPlan>,
     /// Action queries used by the steps done.
     queries_done: usize,
     /// `action_query_embeddings` of the ego status, (B, action_queries, H), built once.
@@ -159,7 +159,14 @@ impl<'m> Rollout<'m> {
     /// Runs the prefill over given prefix embeddings (B, prefix, H), e.g. with depth fused in;
     /// `ids` (B, L) and `ego` (B, 8) are what those embeddings were built from (the current
     /// frame's ids for `FrameDecode`, the ego status for the waypoint prior).
-    pub fn prefill_embeddings(model: &'m UniWorldVla, seq: &Sequence, embeds: Tensor, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
+    pub fn prefill_embeddings(
+        model: &'m UniWorldVla,
+        seq: &Sequence,
+        embeds: Tensor,
+        ids: &Tensor,
+        ego: &Tensor,
+        opts: RolloutOptions,
+    ) -> Result<Self> {
         let prefix_len = seq.prefix_len();
         if embeds.dim(1)? != prefix_len {
             candle_core::bail!("prefill embeddings have {} rows, the prefix has {prefix_len}", embeds.dim(1)?);
@@ -274,7 +281,8 @@ impl<'m> Rollout<'m> {
             None => model.waypoints(&q_hidden)?,
         };
         let action_pass = start.elapsed();
-        let waypoints: Vec<Vec<[f32; 3]>> = wp.to_vec3::<f32>()?.into_iter().map(|row| row.into_iter().map(|r| [r[0], r[1], r[2]]).collect()).collect();
+        let waypoints: Vec<Vec<[f32; 3]>> =
+            wp.to_vec3::<f32>()?.into_iter().map(|row| row.into_iter().map(|r| [r[0], r[1], r[2]]).collect()).collect();
         if self.opts.trace {
             let logits = model.logits(&hidden)?;
             self.traces.push(PassTrace { kind: PassKind::Action, embeds: act, hidden, logits });
@@ -302,7 +310,20 @@ impl<'m> Rollout<'m> {
             self.pending = Some(logits);
             self.frame_input.clone_from(&frame_ids);
         }
-        Ok(StepOutput { step: k + 1, steps_total: self.plan.len(), frame_tenths: plan.frame, frame_ids, waypoint_tenths: plan.waypoints, first_query: first, waypoints, logits: summary, frame_pass, action_pass, kv_len: self.kv_len(), attention })
+        Ok(StepOutput {
+            step: k + 1,
+            steps_total: self.plan.len(),
+            frame_tenths: plan.frame,
+            frame_ids,
+            waypoint_tenths: plan.waypoints,
+            first_query: first,
+            waypoints,
+            logits: summary,
+            frame_pass,
+            action_pass,
+            kv_len: self.kv_len(),
+            attention,
+        })
     }
 }
 
@@ -358,37 +379,4 @@ fn summarize(logits30: &Tensor, model: &UniWorldVla, top_k: usize) -> Result<Log
         })
         .collect();
     Ok(LogitSummary { top_k, entropy })
-}
-
-/// Events a rollout streams to a consumer thread.
-#[derive(Debug, Clone)]
-pub enum RolloutEvent {
-    Prefilled { prefix_len: usize, duration: Duration },
-    Step(StepOutput),
-    Finished,
-}
-
-/// Runs a whole rollout, sending each event as it happens; stops early when the receiver is
-/// gone or `keep_going` says so (checked between pairs).
-pub fn run_streaming(
-    model: &UniWorldVla,
-    seq: &Sequence,
-    ids: &Tensor,
-    ego: &Tensor,
-    opts: RolloutOptions,
-    events: &crossbeam_channel::Sender<RolloutEvent>,
-    keep_going: &dyn Fn() -> bool,
-) -> Result<Vec<StepOutput>> {
-    let mut r = Rollout::prefill(model, seq, ids, ego, opts)?;
-    let _ = events.send(RolloutEvent::Prefilled { prefix_len: r.prefix_len, duration: r.prefill_duration });
-    let mut out = Vec::new();
-    while !r.is_done() && keep_going() {
-        let s = r.step()?;
-        if events.send(RolloutEvent::Step(s.clone())).is_err() {
-            break;
-        }
-        out.push(s);
-    }
-    let _ = events.send(RolloutEvent::Finished);
-    Ok(out)
 }

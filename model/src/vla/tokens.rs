@@ -1,7 +1,20 @@
 //! The unified token space (upstream training/fine-tune_navsim.py, models/prompting_utils.py,
 //! data_utils/prepare_input_ids.py): text ids, special tokens, contextual and dynamic codes.
 
-use super::config::VocabConfig;
+use serde::{Deserialize, Serialize};
+
+/// Sizes that define the unified token space (see [`TokenSpace`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct VocabConfig {
+    /// Stock text tokenizer length (phi-1_5: 50295), before `[PAD]` and the 9 specials.
+    pub text_vocab: u32,
+    /// `<|endoftext|>` id, used as both `<|sot|>` and `<|eot|>`.
+    pub endoftext_id: u32,
+    /// Contextual codebook size (num_vq_embeddings).
+    pub codebook_size: u32,
+    /// Dynamic codebook rows appended by `resize_dynamic_size`.
+    pub dynamic_size: u32,
+}
 
 /// Special tokens in the order upstream appends them after the text vocabulary.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

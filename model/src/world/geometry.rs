@@ -29,11 +29,7 @@ impl Pose2 {
     /// `self ∘ rel`: a pose given relative to `self` mapped into the frame `self` lives in.
     pub fn compose(&self, rel: &Pose2) -> Pose2 {
         let (s, c) = self.heading.sin_cos();
-        Pose2 {
-            x: self.x + c * rel.x - s * rel.y,
-            y: self.y + s * rel.x + c * rel.y,
-            heading: wrap_angle(self.heading + rel.heading),
-        }
+        Pose2 { x: self.x + c * rel.x - s * rel.y, y: self.y + s * rel.x + c * rel.y, heading: wrap_angle(self.heading + rel.heading) }
     }
 
     /// `self⁻¹ ∘ other`: `other` expressed in the frame of `self`.
@@ -115,11 +111,7 @@ impl Path {
         let i = self.s.partition_point(|&v| v <= s).clamp(1, n - 1);
         let (a, b) = (&self.points[i - 1], &self.points[i]);
         let t = (s - self.s[i - 1]) / (self.s[i] - self.s[i - 1]).max(1e-12);
-        Pose2 {
-            x: a.x + t * (b.x - a.x),
-            y: a.y + t * (b.y - a.y),
-            heading: wrap_angle(a.heading + t * wrap_angle(b.heading - a.heading)),
-        }
+        Pose2 { x: a.x + t * (b.x - a.x), y: a.y + t * (b.y - a.y), heading: wrap_angle(a.heading + t * wrap_angle(b.heading - a.heading)) }
     }
 
     /// Nearest point on the path to (x, y), over segments `range` (all when `None`).
@@ -142,14 +134,7 @@ impl Path {
             if d2 < best.0 {
                 let len = len2.sqrt();
                 let cross = (dx * (y - a.y) - dy * (x - a.x)) / len;
-                best = (
-                    d2,
-                    Projection {
-                        s: self.s[i] + t * len,
-                        lateral: cross.signum() * d2.sqrt(),
-                        heading: dy.atan2(dx),
-                    },
-                );
+                best = (d2, Projection { s: self.s[i] + t * len, lateral: cross.signum() * d2.sqrt(), heading: dy.atan2(dx) });
             }
         }
         best.1
@@ -166,22 +151,13 @@ impl Path {
     /// The path shifted laterally by `offset` (positive = left).
     pub fn offset(&self, offset: f64) -> Path {
         Path::new(
-            self.points
-                .iter()
-                .map(|p| Pose2::new(p.x - offset * p.heading.sin(), p.y + offset * p.heading.cos(), p.heading))
-                .collect(),
+            self.points.iter().map(|p| Pose2::new(p.x - offset * p.heading.sin(), p.y + offset * p.heading.cos(), p.heading)).collect(),
         )
     }
 
     /// The same path driven the other way.
     pub fn reversed(&self) -> Path {
-        Path::new(
-            self.points
-                .iter()
-                .rev()
-                .map(|p| Pose2::new(p.x, p.y, wrap_angle(p.heading + std::f64::consts::PI)))
-                .collect(),
-        )
+        Path::new(self.points.iter().rev().map(|p| Pose2::new(p.x, p.y, wrap_angle(p.heading + std::f64::consts::PI))).collect())
     }
 
     pub fn transformed(&self, frame: &Pose2) -> Path {

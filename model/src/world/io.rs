@@ -11,12 +11,19 @@
 
 use super::render::RenderedFrame;
 use super::scene::{Scene, SceneMeta, FORMAT_VERSION, FRAME_COUNT, FUTURE_FRAMES, WAYPOINTS};
-use super::traffic::N_STATES;
+use super::traffic::{CURRENT, N_STATES};
+
+/// The contextual frame size every scene is stored at (width x height).
+pub const CAMERA_WIDTH: u32 = 448;
+pub const CAMERA_HEIGHT: u32 = 256;
 use image::{ImageBuffer, Luma};
 use std::path::{Path, PathBuf};
 
 /// Depth PNG scale: stored value = round(metres * DEPTH_SCALE).
 pub const DEPTH_SCALE: f32 = 256.0;
+/// The largest frame file read (a 448x256 RGB PNG stored uncompressed is ~350 KB).
+const MAX_FRAME_BYTES: u64 = 16 << 20;
+
 /// Stored value meaning "no surface within range".
 pub const DEPTH_NONE: u16 = u16::MAX;
 
@@ -28,6 +35,8 @@ pub enum SceneError {
     Field { path: PathBuf, field: String, message: String },
     #[error("{path}: {message}")]
     Image { path: PathBuf, message: String },
+    #[error(transparent)]
+    File(#[from] crate::files::FileError),
 }
 
 fn field(path: &Path, field: impl Into<String>, message: impl Into<String>) -> SceneError {
@@ -69,8 +78,10 @@ pub fn write_scene(scene: &Scene, dir: &Path) -> Result<(), SceneError> {
         }
         let (w, h) = f.rgb.dimensions();
         let p = depth_path(dir, i);
-        let d: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(w, h, encode_depth(&f.depth))
-            .ok_or_else(|| SceneError::Image { path: p.clone(), message: format!("depth has {} values, expected {w}x{h}", f.depth.len()) })?;
+        let d: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(w, h, encode_depth(&f.depth)).ok_or_else(|| SceneError::Image {
+            path: p.clone(),
+            message: format!("depth has {} values, expected {w}x{h}", f.depth.len()),
+        })?;
         d.save(&p).map_err(|e| SceneError::Image { path: p.clone(), message: e.to_string() })?;
     }
     let json_path = dir.join("scene.json");
@@ -85,9 +96,12 @@ pub fn write_scene(scene: &Scene, dir: &Path) -> Result<(), SceneError> {
 pub fn read_meta(dir: &Path) -> Result<SceneMeta, SceneError> {
     let path = dir.join("scene.json");
     if !dir.is_dir() {
-        return Err(SceneError::Io { path: dir.to_path_buf(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "scene folder not found") });
+        return Err(SceneError::Io {
+            path: dir.to_path_buf(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "scene folder not found"),
+        });
     }
-    let text = std::fs::read_to_string(&path).map_err(|source| SceneError::Io { path: path.clone(), source })?;
+    let text = crate::files::read_text(&path, crate::files::MAX_SCENE_JSON, "scene.json")?;
     // Check the version before the schema, so that an old or new file says so plainly.
     let version = serde_json::from_str::<serde_json::Value>(&text)
         .map_err(|e| field(&path, "<document>", format!("not valid JSON: {e}")))?
@@ -104,9 +118,15 @@ pub fn read_meta(dir: &Path) -> Result<SceneMeta, SceneError> {
     Ok(meta)
 }
 
+/// Coordinates, speeds and sizes beyond this are refused: a scene spans a few hundred metres,
+/// and the scorer's fits overflow on values near f64's range.
+pub const MAX_ABS_VALUE: f64 = 1e5;
+
 fn check_finite(path: &Path, name: &str, values: &[f64]) -> Result<(), SceneError> {
-    match values.iter().position(|v| !v.is_finite()) {
-        Some(i) => Err(field(path, name, format!("value {} is {}, expected a finite number", i, values[i]))),
+    match values.iter().position(|v| !v.is_finite() || v.abs() > MAX_ABS_VALUE) {
+        Some(i) => {
+            Err(field(path, name, format!("value {} is {}, expected a finite number of magnitude at most {MAX_ABS_VALUE:e}", i, values[i])))
+        }
         None => Ok(()),
     }
 }
@@ -123,15 +143,36 @@ fn validate_meta(m: &SceneMeta, path: &Path) -> Result<(), SceneError> {
     expect_len("frame_times", m.frame_times.len(), FRAME_COUNT)?;
     expect_len("future_trajectory", m.future_trajectory.len(), FUTURE_FRAMES)?;
     expect_len("ego_states", m.ego_states.len(), N_STATES)?;
-    if m.current_frame >= m.frame_times.len() {
-        return Err(field(path, "current_frame", format!("is {}, expected < {}", m.current_frame, m.frame_times.len())));
+    if m.current_frame != CURRENT {
+        return Err(field(
+            path,
+            "current_frame",
+            format!("is {}, expected {CURRENT} (20 history frames t-1.9 .. t, then 40 future)", m.current_frame),
+        ));
+    }
+    if m.frame_rate_hz != 10.0 {
+        return Err(field(path, "frame_rate_hz", format!("is {}, expected 10 (the 10 Hz camera upstream reads)", m.frame_rate_hz)));
     }
     let c = &m.camera;
     check_finite(path, "camera", &[c.fx, c.fy, c.cx, c.cy, c.position[0], c.position[1], c.position[2]])?;
-    if c.width == 0 || c.height == 0 || c.fx <= 0.0 || c.fy <= 0.0 {
-        return Err(field(path, "camera", "width, height, fx and fy must be positive"));
+    if (c.width, c.height) != (CAMERA_WIDTH, CAMERA_HEIGHT) {
+        return Err(field(
+            path,
+            "camera",
+            format!("is {}x{}, expected {CAMERA_WIDTH}x{CAMERA_HEIGHT} (width x height, the contextual frame size; resize the frames and scale fx, fy, cx, cy)", c.width, c.height),
+        ));
+    }
+    if c.fx <= 0.0 || c.fy <= 0.0 {
+        return Err(field(path, "camera", "fx and fy must be positive"));
     }
     check_finite(path, "frame_times", &m.frame_times)?;
+    if let Some(i) = m.frame_times.windows(2).position(|w| w[1] <= w[0]) {
+        return Err(field(
+            path,
+            format!("frame_times[{}]", i + 1),
+            format!("is {}, not after frame_times[{i}] = {}", m.frame_times[i + 1], m.frame_times[i]),
+        ));
+    }
     for (i, p) in m.waypoints.iter().enumerate() {
         check_finite(path, &format!("waypoints[{i}]"), &[p.x, p.y, p.heading])?;
     }
@@ -145,6 +186,13 @@ fn validate_meta(m: &SceneMeta, path: &Path) -> Result<(), SceneError> {
     check_finite(path, "ego_status", &[s.velocity[0], s.velocity[1], s.acceleration[0], s.acceleration[1]])?;
     for (ai, a) in m.agents.iter().enumerate() {
         check_finite(path, &format!("agents[{ai}]"), &[a.length, a.width, a.height])?;
+        if !(a.length > 0.0 && a.width > 0.0 && a.height > 0.0) {
+            return Err(field(
+                path,
+                format!("agents[{ai}]"),
+                format!("length {}, width {}, height {}: each must be positive (metres)", a.length, a.width, a.height),
+            ));
+        }
         expect_len(&format!("agents[{ai}].states"), a.states.len(), m.ego_states.len())?;
         for (i, st) in a.states.iter().enumerate() {
             check_finite(path, &format!("agents[{ai}].states[{i}]"), &[st.x, st.y, st.heading, st.vx, st.vy])?;
@@ -158,15 +206,42 @@ fn validate_meta(m: &SceneMeta, path: &Path) -> Result<(), SceneError> {
             check_finite(path, &format!("map.polygons[{pi}].points[{i}]"), q)?;
         }
     }
+    for (li, l) in m.map.lane_lines.iter().enumerate() {
+        for (i, q) in l.points.iter().enumerate() {
+            check_finite(path, &format!("map.lane_lines[{li}].points[{i}]"), q)?;
+        }
+    }
+    if m.map.route_centerline.len() < 2 {
+        return Err(field(
+            path,
+            "map.route_centerline",
+            format!("has {} poses, expected at least 2 (the route the ego follows)", m.map.route_centerline.len()),
+        ));
+    }
     for (i, p) in m.map.route_centerline.iter().enumerate() {
         check_finite(path, &format!("map.route_centerline[{i}]"), &[p.x, p.y, p.heading])?;
+    }
+    if !(m.map.speed_limit.is_finite() && m.map.speed_limit > 0.0 && m.map.speed_limit < 100.0) {
+        return Err(field(path, "map.speed_limit", format!("is {}, expected metres per second in (0, 100)", m.map.speed_limit)));
     }
     Ok(())
 }
 
 fn load_image(path: &Path) -> Result<image::DynamicImage, SceneError> {
     if !path.exists() {
-        return Err(SceneError::Io { path: path.to_path_buf(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "frame file missing") });
+        return Err(SceneError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "frame file missing"),
+        });
+    }
+    // A frame is a few hundred KiB; a 448x256 PNG cannot need more than this.
+    crate::files::regular_file(path)?;
+    let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    if size > MAX_FRAME_BYTES {
+        return Err(SceneError::Image {
+            path: path.to_path_buf(),
+            message: format!("is {size} bytes, more than a frame may have ({MAX_FRAME_BYTES})"),
+        });
     }
     image::ImageReader::open(path)
         .map_err(|source| SceneError::Io { path: path.to_path_buf(), source })?
@@ -185,7 +260,10 @@ pub fn read_frame(dir: &Path, meta: &SceneMeta, i: usize) -> Result<RenderedFram
         return Err(SceneError::Image { path: p, message: format!("pixel format is {:?}, expected 8-bit RGB", img.color()) });
     }
     if img.width() != w || img.height() != h {
-        return Err(SceneError::Image { path: p, message: format!("is {}x{}, expected {w}x{h} (camera.width x camera.height)", img.width(), img.height()) });
+        return Err(SceneError::Image {
+            path: p,
+            message: format!("is {}x{}, expected {w}x{h} (camera.width x camera.height)", img.width(), img.height()),
+        });
     }
     let rgb = img.into_rgb8();
     let p = depth_path(dir, i);

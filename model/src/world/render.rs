@@ -48,7 +48,9 @@ pub struct GroundShader<'a> {
 }
 
 fn bounds<'p>(polys: impl Iterator<Item = &'p Vec<(f64, f64)>>) -> Option<[f64; 4]> {
-    polys.flatten().fold(None, |b: Option<[f64; 4]>, &(x, y)| Some(b.map_or([x, y, x, y], |b| [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)])))
+    polys
+        .flatten()
+        .fold(None, |b: Option<[f64; 4]>, &(x, y)| Some(b.map_or([x, y, x, y], |b| [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)])))
 }
 
 impl<'a> GroundShader<'a> {
@@ -251,7 +253,8 @@ pub fn render_frame(map: &RoadMap, boxes: &[SolidBox], camera: &CameraModel, ego
     let mut hints = vec![0usize; map.strips.len()];
     for v in 0..h {
         let yd = (v as f64 + 0.5 - camera.cy) / camera.fy;
-        let row_boxes: Vec<usize> = rects.iter().filter(|(_, r)| (v as f64 + 0.5) >= r[1] && (v as f64 - 0.5) <= r[3]).map(|(i, _)| *i).collect();
+        let row_boxes: Vec<usize> =
+            rects.iter().filter(|(_, r)| (v as f64 + 0.5) >= r[1] && (v as f64 - 0.5) <= r[3]).map(|(i, _)| *i).collect();
         for u in 0..w {
             let xr = (u as f64 + 0.5 - camera.cx) / camera.fx;
             // Ray in the scene frame with unit forward component: the hit parameter is z-depth.

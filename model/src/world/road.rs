@@ -169,7 +169,10 @@ impl RoadMap {
         let mut route = ego_lane_path.clone();
         let mut traffic_lanes: Vec<TrafficLane> = Vec::new();
         for k in 0..lanes_forward {
-            traffic_lanes.push(TrafficLane { path: main.forward_lane(k), role: if k == ego_lane { LaneRole::Ego } else { LaneRole::SameDirection } });
+            traffic_lanes.push(TrafficLane {
+                path: main.forward_lane(k),
+                role: if k == ego_lane { LaneRole::Ego } else { LaneRole::SameDirection },
+            });
         }
         for k in 0..lanes_backward {
             traffic_lanes.push(TrafficLane { path: main.backward_lane(k), role: LaneRole::Oncoming });
@@ -181,21 +184,17 @@ impl RoadMap {
             let cross_bwd = rng.random_range(1..=2usize);
             let half_len = 90.0;
             // Crossing road heads to the left of the main road (+y in the junction frame).
-            let cross_center = PathBuilder::new(Pose2::new(0.0, -half_len, FRAC_PI_2), 1.0)
-                .straight(2.0 * half_len)
-                .build()
-                .transformed(&frame);
+            let cross_center =
+                PathBuilder::new(Pose2::new(0.0, -half_len, FRAC_PI_2), 1.0).straight(2.0 * half_len).build().transformed(&frame);
             let cross = RoadStrip { centerline: cross_center, lanes_forward: cross_fwd, lanes_backward: cross_bwd };
             let (ey_r, ey_l) = main.half_widths();
             // Crossing road: its right side (forward lanes) is +x in the junction frame.
             let (ex_r, ex_l) = cross.half_widths();
-            let square = vec![(-ex_l, -ey_r), (ex_r, -ey_r), (ex_r, ey_l), (-ex_l, ey_l)];
+            let square = [(-ex_l, -ey_r), (ex_r, -ey_r), (ex_r, ey_l), (-ex_l, ey_l)];
             junction_box = Some(square.iter().map(|&(x, y)| frame.transform_point(x, y)).collect());
             junction_polygons.push(junction_box.clone().unwrap());
             for (sx, sy, ex, ey) in [(1.0, 1.0, ex_r, ey_l), (-1.0, 1.0, ex_l, ey_l), (-1.0, -1.0, ex_l, ey_r), (1.0, -1.0, ex_r, ey_r)] {
-                junction_polygons.push(
-                    fillet(sx * ex, sy * ey, sx, sy).into_iter().map(|(x, y)| frame.transform_point(x, y)).collect(),
-                );
+                junction_polygons.push(fillet(sx * ex, sy * ey, sx, sy).into_iter().map(|(x, y)| frame.transform_point(x, y)).collect());
             }
             let y_e = -(ego_lane as f64 + 0.5) * LANE_WIDTH;
             let turn = match maneuver {
@@ -268,7 +267,11 @@ impl RoadMap {
             }
         }
         for (ji, poly) in self.junction_polygons.iter().enumerate() {
-            out.push(MapPolygon { id: format!("intersection_{ji}"), kind: PolygonKind::Intersection, points: poly.iter().map(|&(x, y)| [x, y]).collect() });
+            out.push(MapPolygon {
+                id: format!("intersection_{ji}"),
+                kind: PolygonKind::Intersection,
+                points: poly.iter().map(|&(x, y)| [x, y]).collect(),
+            });
         }
         if self.maneuver != Maneuver::Straight {
             // The turning part of the route, as a lane connector one lane wide.
@@ -285,7 +288,11 @@ impl RoadMap {
                     .collect();
                 if near.len() > 2 {
                     let id = "lane_connector_route".to_string();
-                    out.push(MapPolygon { id: id.clone(), kind: PolygonKind::LaneConnector, points: band(&Path::new(near), -LANE_WIDTH / 2.0, LANE_WIDTH / 2.0) });
+                    out.push(MapPolygon {
+                        id: id.clone(),
+                        kind: PolygonKind::LaneConnector,
+                        points: band(&Path::new(near), -LANE_WIDTH / 2.0, LANE_WIDTH / 2.0),
+                    });
                     route_ids.push(id);
                 }
             }

@@ -4,7 +4,7 @@
 use super::camera::CameraModel;
 use super::geometry::Pose2;
 use super::render::{render_frame, RenderedFrame, SolidBox, MAX_RANGE};
-use super::road::{LaneLine, MapPolygon, Maneuver, RoadMap, SIDEWALK};
+use super::road::{LaneLine, Maneuver, MapPolygon, RoadMap, SIDEWALK};
 use super::traffic::{self, AgentTrack, EgoState, CURRENT, N_STATES};
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
@@ -237,7 +237,13 @@ impl SyntheticScene {
             .enumerate()
             .map(|(k, a)| {
                 let s = &a.states[i];
-                SolidBox { center: Pose2::new(s.x, s.y, s.heading), length: a.length, width: a.width, height: a.height, color: VEHICLE_COLORS[k % VEHICLE_COLORS.len()] }
+                SolidBox {
+                    center: Pose2::new(s.x, s.y, s.heading),
+                    length: a.length,
+                    width: a.width,
+                    height: a.height,
+                    color: VEHICLE_COLORS[k % VEHICLE_COLORS.len()],
+                }
             })
             .collect();
         out.extend_from_slice(&self.buildings);

@@ -2,7 +2,7 @@
 //! sketch of the map, agents and the expert's waypoints.
 
 use super::geometry::Pose2;
-use super::road::{PolygonKind, LineKind};
+use super::road::{LineKind, PolygonKind};
 use super::scene::{colorize_depth, resize_frame, Scene, SceneMeta};
 use super::traffic::ego_dims;
 use image::{imageops, Rgb, RgbImage};
@@ -73,7 +73,12 @@ impl BevCanvas {
         for dy in -(r as i64)..=(r as i64) {
             for dx in -(r as i64)..=(r as i64) {
                 let (px, py) = (cx as i64 + dx, cy as i64 + dy);
-                if (dx * dx + dy * dy) as f64 <= r * r && px >= 0 && py >= 0 && (px as u32) < self.img.width() && (py as u32) < self.img.height() {
+                if (dx * dx + dy * dy) as f64 <= r * r
+                    && px >= 0
+                    && py >= 0
+                    && (px as u32) < self.img.width()
+                    && (py as u32) < self.img.height()
+                {
                     self.img.put_pixel(px as u32, py as u32, Rgb(color));
                 }
             }

@@ -264,7 +264,17 @@ pub fn simulate(map: &RoadMap, rng: &mut impl Rng) -> Traffic {
             let s = reference + rng.random_range(45.0..80.0);
             if s < len - 10.0 && !taken.iter().any(|&t| (t - s).abs() < 14.0) {
                 let (l, w, h) = vehicle_size(rng);
-                let mover = Mover { path: lane.path.clone(), s, v: 0.0, a: 0.0, cruise: 0.0, center_offset: 0.0, length: l, width: w, curve_limited: false };
+                let mover = Mover {
+                    path: lane.path.clone(),
+                    s,
+                    v: 0.0,
+                    a: 0.0,
+                    cruise: 0.0,
+                    center_offset: 0.0,
+                    length: l,
+                    width: w,
+                    curve_limited: false,
+                };
                 add(&mut specs, AgentKind::ParkedVehicle, mover, h);
             }
         }
@@ -340,7 +350,14 @@ fn run(ego_init: &Mover, specs: &[AgentSpec]) -> Traffic {
     let agents = specs
         .iter()
         .zip(agent_states)
-        .map(|(s, states)| AgentTrack { id: s.id.clone(), kind: s.kind, length: s.mover.length, width: s.mover.width, height: s.height, states })
+        .map(|(s, states)| AgentTrack {
+            id: s.id.clone(),
+            kind: s.kind,
+            length: s.mover.length,
+            width: s.mover.width,
+            height: s.height,
+            states,
+        })
         .collect();
     Traffic { ego: ego_states, agents }
 }

@@ -45,13 +45,20 @@ fn forecast(objects: &[ObservedObject], initial: &EgoState, frames: usize) -> Ve
 
 fn ring(s: &EgoState) -> Polygon<f64> {
     let f = footprint(s.x, s.y, s.heading);
-    Polygon::new(LineString::from(vec![(f[0][0], f[0][1]), (f[1][0], f[1][1]), (f[2][0], f[2][1]), (f[3][0], f[3][1]), (f[0][0], f[0][1])]), vec![])
+    Polygon::new(
+        LineString::from(vec![(f[0][0], f[0][1]), (f[1][0], f[1][1]), (f[2][0], f[2][1]), (f[3][0], f[3][1]), (f[0][0], f[0][1])]),
+        vec![],
+    )
 }
 
 /// (lead progress, lead speed along the ego heading, lead rear length) on `path` ahead of `s`.
 fn leading(path: &Path, s: f64, pose: &Pose2, objects: &[ObservedObject], max_speed: f64) -> (f64, f64, f64) {
     let end = (s + max_speed * LOOKAHEAD_S).min(path.length());
-    let corridor: Vec<Pose2> = std::iter::successors(Some(s), |v| Some(v + 1.0)).take_while(|v| *v < end).chain(std::iter::once(end)).map(|v| path.sample(v)).collect();
+    let corridor: Vec<Pose2> = std::iter::successors(Some(s), |v| Some(v + 1.0))
+        .take_while(|v| *v < end)
+        .chain(std::iter::once(end))
+        .map(|v| path.sample(v))
+        .collect();
     let hw = pacifica::WIDTH / 2.0;
     // The corridor as a polygon: both sides of the substring, square caps.
     let left = corridor.iter().map(|p| (p.x - hw * p.heading.sin(), p.y + hw * p.heading.cos()));

@@ -73,7 +73,8 @@ pub fn comfort(states: &[EgoState]) -> (Vec<(&'static str, bool)>, f64) {
             _ => &s.yaw_rate,
         }
     };
-    let results: Vec<(&str, bool)> = CHECKS.iter().map(|(name, lo, hi)| (*name, signal(name).iter().all(|v| *lo < *v && *v < *hi))).collect();
+    let results: Vec<(&str, bool)> =
+        CHECKS.iter().map(|(name, lo, hi)| (*name, signal(name).iter().all(|v| *lo < *v && *v < *hi))).collect();
     let all = results.iter().all(|(_, ok)| *ok);
     (results, if all { 1.0 } else { 0.0 })
 }

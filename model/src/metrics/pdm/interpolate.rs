@@ -56,7 +56,13 @@ pub fn reference_states(initial: &EgoState, t0_us: i64, waypoints_ego: &[[f64; 3
     let py = col(&|k| if k == 0 { initial.y } else { global[k - 1][1] });
     let ph = unwrap(&col(&|k| if k == 0 { initial.heading } else { global[k - 1][2] }));
     let fade = |v: f64| col(&|k| if k == 0 { v } else { 0.0 });
-    let (vx, vy, ax, ay, st) = (fade(initial.velocity_x), fade(initial.velocity_y), fade(initial.acceleration_x), fade(initial.acceleration_y), fade(initial.steering_angle));
+    let (vx, vy, ax, ay, st) = (
+        fade(initial.velocity_x),
+        fade(initial.velocity_y),
+        fade(initial.acceleration_x),
+        fade(initial.acceleration_y),
+        fade(initial.steering_angle),
+    );
     samples
         .iter()
         .map(|&t| {

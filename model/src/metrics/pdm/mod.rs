@@ -40,7 +40,13 @@ pub fn score_references(scene: &ScoringScene, initial: &EgoState, reference: &[E
 
 /// `pdm_score` for 8 ego-frame waypoints of the model against a reference given as waypoints
 /// too (e.g. a stand-in); both are interpolated the same way.
-pub fn score_waypoints(scene: &ScoringScene, initial: &EgoState, t0_us: i64, reference_waypoints: &[[f64; 3]], model_waypoints: &[[f64; 3]]) -> SceneScore {
+pub fn score_waypoints(
+    scene: &ScoringScene,
+    initial: &EgoState,
+    t0_us: i64,
+    reference_waypoints: &[[f64; 3]],
+    model_waypoints: &[[f64; 3]],
+) -> SceneScore {
     let reference = interpolate::reference_states(initial, t0_us, reference_waypoints);
     let model = interpolate::reference_states(initial, t0_us, model_waypoints);
     score_references(scene, initial, &reference, &model)

@@ -177,7 +177,8 @@ impl ScoringScene {
             oncoming.push(!route_lanes.iter().any(|l| l.polygon.contains(&point(f[4]))));
         }
         let ego_polys: Vec<Polygon<f64>> = pts.iter().map(ring).collect();
-        let frames: Vec<Vec<(Polygon<f64>, &ObservedObject)>> = self.observation.iter().map(|fr| fr.iter().map(|o| (o.polygon(), o)).collect()).collect();
+        let frames: Vec<Vec<(Polygon<f64>, &ObservedObject)>> =
+            self.observation.iter().map(|fr| fr.iter().map(|o| (o.polygon(), o)).collect()).collect();
         // The "unique object" of a token: as first seen.
         let first_seen = |token: &str| self.observation.iter().flatten().find(|o| o.token == token);
 
@@ -198,7 +199,8 @@ impl ScoringScene {
                     true // stopped track
                 } else if is_behind(s, centroid) {
                     false // active rear
-                } else if Line::new(Coord { x: pts[t][0][0], y: pts[t][0][1] }, Coord { x: pts[t][3][0], y: pts[t][3][1] }).intersects(poly) {
+                } else if Line::new(Coord { x: pts[t][0][0], y: pts[t][0][1] }, Coord { x: pts[t][3][0], y: pts[t][3][1] }).intersects(poly)
+                {
                     true // active front
                 } else {
                     multiple_lanes[t] || non_drivable[t] // active lateral
@@ -225,7 +227,11 @@ impl ScoringScene {
                 let moved = pts[t].map(|p| [p[0] + dx, p[1] + dy]);
                 let poly_t = ring(&moved);
                 for (poly, obj) in frame {
-                    if obj.token.contains("red_light") || ttc_ignore.contains(&obj.token) || speed < STOPPED_SPEED_TTC || !poly.intersects(&poly_t) {
+                    if obj.token.contains("red_light")
+                        || ttc_ignore.contains(&obj.token)
+                        || speed < STOPPED_SPEED_TTC
+                        || !poly.intersects(&poly_t)
+                    {
                         continue;
                     }
                     let centroid = poly.centroid().unwrap_or(Point::new(obj.x, obj.y));
@@ -241,14 +247,29 @@ impl ScoringScene {
         }
 
         // DDC: oncoming distance over 11-value windows.
-        let d: Vec<f64> = (0..states.len()).map(|i| if i > 0 && oncoming[i] { (pts[i][4][0] - pts[i - 1][4][0]).hypot(pts[i][4][1] - pts[i - 1][4][1]) } else { 0.0 }).collect();
+        let d: Vec<f64> = (0..states.len())
+            .map(|i| if i > 0 && oncoming[i] { (pts[i][4][0] - pts[i - 1][4][0]).hypot(pts[i][4][1] - pts[i - 1][4][1]) } else { 0.0 })
+            .collect();
         let worst = (0..d.len()).map(|t| d[t.saturating_sub(DDC_HORIZON)..=t].iter().sum::<f64>()).fold(0.0, f64::max);
-        let ddc = if worst < DDC_COMPLIANCE_M { 1.0 } else if worst < DDC_VIOLATION_M { 0.5 } else { 0.0 };
+        let ddc = if worst < DDC_COMPLIANCE_M {
+            1.0
+        } else if worst < DDC_VIOLATION_M {
+            0.5
+        } else {
+            0.0
+        };
 
         let progress = |i: usize| self.centerline.project(pts[i][4][0], pts[i][4][1]).s;
         let raw_progress_m = (progress(states.len() - 1) - progress(0)).max(0.0);
         ProposalMetrics {
-            scores: SubScores { nc, dac: if non_drivable.iter().any(|&b| b) { 0.0 } else { 1.0 }, ddc, ttc, comfort: comfort::comfort(states).1, raw_progress_m },
+            scores: SubScores {
+                nc,
+                dac: if non_drivable.iter().any(|&b| b) { 0.0 } else { 1.0 },
+                ddc,
+                ttc,
+                comfort: comfort::comfort(states).1,
+                raw_progress_m,
+            },
             first_at_fault_collision_step: first_fault,
             first_ttc_violation_step: first_ttc,
             multiple_lanes,
@@ -279,7 +300,13 @@ pub fn aggregate(proposals: &[SubScores]) -> Vec<PdmResult> {
         .zip(&weighted)
         .map(|(p, w)| {
             let multiplier = p.nc * p.dac;
-            let ep = if max > PROGRESS_THRESHOLD_M { w / max } else if multiplier > 0.0 { 1.0 } else { 0.0 };
+            let ep = if max > PROGRESS_THRESHOLD_M {
+                w / max
+            } else if multiplier > 0.0 {
+                1.0
+            } else {
+                0.0
+            };
             let weighted_sum = WEIGHT_PROGRESS * ep + WEIGHT_TTC * p.ttc + WEIGHT_COMFORT * p.comfort + WEIGHT_DDC * p.ddc;
             let score = weighted_sum / (WEIGHT_PROGRESS + WEIGHT_TTC + WEIGHT_COMFORT + WEIGHT_DDC) * multiplier;
             PdmResult { nc: p.nc, dac: p.dac, ep, ttc: p.ttc, comfort: p.comfort, ddc: p.ddc, score }
@@ -295,5 +322,13 @@ pub fn dataset_mean(results: &[Option<PdmResult>]) -> Option<PdmResult> {
     }
     let n = valid.len() as f64;
     let mean = |f: fn(&PdmResult) -> f64| valid.iter().map(|r| f(r)).sum::<f64>() / n;
-    Some(PdmResult { nc: mean(|r| r.nc), dac: mean(|r| r.dac), ep: mean(|r| r.ep), ttc: mean(|r| r.ttc), comfort: mean(|r| r.comfort), ddc: mean(|r| r.ddc), score: mean(|r| r.score) })
+    Some(PdmResult {
+        nc: mean(|r| r.nc),
+        dac: mean(|r| r.dac),
+        ep: mean(|r| r.ep),
+        ttc: mean(|r| r.ttc),
+        comfort: mean(|r| r.comfort),
+        ddc: mean(|r| r.ddc),
+        score: mean(|r| r.score),
+    })
 }

@@ -28,7 +28,10 @@ pub fn scoring_scene(meta: &SceneMeta) -> ScoringScene {
                 PolygonKind::LaneConnector => MapLayer::LaneConnector,
                 PolygonKind::Intersection => MapLayer::Intersection,
             },
-            polygon: Polygon::new(LineString::from(p.points.iter().chain(p.points.first()).map(|q| (q[0], q[1])).collect::<Vec<_>>()), vec![]),
+            polygon: Polygon::new(
+                LineString::from(p.points.iter().chain(p.points.first()).map(|q| (q[0], q[1])).collect::<Vec<_>>()),
+                vec![],
+            ),
         })
         .collect();
     let observation = (CURRENT..(CURRENT + OBSERVATION_FRAMES).min(meta.ego_states.len()))
@@ -37,16 +40,41 @@ pub fn scoring_scene(meta: &SceneMeta) -> ScoringScene {
                 .iter()
                 .map(|a| {
                     let s = &a.states[i];
-                    ObservedObject { token: a.id.clone(), kind: ObjectType::Vehicle, x: s.x, y: s.y, heading: s.heading, length: a.length, width: a.width, height: a.height, vx: s.vx, vy: s.vy }
+                    ObservedObject {
+                        token: a.id.clone(),
+                        kind: ObjectType::Vehicle,
+                        x: s.x,
+                        y: s.y,
+                        heading: s.heading,
+                        length: a.length,
+                        width: a.width,
+                        height: a.height,
+                        vx: s.vx,
+                        vy: s.vy,
+                    }
                 })
                 .collect()
         })
         .collect();
-    ScoringScene { map, route_lane_ids: meta.map.route_lane_ids.clone(), centerline: Path::new(meta.map.route_centerline.clone()), observation }
+    ScoringScene {
+        map,
+        route_lane_ids: meta.map.route_lane_ids.clone(),
+        centerline: Path::new(meta.map.route_centerline.clone()),
+        observation,
+    }
 }
 
 /// The ego at t as NAVSIM builds it: steering, yaw rate and its derivative zero.
 pub fn initial_state(meta: &SceneMeta) -> EgoState {
     let e = meta.current_ego();
-    EgoState { x: e.x, y: e.y, heading: e.heading, velocity_x: e.vx, velocity_y: e.vy, acceleration_x: e.ax, acceleration_y: e.ay, ..Default::default() }
+    EgoState {
+        x: e.x,
+        y: e.y,
+        heading: e.heading,
+        velocity_x: e.vx,
+        velocity_y: e.vy,
+        acceleration_x: e.ax,
+        acceleration_y: e.ay,
+        ..Default::default()
+    }
 }

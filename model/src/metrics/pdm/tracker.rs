@@ -41,11 +41,25 @@ pub struct TrackerStep {
     pub command_steering_rate: f64,
 }
 
-/// x = pinv(AᵀA + P)·Aᵀy (numpy's pinv: SVD, rcond 1e-15).
+/// Sweeps the SVD may take before it gives up (a well-posed 40x40 fit converges in tens; a
+/// matrix with NaN or overflowed entries never does, and nalgebra's default is no cap).
+const SVD_MAX_ITERATIONS: usize = 10_000;
+
+/// x = pinv(AᵀA + P)·Aᵀy (numpy's pinv: SVD, rcond 1e-15). A system that is not finite, or
+/// whose SVD does not converge within `SVD_MAX_ITERATIONS`, fits zeros (no motion) rather than
+/// looping: the scene reader and the trajectory reader refuse such inputs before they get here.
 fn regularised_lstsq(a: &DMatrix<f64>, y: &DVector<f64>, penalty: &DMatrix<f64>) -> DVector<f64> {
     let m = a.transpose() * a + penalty;
-    let pinv = m.clone().pseudo_inverse(1e-15 * m.norm()).unwrap_or_else(|_| DMatrix::zeros(m.ncols(), m.nrows()));
-    pinv * (a.transpose() * y)
+    let rhs = a.transpose() * y;
+    if !m.iter().chain(rhs.iter()).all(|v| v.is_finite()) {
+        return DVector::zeros(m.ncols());
+    }
+    let eps = 1e-15 * m.norm();
+    // nalgebra's own pseudo_inverse: the unordered SVD at 5 ε, here with a cap.
+    let pinv = nalgebra::SVD::try_new_unordered(m.clone(), true, true, f64::EPSILON * 5.0, SVD_MAX_ITERATIONS)
+        .and_then(|svd| svd.pseudo_inverse(eps).ok())
+        .unwrap_or_else(|| DMatrix::zeros(m.ncols(), m.nrows()));
+    pinv * rhs
 }
 
 /// Velocity and curvature profiles from the reference poses (41 poses, dt 0.1).
@@ -111,7 +125,14 @@ fn control(state: &EgoState, k: usize, poses: &[[f64; 3]], p: &Profiles) -> Trac
     let lateral = [-(state.x - hx) * hh.sin() + (state.y - hy) * hh.cos(), principal_value(state.heading - hh), state.steering_angle];
     let v = state.velocity_x;
     if v_ref <= STOPPING_VELOCITY && v <= STOPPING_VELOCITY {
-        return TrackerStep { lateral_state: lateral, reference_velocity: v_ref, curvature_window: window, stopping_controller: true, command_accel: -STOPPING_GAIN * (v - v_ref), command_steering_rate: 0.0 };
+        return TrackerStep {
+            lateral_state: lateral,
+            reference_velocity: v_ref,
+            curvature_window: window,
+            stopping_controller: true,
+            command_accel: -STOPPING_GAIN * (v - v_ref),
+            command_steering_rate: 0.0,
+        };
     }
     let b_lon = HORIZON as f64 * DT;
     let accel = -b_lon * Q_LONGITUDINAL * (v - v_ref) / (b_lon * b_lon * Q_LONGITUDINAL + R_LONGITUDINAL);
@@ -131,7 +152,14 @@ fn control(state: &EgoState, k: usize, poses: &[[f64; 3]], p: &Profiles) -> Trac
     z[2] = wrap_atan2(z[2]);
     let q = Matrix3::from_diagonal(&Vector3::from(Q_LATERAL));
     let steering_rate = -(b_vec.transpose() * q * z)[0] / ((b_vec.transpose() * q * b_vec)[0] + R_LATERAL);
-    TrackerStep { lateral_state: lateral, reference_velocity: v_ref, curvature_window: window, stopping_controller: false, command_accel: accel, command_steering_rate: steering_rate }
+    TrackerStep {
+        lateral_state: lateral,
+        reference_velocity: v_ref,
+        curvature_window: window,
+        stopping_controller: false,
+        command_accel: accel,
+        command_steering_rate: steering_rate,
+    }
 }
 
 /// Kinematic bicycle step (rear-axle reference point) with the actuator lags.

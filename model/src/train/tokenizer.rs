@@ -1,0 +1,94 @@
+//! The tokenizer stage (`uniworld train --tokenizer-stage PRESET`): the dual-branch MagVIT-v2
+//! autoencoder with LFQ trained on synthetic frames; the card's `val_loss` is the held-out
+//! round-trip PSNR (dB) through the hard quantiser.
+
+use super::adamw::{save, AdamW};
+use super::card::{card, resume, write_card, Card};
+use super::driver::{self, Schedule};
+use super::objectives::{tokenizer_step, TokenizerSample};
+use super::seeded::seeded_var_builder;
+use super::spec::TrainSpec;
+use crate::error::{Context, Result};
+use crate::progress::Progress;
+use crate::tokenizer::resize::{images_to_tensor, tensor_to_images};
+use crate::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
+use crate::weights::{random_tensors, Expected};
+use candle_core::{DType, Device};
+use candle_nn::VarMap;
+
+/// Tokenizer-stage samples of synthetic scenes: for several times i in each scene, the pair
+/// (i-1, i) at the context size and frames i+1, i+3 at the dynamic size.
+fn tokenizer_samples(cfg: &MagvitConfig, (a, b): (u64, u64), progress: &dyn Progress) -> Result<Vec<TokenizerSample>> {
+    let mut out = Vec::new();
+    for seed in a..b {
+        let scene = crate::world::generate(seed);
+        for i in [1usize, 15, 30, 45] {
+            let ctx: Vec<&image::RgbImage> = vec![&scene.frames[i - 1].rgb, &scene.frames[i].rgb];
+            let dy: Vec<image::RgbImage> = [i + 1, i + 3].iter().map(|&j| scene.dynamic_frame(j).rgb).collect();
+            out.push(TokenizerSample {
+                context: images_to_tensor(&ctx, cfg.context_hw, &Device::Cpu)?,
+                dynamic: images_to_tensor(&dy.iter().collect::<Vec<_>>(), cfg.dynamic_hw, &Device::Cpu)?,
+            });
+        }
+        progress.advance(1);
+    }
+    Ok(out)
+}
+
+/// Trains the MagVIT-v2 tokenizer of `preset` (stage 0) and writes it with its card.
+pub fn run(spec: &TrainSpec, preset: &str, progress: &dyn Progress) -> Result<Card> {
+    let t0 = std::time::Instant::now();
+    let tc = MagvitConfig::preset(preset)
+        .with_context(|| format!("unknown tokenizer preset `{preset}` (known: {:?})", MagvitConfig::PRESETS))?;
+    progress.begin("data", spec.scene_count(), 0);
+    let train_set = tokenizer_samples(&tc, spec.train_seeds, progress)?;
+    let val_set = tokenizer_samples(&tc, spec.val_seeds, progress)?;
+    progress.finish();
+    let mut varmap = VarMap::new();
+    let tok = CompressiveMagvit::load(&tc, Parts::Full, seeded_var_builder(&varmap, spec.train.seed, DType::F32, &Device::Cpu))?;
+    // The LFQ buffers are constants, not parameters.
+    let mut opt = AdamW::new(&varmap, |n| !n.contains("quantize."))?;
+    let mut curve = Vec::new();
+    if spec.resume {
+        curve = resume(spec, &mut varmap, &mut opt)?;
+    } else {
+        // Fixed LFQ buffers: the codebook (±1 bits) and the powers of two.
+        let data = varmap.data().lock().expect("varmap lock");
+        for (k, v) in data.iter().filter(|(k, _)| k.contains("quantize.")) {
+            let fixed = random_tensors(&[Expected { key: k.clone(), shape: v.dims().to_vec(), dtype: v.dtype() }], 0)?;
+            v.set(&fixed[k].to_dtype(v.dtype())?)?;
+        }
+    }
+    let stage_card = |opt: &AdamW, curve: &[_]| {
+        card(spec, format!("tokenizer {preset}"), format!("MagVIT-v2 `{preset}` (this checkpoint)"), false, opt, curve, t0)
+    };
+    // One sample a step, no checkpoints during the run (the stage writes one at the end).
+    let schedule = Schedule { batch: 1, checkpoints: false, ..Schedule::of(spec, "tokenizer", progress) };
+    let indices: Vec<usize> = (0..train_set.len()).collect();
+    driver::train(
+        &schedule,
+        &mut opt,
+        &indices,
+        &mut curve,
+        |opt, i| Ok(tokenizer_step(&tok, opt, &train_set[i[0]], &spec.train)?),
+        |log| format!("loss {:.4} (context L1 {:.4}, dynamic L1 {:.4})", log.loss, log.frame_loss, log.traj_loss),
+        |opt, curve| {
+            save(&varmap, opt, None, &spec.out)?;
+            write_card(&spec.out, &stage_card(opt, curve))
+        },
+    )?;
+    // Held-out round trip through the real (hard) quantiser: mean PSNR of the dynamic frames.
+    let mut psnr = Vec::new();
+    for s in &val_set {
+        let ctx = tok.encode_context(&s.context)?;
+        let dy = tok.encode_dynamic(&s.dynamic, &ctx.cond_features)?;
+        let dec = tok.decode_context(&ctx.codes)?;
+        let rec = tok.decode_dynamic(&dy.codes, &dec.cond_features)?;
+        let (a, b) = (tensor_to_images(&rec)?, tensor_to_images(&s.dynamic)?);
+        psnr.extend(a.iter().zip(&b).map(|(x, y)| crate::metrics::video::psnr(x, y)));
+    }
+    save(&varmap, &opt, None, &spec.out)?;
+    let card = Card { val_loss: (!psnr.is_empty()).then(|| psnr.iter().sum::<f64>() / psnr.len() as f64), ..stage_card(&opt, &curve) };
+    write_card(&spec.out, &card)?;
+    Ok(card)
+}

@@ -1,0 +1,131 @@
+//! The released model's path: the sequence layout with upstream's prompt ids, `--release DIR`
+//! resolution, a user's `tokenizer.json` checked against the preset's ids, and (opt-in,
+//! `UNIWORLD_REAL_SIZE=1 cargo test --release --test release -- --ignored`) a real-size `.bin`.
+
+use std::path::Path;
+use std::process::Command;
+
+fn uniworld() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_uniworld"))
+}
+
+#[test]
+fn layout_prints_upstreams_prompt_ids_and_lengths() {
+    let o = uniworld().args(["layout", "--preset", "uniworld_vla", "--json"]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let seg = |kind: &str| j["segments"].as_array().unwrap().iter().find(|s| s["kind"] == kind).cloned().unwrap();
+    let ids = |kind: &str| seg(kind)["ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect::<Vec<_>>();
+    assert_eq!(ids("system_prompt"), uniworld_model::vla::prompts::RELEASED_SYSTEM_IDS);
+    assert_eq!(ids("user_prompt"), uniworld_model::vla::prompts::RELEASED_USER_IDS);
+    assert_eq!((j["prefix_len"].as_u64(), j["total_len"].as_u64()), (Some(1521), Some(1755)));
+    for s in j["segments"].as_array().unwrap() {
+        assert!(s["name"].is_string() && s["start"].is_u64() && s["len"].is_u64(), "{s}");
+    }
+    // Another scheme lays out otherwise; the small preset names its placeholder ids.
+    let o = uniworld().args(["layout", "--preset", "small", "--scheme", "B", "--json"]).output().unwrap();
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(j["prompts"].as_str().unwrap().starts_with("placeholder") && j["scheme"] == "B", "{j}");
+}
+
+#[test]
+fn release_dir_names_what_is_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = uniworld().args(["demo", "--release"]).arg(dir.path()).arg("--out").arg(dir.path().join("x.rrd")).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("ckpt_sft_navsim/unwrapped_model/pytorch_model.bin") && err.contains("is missing"),
+        "{err}"
+    );
+}
+
+/// A word-level tokenizer.json that knows none of the prompt's words.
+fn toy_tokenizer(dir: &Path) -> std::path::PathBuf {
+    let p = dir.join("tokenizer.json");
+    let t = serde_json::json!({
+        "version": "1.0", "truncation": null, "padding": null, "added_tokens": [], "normalizer": null,
+        "pre_tokenizer": {"type": "Whitespace"}, "post_processor": null, "decoder": null,
+        "model": {"type": "WordLevel", "vocab": {"[UNK]": 0, "A": 1}, "unk_token": "[UNK]"}
+    });
+    std::fs::write(&p, t.to_string()).unwrap();
+    p
+}
+
+#[test]
+fn a_tokenizer_that_disagrees_with_the_presets_ids_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let tok = toy_tokenizer(dir.path());
+    let o = uniworld().args(["layout", "--text-tokenizer"]).arg(&tok).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("tokenizer.json") && err.contains("differently") && err.contains("--prompt-ids-from-tokenizer"),
+        "{err}"
+    );
+    // Its ids on request, but they must fill the layout's 28 + 18 positions.
+    let o = uniworld().args(["layout", "--prompt-ids-from-tokenizer", "--text-tokenizer"]).arg(&tok).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("holds 28 and 18"), "{err}");
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, "{\"not\": \"a tokenizer\"}").unwrap();
+    let o = uniworld().args(["layout", "--text-tokenizer"]).arg(&bad).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a Hugging Face tokenizer.json"));
+}
+
+/// Real size (needs ~14 GB of disk and ~10 GB of memory; minutes): a random-weight `.bin` in
+/// the release's layout written by scripts/torch_bin.py, inspected from its index, and a demo
+/// recorded from it with the released-size tokenizer (random weights).
+#[test]
+#[ignore = "real size: UNIWORLD_REAL_SIZE=1 cargo test --release --test release -- --ignored"]
+fn a_real_size_release_bin_loads_and_records() {
+    if std::env::var_os("UNIWORLD_REAL_SIZE").is_none() {
+        eprintln!("set UNIWORLD_REAL_SIZE=1 to run");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let keys = dir.path().join("keys.json");
+    let o = uniworld().args(["checkpoint", "expected", "--preset", "uniworld_vla", "--json"]).output().unwrap();
+    std::fs::write(&keys, &o.stdout).unwrap();
+    let ckpt = dir.path().join("ckpt_sft_navsim/unwrapped_model");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    let bin = ckpt.join("pytorch_model.bin");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/torch_bin.py");
+    assert!(Command::new("python3")
+        .arg(script)
+        .args(["random"])
+        .arg(&keys)
+        .arg(&bin)
+        .args(["--dtype", "bf16"])
+        .status()
+        .unwrap()
+        .success());
+    let o = uniworld().args(["checkpoint", "inspect"]).arg(&bin).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("matches preset `uniworld_vla`"), "{}", String::from_utf8_lossy(&o.stdout));
+    let out = dir.path().join("real.rrd");
+    let o = uniworld()
+        .args(["demo", "--release"])
+        .arg(dir.path())
+        .args(["--checkpoint"])
+        .arg(&bin)
+        .args(["--tokenizer", "random:released", "--depth", "off", "--decode-context", "causal", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    if let Ok(v) = Command::new("rerun").args(["rrd", "verify"]).arg(&out).output() {
+        assert!(v.status.success());
+    }
+}
+
+#[test]
+fn bench_pipeline_times_every_phase_of_a_rollout_with_peak_rss() {
+    let o = uniworld().args(["bench", "--pipeline", "--preset", "small", "--dtype", "f32"]).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let secs = |phase: &str| -> f64 {
+        let line = text.lines().find(|l| l.trim_start().starts_with(phase)).unwrap_or_else(|| panic!("no {phase} line in\n{text}"));
+        line.trim_start()[phase.len()..].split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let parts: f64 = ["tokenise history", "prefill", "steps", "decode frames"].iter().map(|p| secs(p)).sum();
+    assert!(parts > 0.0 && secs("total") >= parts - 1e-6, "{text}");
+    assert!(text.contains("8 steps") && text.contains("peak RSS"), "{text}");
+}
