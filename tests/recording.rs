@@ -82,7 +82,7 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
         "/attention/action_query/imagined_frames",
         "/attention/action_query/history_dynamic_frames",
         "/bev/map/drivable_area",
-        "/bev/agents",
+        "/bev/agents/vehicle",
         "/bev/ego",
         "/bev/waypoints/ground_truth",
         "/bev/waypoints/predicted",

@@ -5,6 +5,8 @@
 use std::path::Path;
 use std::process::Command;
 
+mod support;
+
 fn uniworld() -> Command {
     Command::new(env!("CARGO_BIN_EXE_uniworld"))
 }
@@ -89,7 +91,7 @@ fn a_real_size_release_bin_loads_and_records() {
     std::fs::create_dir_all(&ckpt).unwrap();
     let bin = ckpt.join("pytorch_model.bin");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/torch_bin.py");
-    assert!(Command::new("python3")
+    assert!(Command::new(support::python())
         .arg(script)
         .args(["random"])
         .arg(&keys)

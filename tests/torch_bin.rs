@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use uniworld_model::weights::{read_index, read_tensors, read_tensors_as};
 
+mod support;
+
 fn uniworld() -> Command {
     Command::new(env!("CARGO_BIN_EXE_uniworld"))
 }
@@ -14,15 +16,11 @@ fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/parity")
 }
 
-/// Runs `scripts/torch_bin.py` (needs numpy: `pip install -r scripts/requirements.txt`).
+/// Runs `scripts/torch_bin.py` with the project's Python (scripts/setup.sh).
 fn torch_bin(args: &[&str]) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/torch_bin.py");
-    let o = Command::new("python3").arg(script).args(args).output().expect("python3 runs");
-    assert!(
-        o.status.success(),
-        "torch_bin.py {args:?}: {} (install its requirements: pip install -r scripts/requirements.txt)",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let o = Command::new(support::python()).arg(script).args(args).output().expect("python3 runs");
+    assert!(o.status.success(), "torch_bin.py {args:?}: {} (its requirements: scripts/setup.sh)", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]
@@ -83,13 +81,13 @@ fn malformed_bins_are_refused_with_the_reason() {
     // A zip with no pickle.
     let script = "import zipfile,sys\nwith zipfile.ZipFile(sys.argv[1],'w') as z: z.writestr('archive/other.txt','x')\n";
     let nopkl = d.join("nopkl.bin");
-    assert!(Command::new("python3").args(["-c", script]).arg(&nopkl).status().unwrap().success());
+    assert!(Command::new(support::python()).args(["-c", script]).arg(&nopkl).status().unwrap().success());
     let err = read_tensors(&nopkl).unwrap_err().to_string();
     assert!(err.contains("data.pkl"), "{err}");
     // A pickle of a million nested lists (used to overflow the stack and abort).
     let deep = d.join("deep.bin");
     let script = "import zipfile,sys\nn=1000000\np=b'\\x80\\x02'+b']'*n+b'a'*(n-1)+b'.'\nwith zipfile.ZipFile(sys.argv[1],'w') as z: z.writestr('archive/data.pkl',p)\n";
-    assert!(Command::new("python3").args(["-c", script]).arg(&deep).status().unwrap().success());
+    assert!(Command::new(support::python()).args(["-c", script]).arg(&deep).status().unwrap().success());
     let o = uniworld().args(["checkpoint", "inspect"]).arg(&deep).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.code() == Some(1) && err.contains("deep.bin"), "exit {:?}: {err}", o.status);

@@ -10,7 +10,7 @@
 //! prediction/codes          the predicted code grid; changed cells outlined
 //! attention/mask            the whole sequence's attention mask, segments labelled (static)
 //! attention/action_query/*  share of the action query's attention per segment group
-//! bev/map/*, bev/agents, bev/ego, bev/waypoints/{ground_truth,predicted}
+//! bev/map/*, bev/agents/<kind>, bev/ego, bev/waypoints/{ground_truth,predicted}
 //! timing/phase              phase lanes on the wall_time timeline (prefill, frame/action passes, decode)
 //! metrics/*, timing/*       per-step scalars; metrics/pdm/* the rollout's PDM sub-scores
 //! bev/pdm/*                 the tracked (LQR + bicycle) model trajectory and PDM-Closed
@@ -27,8 +27,8 @@ use uniworld_model::vla::mask::{AllowedMask, MaskVariant};
 use uniworld_model::vla::sequence::Segment;
 use uniworld_model::world::geometry::Pose2;
 use uniworld_model::world::io::encode_depth;
-use uniworld_model::world::road::PolygonKind;
 use uniworld_model::world::scene::Scene;
+use uniworld_model::world::traffic::AgentKind;
 use uniworld_model::world::traffic::{ego_dims, CURRENT};
 
 pub const GT_COLOR: [u8; 3] = [0x59, 0xa1, 0x4f];
@@ -233,7 +233,7 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
         .map
         .polygons
         .iter()
-        .filter(|p| p.kind == PolygonKind::Roadblock || p.kind == PolygonKind::Intersection)
+        .filter(|p| p.kind.is_drivable_area())
         .map(|p| p.points.iter().chain(p.points.first()).map(|q| bev(q[0], q[1])).collect())
         .collect();
     rec.log_static(at(root, "bev/map/drivable_area"), &rerun::LineStrips2D::new(drivable).with_colors([[150, 150, 160]]))?;
@@ -244,17 +244,32 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
     let gt: Vec<[f32; 2]> = meta.waypoints.iter().map(|w| bev(w.x, w.y)).collect();
     rec.log_static(at(root, "bev/waypoints/ground_truth"), &rerun::Points2D::new(gt).with_colors([GT_COLOR]).with_radii([0.5]))?;
     // Agents and ego over time (10 Hz, t-1.9 .. t+4.0).
+    let mut kinds: Vec<AgentKind> = Vec::new();
+    for a in &meta.agents {
+        if !kinds.contains(&a.kind) {
+            kinds.push(a.kind);
+        }
+    }
     for i in 0..meta.frame_times.len() {
         set_sim_time(rec, meta.frame_times[i]);
-        let strips: Vec<Vec<[f32; 2]>> = meta
-            .agents
-            .iter()
-            .map(|a| {
-                let st = &a.states[i];
-                box_strip(&Pose2::new(st.x, st.y, st.heading), a.length, a.width)
-            })
-            .collect();
-        rec.log(at(root, "bev/agents"), &rerun::LineStrips2D::new(strips).with_colors([[80, 160, 255]]))?;
+        // One entity per kind present (toggleable); states where an agent is not observed are
+        // not drawn, and a kind with none observed logs an empty set so its boxes disappear.
+        for &kind in &kinds {
+            let strips: Vec<Vec<[f32; 2]>> = meta
+                .agents
+                .iter()
+                .filter(|a| a.kind == kind && a.states[i].valid)
+                .map(|a| {
+                    let st = &a.states[i];
+                    box_strip(&Pose2::new(st.x, st.y, st.heading), a.length, a.width)
+                })
+                .collect();
+            let mut boxes = rerun::LineStrips2D::new(strips).with_colors([agent_color(kind)]);
+            if !matches!(kind, AgentKind::Vehicle | AgentKind::ParkedVehicle) {
+                boxes = boxes.with_labels([kind.name()]).with_show_labels(false);
+            }
+            rec.log(at(root, &format!("bev/agents/{}", kind.name())), &boxes)?;
+        }
         let e = meta.ego_states[i].pose().compose(&Pose2::new(ego_dims::REAR_AXLE_TO_CENTER, 0.0, 0.0));
         rec.log(
             at(root, "bev/ego"),
@@ -464,4 +479,16 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
         }
     }
     Ok(steps)
+}
+
+/// BEV colour of an agent kind: vehicles blue, vulnerable road users orange and yellow, static
+/// objects grey-violet.
+fn agent_color(kind: AgentKind) -> [u8; 3] {
+    match kind {
+        AgentKind::Vehicle => [80, 160, 255],
+        AgentKind::ParkedVehicle => [60, 110, 180],
+        AgentKind::Pedestrian => [255, 150, 40],
+        AgentKind::Bicycle => [240, 210, 60],
+        AgentKind::TrafficCone | AgentKind::Barrier | AgentKind::CzoneSign | AgentKind::GenericObject => [170, 140, 200],
+    }
 }

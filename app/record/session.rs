@@ -140,6 +140,20 @@ impl Branch {
                 ("frame_decoding".into(), decoding),
                 ("tokenizer".into(), tokenizer),
                 ("scene".into(), spec.scene_source.clone()),
+                ("scene_format_version".into(), spec.scene.meta.format_version.to_string()),
+                (
+                    "scene_provenance".into(),
+                    spec.scene.provenance.as_ref().map(|p| p.summary()).unwrap_or_else(|| "none (no provenance.json)".into()),
+                ),
+                (
+                    "pdm_reference".into(),
+                    if spec.scene.meta.pdm_closed_trajectory.is_some() {
+                        "cached pdm_closed_trajectory (scene)"
+                    } else {
+                        "computed PDM-Closed"
+                    }
+                    .into(),
+                ),
                 ("uniworld_version".into(), env!("CARGO_PKG_VERSION").into()),
                 ("rerun_version".into(), "0.36".into()),
             ]);

@@ -120,3 +120,24 @@ impl Lines {
         self.seen[start..].to_vec()
     }
 }
+
+/// The project's Python (`.venv/bin/python`, with scripts/requirements.txt), made by
+/// `scripts/setup.sh` on first use when it is missing; `UNIWORLD_PYTHON` overrides it.
+#[allow(dead_code)]
+pub fn python() -> std::path::PathBuf {
+    static READY: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+    READY
+        .get_or_init(|| {
+            if let Ok(p) = std::env::var("UNIWORLD_PYTHON") {
+                return p.into();
+            }
+            let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+            let venv = root.join(".venv/bin/python");
+            if !venv.exists() {
+                let o = Command::new("bash").arg(root.join("scripts/setup.sh")).output().expect("bash runs");
+                assert!(o.status.success(), "scripts/setup.sh failed: {}", String::from_utf8_lossy(&o.stderr));
+            }
+            venv
+        })
+        .clone()
+}

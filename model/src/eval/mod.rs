@@ -141,6 +141,7 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
         Some(m) => m.scenes.push(row),
         None => methods.push(MethodResults { name, description, scenes: vec![row] }),
     };
+    let mut cached_references = 0;
     for scene in scenes {
         if progress.cancelled() {
             return Err(crate::error::Error::Cancelled(format!(
@@ -155,6 +156,7 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
         let gt: Vec<image::RgbImage> = (1..=8).map(|k| scene.dynamic_frame(now + 5 * k).rgb).collect();
         let real = fd.features(&video::fvd_clips(&gt, &gt).0)?;
         let scorer = pdm::ScenePdm::new(meta);
+        cached_references += usize::from(scorer.reference_source() == pdm::ReferenceSource::Cached);
         for (label, model, decodes) in &models {
             let modes: Vec<DepthMode> =
                 if model.depth_encoder.is_some() { vec![DepthMode::Paper, DepthMode::Off] } else { vec![DepthMode::Off] };
@@ -224,5 +226,5 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
         );
         progress.advance(1);
     }
-    Ok(EvalResults { shard: shard.into(), extractor: fd.name(), methods })
+    Ok(EvalResults { shard: shard.into(), extractor: fd.name(), methods, cached_references })
 }

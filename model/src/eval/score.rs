@@ -56,15 +56,19 @@ pub fn result_json(r: &PdmResult) -> serde_json::Value {
 }
 
 pub fn score_report(meta: &SceneMeta, waypoints: &[[f64; 3]], json: bool) -> String {
-    let s = pdm::score_scene(meta, waypoints);
+    let scorer = pdm::ScenePdm::new(meta);
+    let reference = scorer.reference_source().name();
+    let s = scorer.score(waypoints);
     let r = s.model();
     if json {
-        return result_json(r).to_string() + "\n";
+        let mut v = result_json(r);
+        v["reference"] = reference.into();
+        return v.to_string() + "\n";
     }
     let m = &s.metrics[1];
     let step = |v: Option<usize>| v.map(|t| format!("step {t} (t+{:.1} s)", t as f64 * 0.1)).unwrap_or_else(|| "none".into());
     format!(
-        "scene {}\n  PDMS {:.4}  = NC {} x DAC {} x (5 EP {:.4} + 5 TTC {} + 2 C {}) / 12\n  NC  (no at-fault collision)      {}  first at-fault collision: {}\n  DAC (drivable area compliance)   {}\n  EP  (ego progress)               {:.4}  raw {:.2} m vs PDM-Closed {:.2} m\n  TTC (time to collision in bound) {}  first violation: {}\n  C   (comfort)                    {}\n  DDC (driving direction, weight 0) {}\n",
+        "scene {}\n  PDMS {:.4}  = NC {} x DAC {} x (5 EP {:.4} + 5 TTC {} + 2 C {}) / 12\n  NC  (no at-fault collision)      {}  first at-fault collision: {}\n  DAC (drivable area compliance)   {}\n  EP  (ego progress)               {:.4}  raw {:.2} m vs {reference} {:.2} m\n  TTC (time to collision in bound) {}  first violation: {}\n  C   (comfort)                    {}\n  DDC (driving direction, weight 0) {}\n",
         meta.name, r.score, r.nc, r.dac, r.ep, r.ttc, r.comfort, r.nc, step(m.first_at_fault_collision_step), r.dac, r.ep, m.scores.raw_progress_m, s.metrics[0].scores.raw_progress_m, r.ttc, step(m.first_ttc_violation_step), r.comfort, r.ddc
     )
 }

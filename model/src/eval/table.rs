@@ -34,12 +34,17 @@ pub struct EvalResults {
     pub shard: String,
     pub extractor: String,
     pub methods: Vec<MethodResults>,
+    /// Scenes whose EP was normalised against their own cached `pdm_closed_trajectory`
+    /// (NAVSIM's metric cache) rather than uniworld's PDM-Closed.
+    #[serde(default)]
+    pub cached_references: usize,
 }
 
 /// Joins shards: methods by name, scenes appended (a scene evaluated twice is an error).
 pub fn merge(parts: Vec<EvalResults>) -> Result<EvalResults> {
-    let mut out = EvalResults { shard: "merged".into(), extractor: String::new(), methods: Vec::new() };
+    let mut out = EvalResults { shard: "merged".into(), extractor: String::new(), methods: Vec::new(), cached_references: 0 };
     for p in parts {
+        out.cached_references += p.cached_references;
         if !out.extractor.is_empty() && out.extractor != p.extractor {
             bail!("shard {} used extractor `{}`, others `{}`", p.shard, p.extractor, out.extractor);
         }
@@ -110,8 +115,16 @@ pub fn markdown(r: &EvalResults) -> String {
             horizons(&s.ssim, &picks)
         ));
     }
+    let scenes = r.methods.first().map_or(0, |m| m.scenes.len());
+    let reference = match r.cached_references {
+        0 => "uniworld's PDM-Closed re-implementation".to_string(),
+        n if n == scenes => "each scene's cached NAVSIM pdm_closed_trajectory".to_string(),
+        n => format!(
+            "the cached NAVSIM pdm_closed_trajectory in {n} of {scenes} scenes, uniworld's PDM-Closed re-implementation in the rest"
+        ),
+    };
     out.push_str(&format!(
-        "\nPDMS: NAVSIM v1.1 definition, mean of per-scene scores; EP against uniworld's PDM-Closed re-implementation. L2 is project-defined (not a NAVSIM metric). FD column: {}. Schemes A–D exist only as names in the paper (Table 4); their layouts here are uniworld's reading of those names (see each row's description).\n",
+        "\nPDMS: NAVSIM v1.1 definition, mean of per-scene scores; EP against {reference}. L2 is project-defined (not a NAVSIM metric). FD column: {}. Schemes A–D exist only as names in the paper (Table 4); their layouts here are uniworld's reading of those names (see each row's description).\n",
         r.extractor
     ));
     out

@@ -6,12 +6,18 @@
 //! SCENE/frames/depth_NN.png   16-bit gray, same size: metres = value / 256; 65535 = no surface (sky).
 //!                              Optional: the synthetic world's exact depth, or maps computed
 //!                              offline (e.g. Depth Anything 3); needed only with depth on.
+//! SCENE/frames/dyn_NN.png     v2, optional (all 60 or none): RGB8 224x128, the dynamic-branch
+//!                              frame resized straight from the camera image.
+//! SCENE/provenance.json       v2, optional: `world::provenance::Provenance`.
 //! ```
 //! The reader validates everything and names the file and field of the first problem.
 
+use super::provenance::Provenance;
 use super::render::RenderedFrame;
-use super::scene::{Scene, SceneMeta, FORMAT_VERSION, FRAME_COUNT, FUTURE_FRAMES, WAYPOINTS};
-use super::traffic::{CURRENT, N_STATES};
+use super::scene::{
+    Scene, SceneMeta, DYNAMIC_SIZE, FORMAT_VERSION, FRAME_COUNT, FUTURE_FRAMES, PDM_CLOSED_POSES, READ_VERSIONS, WAYPOINTS,
+};
+use super::traffic::{AgentKind, CURRENT, N_STATES};
 
 /// The contextual frame size every scene is stored at (width x height).
 pub const CAMERA_WIDTH: u32 = 448;
@@ -49,6 +55,12 @@ pub fn rgb_path(dir: &Path, i: usize) -> PathBuf {
 pub fn depth_path(dir: &Path, i: usize) -> PathBuf {
     dir.join("frames").join(format!("depth_{i:02}.png"))
 }
+pub fn dynamic_path(dir: &Path, i: usize) -> PathBuf {
+    dir.join("frames").join(format!("dyn_{i:02}.png"))
+}
+pub fn provenance_path(dir: &Path) -> PathBuf {
+    dir.join("provenance.json")
+}
 
 /// Encodes a depth map as the 16-bit PNG payload.
 pub fn encode_depth(depth: &[f32]) -> Vec<u16> {
@@ -84,6 +96,15 @@ pub fn write_scene(scene: &Scene, dir: &Path) -> Result<(), SceneError> {
         })?;
         d.save(&p).map_err(|e| SceneError::Image { path: p.clone(), message: e.to_string() })?;
     }
+    for (i, rgb) in scene.native_dynamic.iter().enumerate() {
+        let p = dynamic_path(dir, i);
+        rgb.save(&p).map_err(|e| SceneError::Image { path: p.clone(), message: e.to_string() })?;
+    }
+    if let Some(prov) = &scene.provenance {
+        let p = provenance_path(dir);
+        let text = serde_json::to_string_pretty(prov).expect("provenance serialises");
+        std::fs::write(&p, text).map_err(io(&p))?;
+    }
     let json_path = dir.join("scene.json");
     let text = serde_json::to_string_pretty(&scene.meta).expect("scene meta serialises");
     let tmp = dir.join("scene.json.tmp");
@@ -107,10 +128,13 @@ pub fn read_meta(dir: &Path) -> Result<SceneMeta, SceneError> {
         .map_err(|e| field(&path, "<document>", format!("not valid JSON: {e}")))?
         .get("format_version")
         .and_then(|v| v.as_u64());
+    let versions = || READ_VERSIONS.map(|v| v.to_string()).join(" or ");
     match version {
-        Some(v) if v == FORMAT_VERSION as u64 => {}
-        Some(v) => return Err(field(&path, "format_version", format!("is {v}, expected {FORMAT_VERSION}"))),
-        None => return Err(field(&path, "format_version", format!("missing or not an integer, expected {FORMAT_VERSION}"))),
+        Some(v) if READ_VERSIONS.iter().any(|&r| r as u64 == v) => {}
+        Some(v) => {
+            return Err(field(&path, "format_version", format!("is {v}, expected {} (this build writes {FORMAT_VERSION})", versions())))
+        }
+        None => return Err(field(&path, "format_version", format!("missing or not an integer, expected {}", versions()))),
     }
     let de = &mut serde_json::Deserializer::from_str(&text);
     let meta: SceneMeta = serde_path_to_error::deserialize(de).map_err(|e| field(&path, e.path().to_string(), e.inner().to_string()))?;
@@ -197,6 +221,22 @@ fn validate_meta(m: &SceneMeta, path: &Path) -> Result<(), SceneError> {
         for (i, st) in a.states.iter().enumerate() {
             check_finite(path, &format!("agents[{ai}].states[{i}]"), &[st.x, st.y, st.heading, st.vx, st.vy])?;
         }
+        if !a.states.iter().any(|s| s.valid) {
+            return Err(field(path, format!("agents[{ai}].states"), "no state is valid: an agent must be observed at least once"));
+        }
+        if m.format_version < 2 && (a.states.iter().any(|s| !s.valid) || !matches!(a.kind, AgentKind::Vehicle | AgentKind::ParkedVehicle)) {
+            return Err(field(
+                path,
+                format!("agents[{ai}]"),
+                "`valid` flags and kinds other than vehicle / parked_vehicle need format_version 2",
+            ));
+        }
+    }
+    if let Some(t) = &m.pdm_closed_trajectory {
+        expect_len("pdm_closed_trajectory", t.len(), PDM_CLOSED_POSES)?;
+        for (i, p) in t.iter().enumerate() {
+            check_finite(path, &format!("pdm_closed_trajectory[{i}]"), &[p.x, p.y, p.heading])?;
+        }
     }
     for (pi, p) in m.map.polygons.iter().enumerate() {
         if p.points.len() < 3 {
@@ -282,9 +322,51 @@ pub fn read_frame(dir: &Path, meta: &SceneMeta, i: usize) -> Result<RenderedFram
     Ok(RenderedFrame { rgb, depth })
 }
 
+/// Reads `provenance.json` if the scene has one.
+pub fn read_provenance(dir: &Path, frame_count: usize) -> Result<Option<Provenance>, SceneError> {
+    let path = provenance_path(dir);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = crate::files::read_text(&path, crate::files::MAX_SCENE_JSON, "provenance.json")?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    let prov: Provenance = serde_path_to_error::deserialize(de).map_err(|e| field(&path, e.path().to_string(), e.inner().to_string()))?;
+    prov.validate(frame_count).map_err(|(name, message)| field(&path, name, message))?;
+    Ok(Some(prov))
+}
+
+/// Reads the native dynamic frames: all of them, or none when `dyn_00.png` is absent.
+fn read_native_dynamic(dir: &Path, frame_count: usize) -> Result<Vec<image::RgbImage>, SceneError> {
+    if !dynamic_path(dir, 0).exists() {
+        return Ok(Vec::new());
+    }
+    let (w, h) = DYNAMIC_SIZE;
+    (0..frame_count)
+        .map(|i| {
+            let p = dynamic_path(dir, i);
+            let img = load_image(&p)?;
+            if img.color() != image::ColorType::Rgb8 || img.width() != w || img.height() != h {
+                return Err(SceneError::Image {
+                    path: p,
+                    message: format!(
+                        "is {}x{} {:?}, expected {w}x{h} 8-bit RGB (dyn_00.png exists, so every dynamic frame must)",
+                        img.width(),
+                        img.height(),
+                        img.color()
+                    ),
+                });
+            }
+            Ok(img.into_rgb8())
+        })
+        .collect()
+}
+
 /// Reads a whole scene folder, validating every file.
 pub fn read_scene(dir: &Path) -> Result<Scene, SceneError> {
     let meta = read_meta(dir)?;
-    let frames = (0..meta.frame_times.len()).map(|i| read_frame(dir, &meta, i)).collect::<Result<Vec<_>, _>>()?;
-    Ok(Scene { meta, frames })
+    let n = meta.frame_times.len();
+    let frames = (0..n).map(|i| read_frame(dir, &meta, i)).collect::<Result<Vec<_>, _>>()?;
+    let native_dynamic = read_native_dynamic(dir, n)?;
+    let provenance = read_provenance(dir, n)?;
+    Ok(Scene { meta, frames, native_dynamic, provenance })
 }

@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod geometry;
 pub mod io;
+pub mod provenance;
 pub mod render;
 pub mod road;
 pub mod scene;

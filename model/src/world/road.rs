@@ -54,12 +54,14 @@ pub enum PolygonKind {
     Lane,
     LaneConnector,
     Intersection,
+    /// nuPlan's CARPARK_AREA (scene format v2): drivable, not a lane.
+    CarparkArea,
 }
 
 impl PolygonKind {
-    /// Counts for drivable-area compliance (ROADBLOCK, INTERSECTION, ...).
+    /// Counts for drivable-area compliance (ROADBLOCK, INTERSECTION, CARPARK_AREA).
     pub fn is_drivable_area(self) -> bool {
-        matches!(self, PolygonKind::Roadblock | PolygonKind::Intersection)
+        matches!(self, PolygonKind::Roadblock | PolygonKind::Intersection | PolygonKind::CarparkArea)
     }
     pub fn is_lane(self) -> bool {
         matches!(self, PolygonKind::Lane | PolygonKind::LaneConnector)

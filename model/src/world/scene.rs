@@ -11,8 +11,15 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-/// Version of the on-disk scene format (`scene.json`).
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the on-disk scene format (`scene.json`) this build writes. v2 adds agent kinds
+/// beyond vehicles, per-state `valid` flags, car-park polygons, NAVSIM's cached PDM-Closed
+/// trajectory, `provenance.json` and native dynamic frames; every v1 file is a valid v2 file
+/// but for its version number, so both are read.
+pub const FORMAT_VERSION: u32 = 2;
+/// The scene format versions the reader accepts.
+pub const READ_VERSIONS: [u32; 2] = [1, 2];
+/// Poses of a PDM-Closed trajectory: t+0.0 … t+4.0 at 10 Hz.
+pub const PDM_CLOSED_POSES: usize = 41;
 /// History frames t-1.9 ... t (10 Hz); the last is the current frame.
 pub const HISTORY_FRAMES: usize = 20;
 /// Future frames t+0.1 ... t+4.0 (10 Hz), ground truth only.
@@ -102,6 +109,11 @@ pub struct SceneMeta {
     /// Agent boxes at the times of `ego_states`.
     pub agents: Vec<AgentTrack>,
     pub map: MapData,
+    /// NAVSIM's cached PDM-Closed trajectory (v2, optional): 41 rear-axle poses t+0.0 … t+4.0
+    /// at 10 Hz in the scene frame. When present, the scorer normalises EP against it instead
+    /// of running its own PDM-Closed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pdm_closed_trajectory: Option<Vec<Pose2>>,
 }
 
 impl SceneMeta {
@@ -119,12 +131,34 @@ pub struct Scene {
     pub meta: SceneMeta,
     /// Contextual-resolution frames (256x448) with depth, one per `frame_times` entry.
     pub frames: Vec<RenderedFrame>,
+    /// Native dynamic-resolution frames (224x128), one per frame or none: an exporter that
+    /// resized the camera image straight to 224x128 (as upstream does) stores them, so they are
+    /// not resampled a second time from the 448x256 frame.
+    pub native_dynamic: Vec<RgbImage>,
+    /// `provenance.json`, when the scene has one: where each frame came from.
+    pub provenance: Option<super::provenance::Provenance>,
 }
 
 impl Scene {
-    /// Frame `i` at the dynamic resolution (bicubic resize, as upstream preprocessing does).
+    /// A scene of frames only (no native dynamic frames, no provenance).
+    pub fn new(meta: SceneMeta, frames: Vec<RenderedFrame>) -> Scene {
+        Scene { meta, frames, native_dynamic: Vec::new(), provenance: None }
+    }
+
+    /// Frame `i` at the dynamic resolution: the native frame when stored, else a bicubic resize
+    /// (as upstream preprocessing does). Depth, when present, is always resized.
     pub fn dynamic_frame(&self, i: usize) -> RenderedFrame {
-        resize_frame(&self.frames[i], DYNAMIC_SIZE.0, DYNAMIC_SIZE.1)
+        match self.native_dynamic.get(i) {
+            Some(rgb) => {
+                let depth = if self.frames[i].depth.is_empty() {
+                    Vec::new()
+                } else {
+                    resize_frame(&self.frames[i], DYNAMIC_SIZE.0, DYNAMIC_SIZE.1).depth
+                };
+                RenderedFrame { rgb: rgb.clone(), depth }
+            }
+            None => resize_frame(&self.frames[i], DYNAMIC_SIZE.0, DYNAMIC_SIZE.1),
+        }
     }
 }
 
@@ -186,7 +220,14 @@ impl SyntheticScene {
                     .map(|s| {
                         let p = to_scene(&Pose2::new(s.x, s.y, s.heading));
                         let (sn, cs) = origin.heading.sin_cos();
-                        traffic::AgentState { x: p.x, y: p.y, heading: p.heading, vx: cs * s.vx + sn * s.vy, vy: -sn * s.vx + cs * s.vy }
+                        traffic::AgentState {
+                            x: p.x,
+                            y: p.y,
+                            heading: p.heading,
+                            vx: cs * s.vx + sn * s.vy,
+                            vy: -sn * s.vx + cs * s.vy,
+                            ..*s
+                        }
                     })
                     .collect(),
                 ..a.clone()
@@ -224,6 +265,7 @@ impl SyntheticScene {
             maneuver: map.maneuver,
             agents,
             map: MapData { polygons, lane_lines, route_centerline: route, route_lane_ids, speed_limit: 15.0 },
+            pdm_closed_trajectory: None,
         };
         debug_assert_eq!(meta.ego_states.len(), N_STATES);
         SyntheticScene { meta, map, origin, ego_map_frame: traffic.ego, agents_map_frame: traffic.agents, buildings }
@@ -262,7 +304,7 @@ impl SyntheticScene {
     /// All frames rendered, as a [`Scene`].
     pub fn into_scene(self) -> Scene {
         let frames = (0..FRAME_COUNT).map(|i| self.render(i)).collect();
-        Scene { meta: self.meta, frames }
+        Scene::new(self.meta, frames)
     }
 }
 

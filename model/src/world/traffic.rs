@@ -24,11 +24,47 @@ pub mod ego_dims {
     pub const WHEEL_BASE: f64 = 3.089;
 }
 
+/// What an agent is: nuPlan's tracked-object classes (scene format v2) plus the synthetic
+/// world's parked vehicle (v1), which is a vehicle that does not move.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AgentKind {
     Vehicle,
     ParkedVehicle,
+    Pedestrian,
+    Bicycle,
+    TrafficCone,
+    Barrier,
+    CzoneSign,
+    GenericObject,
+}
+
+impl AgentKind {
+    /// Static objects (cones, barriers, construction-zone signs, generic objects): NAVSIM
+    /// halves NC instead of zeroing it when the ego hits one.
+    pub fn is_static_object(self) -> bool {
+        matches!(self, AgentKind::TrafficCone | AgentKind::Barrier | AgentKind::CzoneSign | AgentKind::GenericObject)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            AgentKind::Vehicle => "vehicle",
+            AgentKind::ParkedVehicle => "parked_vehicle",
+            AgentKind::Pedestrian => "pedestrian",
+            AgentKind::Bicycle => "bicycle",
+            AgentKind::TrafficCone => "traffic_cone",
+            AgentKind::Barrier => "barrier",
+            AgentKind::CzoneSign => "czone_sign",
+            AgentKind::GenericObject => "generic_object",
+        }
+    }
+}
+
+fn observed() -> bool {
+    true
+}
+
+fn is_observed(valid: &bool) -> bool {
+    *valid
 }
 
 /// One state of an agent: box centre pose and velocity, scene frame.
@@ -39,6 +75,10 @@ pub struct AgentState {
     pub heading: f64,
     pub vx: f64,
     pub vy: f64,
+    /// Whether the agent exists at this time (v2): a real track is seen for part of the window
+    /// only, and an unobserved state is neither drawn nor scored. Absent means observed.
+    #[serde(default = "observed", skip_serializing_if = "is_observed")]
+    pub valid: bool,
 }
 
 /// Ego rear-axle state: pose in the scene frame, velocity and acceleration in the body frame.
@@ -326,7 +366,14 @@ fn run(ego_init: &Mover, specs: &[AgentSpec]) -> Traffic {
         let mut obstacles = Vec::with_capacity(movers.len() + 1);
         for (i, m) in movers.iter().enumerate() {
             let c = m.center();
-            agent_states[i].push(AgentState { x: c.x, y: c.y, heading: c.heading, vx: m.v * c.heading.cos(), vy: m.v * c.heading.sin() });
+            agent_states[i].push(AgentState {
+                x: c.x,
+                y: c.y,
+                heading: c.heading,
+                vx: m.v * c.heading.cos(),
+                vy: m.v * c.heading.sin(),
+                valid: true,
+            });
             obstacles.push(Obstacle { pose: c, length: m.length, width: m.width, speed: m.v });
         }
         let ego_center = ego.center();

@@ -52,20 +52,47 @@ pub fn score_waypoints(
     score_references(scene, initial, &reference, &model)
 }
 
-/// A synthetic scene ready for scoring: its scorer inputs and PDM-Closed reference, computed
-/// once for every trajectory scored on it.
+/// Where the PDM-Closed reference that normalises EP came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReferenceSource {
+    /// The scene's `pdm_closed_trajectory` (NAVSIM's metric cache).
+    Cached,
+    /// uniworld's own PDM-Closed, run on the scene.
+    Computed,
+}
+
+impl ReferenceSource {
+    pub fn name(self) -> &'static str {
+        match self {
+            ReferenceSource::Cached => "cached pdm_closed_trajectory",
+            ReferenceSource::Computed => "computed PDM-Closed",
+        }
+    }
+}
+
+/// A scene ready for scoring: its scorer inputs and PDM-Closed reference (the scene's cached
+/// one when it has it, else computed), made once for every trajectory scored on it.
 pub struct ScenePdm {
     scene: ScoringScene,
     initial: EgoState,
     reference: Vec<EgoState>,
+    source: ReferenceSource,
 }
 
 impl ScenePdm {
     pub fn new(meta: &crate::world::scene::SceneMeta) -> Self {
         let scene = synthetic::scoring_scene(meta);
         let initial = synthetic::initial_state(meta);
-        let reference = closed::reference(&scene, &initial, meta.map.speed_limit);
-        Self { scene, initial, reference }
+        let (reference, source) = match synthetic::cached_reference(meta) {
+            Some(r) => (r, ReferenceSource::Cached),
+            None => (closed::reference(&scene, &initial, meta.map.speed_limit), ReferenceSource::Computed),
+        };
+        Self { scene, initial, reference, source }
+    }
+
+    /// Which reference EP is normalised against.
+    pub fn reference_source(&self) -> ReferenceSource {
+        self.source
     }
 
     /// Scores 8 ego-frame waypoints against the PDM-Closed reference.
