@@ -78,7 +78,18 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
         "/prediction/ground_truth",
         "/prediction/codes",
         "/attention/mask",
-        "/attention/mask/segments",
+        "/attention/mask/legend",
+        "/attention/mask_detail",
+        "/attention/mask_detail/labels",
+        "/attention/mask_detail/legend",
+        "/bev_ego/frame",
+        "/bev_ego/legend",
+        "/bev_ego/map/drivable_area",
+        "/bev_ego/agents/vehicle",
+        "/bev_ego/waypoints/ground_truth",
+        "/bev_ego/waypoints/predicted",
+        "/bev_ego/pdm/simulated_model",
+        "/bev_ego/pdm/pdm_closed",
         "/attention/action_query/imagined_frames",
         "/attention/action_query/history_dynamic_frames",
         "/bev/map/drivable_area",
@@ -317,4 +328,91 @@ fn compare_steps_two_schemes_side_by_side_aligned_in_time() {
     for (root, letter) in [("ckpt_random", "E"), ("ckpt_tenhz", "B")] {
         assert!(e.contains_key(&format!("/__properties/{root}.scheme")), "{root} says its scheme ({letter})");
     }
+}
+
+/// Strips per logged row of a LineStrips2D entity, in the order the rows were read.
+fn strips_per_row(path: &Path, entity: &str) -> Vec<usize> {
+    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    let mut out = Vec::new();
+    for msg in re_log_encoding::DecoderApp::decode_lazy(file) {
+        if let re_log_types::LogMsg::ArrowMsg(store, arrow) = msg.expect("decodable message") {
+            let chunk = re_chunk::Chunk::from_arrow_msg(&arrow).expect("chunk");
+            if !store.is_recording() || chunk.entity_path().to_string() != entity {
+                continue;
+            }
+            for row in chunk.iter_component::<rerun::components::LineStrip2D>("LineStrips2D:strips".into()) {
+                out.push(row.iter().count());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn v2_agent_kinds_reach_the_bev_and_unobserved_states_are_not_drawn() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = uniworld().args(["synth", "--seed", "3", "--out"]).arg(dir.path()).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let scene = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let json = scene.join("scene.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(v["agents"].as_array().unwrap().len() >= 2, "seed 3 has at least two agents");
+    v["format_version"] = 2.into();
+    v["agents"][0]["kind"] = "pedestrian".into();
+    // The pedestrian is observed from t-0.9 on only.
+    for s in v["agents"][0]["states"].as_array_mut().unwrap().iter_mut().take(10) {
+        s["valid"] = false.into();
+    }
+    v["agents"][1]["kind"] = "traffic_cone".into();
+    std::fs::write(&json, serde_json::to_string(&v).unwrap()).unwrap();
+
+    let out = dir.path().join("v2.rrd");
+    let o = uniworld().args(["record", "--scene"]).arg(&scene).arg("--out").arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = read_back(&out);
+    for p in ["/bev/agents/pedestrian", "/bev/agents/traffic_cone", "/__properties/scene_format_version", "/__properties/pdm_reference"] {
+        assert!(e.contains_key(p), "missing {p}; have {:?}", e.keys().collect::<Vec<_>>());
+    }
+    assert!(e["/bev/agents/pedestrian"].components.iter().any(|c| c.contains("labels")), "non-vehicles carry their kind as a label");
+    let rows = strips_per_row(&out, "/bev/agents/pedestrian");
+    assert_eq!(rows.len(), 60, "one row per frame time");
+    assert_eq!(rows.iter().filter(|&&n| n == 0).count(), 10, "the 10 unobserved states draw nothing: {rows:?}");
+    assert_eq!(rows.iter().filter(|&&n| n == 1).count(), 50);
+}
+
+/// Every position logged under `prefix` (LineStrips2D strips and Points2D positions).
+fn positions_under(path: &Path, prefix: &str) -> Vec<[f32; 2]> {
+    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    let mut out = Vec::new();
+    for msg in re_log_encoding::DecoderApp::decode_lazy(file) {
+        if let re_log_types::LogMsg::ArrowMsg(store, arrow) = msg.expect("decodable message") {
+            let chunk = re_chunk::Chunk::from_arrow_msg(&arrow).expect("chunk");
+            if !store.is_recording() || !chunk.entity_path().to_string().starts_with(prefix) {
+                continue;
+            }
+            for row in chunk.iter_component::<rerun::components::LineStrip2D>("LineStrips2D:strips".into()) {
+                out.extend(row.iter().flat_map(|s| s.0.iter().map(|p| [p.x(), p.y()])));
+            }
+            for row in chunk.iter_component::<rerun::components::Position2D>("Points2D:positions".into()) {
+                out.extend(row.iter().map(|p| [p.x(), p.y()]));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_ego_centred_bev_stays_inside_its_64_m_square() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo.rrd");
+    let o = uniworld().args(["demo", "--seed", "5", "--out"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Everything is clipped to the square, so the viewer's default fit is the square.
+    let pts = positions_under(&out, "/bev_ego");
+    assert!(pts.len() > 1000, "{} positions", pts.len());
+    let max = pts.iter().map(|p| p[0].abs().max(p[1].abs())).fold(0.0f32, f32::max);
+    assert!(max <= 32.0 + 1e-3, "a position {max} m from the ego");
+    // Waypoints: the ground truth is drawn ahead of (above) the ego at t.
+    let gt = positions_under(&out, "/bev_ego/waypoints/ground_truth");
+    assert!(gt.iter().any(|p| p[1] < -5.0), "ground-truth waypoints ahead of the ego: {gt:?}");
 }

@@ -1,31 +1,48 @@
 //! The viewer's default layout: one branch's views, or the branches side by side.
 
-use super::recorder::at;
+use super::common::at;
 
-/// One branch's views: camera, prediction vs GT, depth, BEV, attention, plots, log.
+/// One branch's views, laid out for 1600x1000 and up: the camera and the predicted frame beside
+/// its ground truth on top; the ego-centred BEV large below, beside tabs of the other pictures
+/// (map overview, attention mask and its generated part, codes, depth) and tabs of the plots.
 fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
-    use rerun::blueprint::{ContainerLike, Grid, Horizontal, Spatial2DView, TextLogView, TimeSeriesView, Vertical};
+    use rerun::blueprint::{ContainerLike, Horizontal, Spatial2DView, Tabs, TextLogView, TimeSeriesView, Vertical};
     let name = |n: &str| if root.is_empty() { n.to_string() } else { format!("{root}: {n}") };
-    ContainerLike::from(Vertical::new([
-        ContainerLike::from(Horizontal::new([
-            Spatial2DView::new(name("camera history")).with_origin(at(root, "camera/context")).into(),
-            Spatial2DView::new(name("predicted frame")).with_origin(at(root, "prediction/frame")).into(),
-            Spatial2DView::new(name("ground truth")).with_origin(at(root, "prediction/ground_truth")).into(),
-            Spatial2DView::new(name("depth")).with_origin(at(root, "camera/dynamic")).into(),
-        ])),
-        ContainerLike::from(Horizontal::new([
-            Spatial2DView::new(name("BEV")).with_origin(at(root, "bev")).into(),
-            Spatial2DView::new(name("attention mask")).with_origin(at(root, "attention/mask")).into(),
-            Spatial2DView::new(name("predicted codes")).with_origin(at(root, "prediction/codes")).into(),
-            ContainerLike::from(Grid::new([
-                TimeSeriesView::new(name("metrics")).with_origin(at(root, "metrics")).into(),
-                TimeSeriesView::new(name("action-query attention")).with_origin(at(root, "attention/action_query")).into(),
-                TimeSeriesView::new(name("timing")).with_origin(at(root, "timing")).into(),
-                rerun::blueprint::StateTimelineView::new(name("phases (wall_time)")).with_origin(at(root, "timing/phase")).into(),
-                TextLogView::new(name("log")).with_origin(at(root, "log")).into(),
+    let view = |n: &str, origin: &str| -> ContainerLike { Spatial2DView::new(name(n)).with_origin(at(root, origin)).into() };
+    ContainerLike::from(
+        Vertical::new([
+            ContainerLike::from(Horizontal::new([
+                view("camera history", "camera/context"),
+                view("predicted frame", "prediction/frame"),
+                view("ground truth frame", "prediction/ground_truth"),
             ])),
-        ])),
-    ]))
+            ContainerLike::from(
+                Horizontal::new([
+                    view("BEV (ego-centred, 64 m)", "bev_ego"),
+                    ContainerLike::from(Tabs::new([
+                        view("attention mask: generated part", "attention/mask_detail"),
+                        view("attention mask: whole sequence", "attention/mask"),
+                        view("BEV: whole map", "bev"),
+                        view("predicted codes", "prediction/codes"),
+                        view("depth", "camera/dynamic"),
+                    ])),
+                    ContainerLike::from(Tabs::new([
+                        TimeSeriesView::new(name("waypoints and frames"))
+                            .with_origin(at(root, "metrics"))
+                            .with_contents(["$origin/**", "- $origin/pdm/**"])
+                            .into(),
+                        TimeSeriesView::new(name("PDM score")).with_origin(at(root, "metrics/pdm")).into(),
+                        TimeSeriesView::new(name("action-query attention")).with_origin(at(root, "attention/action_query")).into(),
+                        TimeSeriesView::new(name("timing")).with_origin(at(root, "timing")).into(),
+                        rerun::blueprint::StateTimelineView::new(name("phases (wall_time)")).with_origin(at(root, "timing/phase")).into(),
+                        TextLogView::new(name("log")).with_origin(at(root, "log")).into(),
+                    ])),
+                ])
+                .with_column_shares([0.4, 0.35, 0.25]),
+            ),
+        ])
+        .with_row_shares([0.38, 0.62]),
+    )
 }
 
 /// The default layout: one branch's views, or the branches side by side with the divergence

@@ -3,12 +3,16 @@
 //! the recorder thread, which logs it under one entity hierarchy; the file is written as
 //! `FILE.partial` and renamed when whole.
 //!
-//! `session` drives the branches, `recorder` logs, `blueprint` lays out the viewer, `sinks`
-//! opens the file/server/viewer streams, `signals`
-//! handles Ctrl-C, `launch` turns the CLI's arguments into a session.
+//! `session` drives the branches, `recorder` logs (with `bev` for the ego-centred BEV and
+//! `mask` for the attention-mask pictures), `blueprint` lays out the viewer, `sinks` opens the
+//! file/server/viewer streams, `signals` handles Ctrl-C, `launch` turns the CLI's arguments
+//! into a session.
 
+mod bev;
 pub mod blueprint;
+pub mod common;
 pub mod launch;
+mod mask;
 pub mod recorder;
 pub mod session;
 pub mod signals;

@@ -17,31 +17,19 @@
 //! log                       one text line per step
 //! ```
 
+use super::common::{agent_color, at, jpeg, png, set_sim_time, GT_COLOR, PRED_COLOR};
 use anyhow::Result;
 use crossbeam_channel::Receiver;
 use image::RgbImage;
 use rerun::RecordingStream;
 use std::sync::Arc;
-use uniworld_model::pipeline::runner::{segment_group, StepRecord, GROUPS};
-use uniworld_model::vla::mask::{AllowedMask, MaskVariant};
+use uniworld_model::pipeline::runner::StepRecord;
 use uniworld_model::vla::sequence::Segment;
 use uniworld_model::world::geometry::Pose2;
 use uniworld_model::world::io::encode_depth;
 use uniworld_model::world::scene::Scene;
 use uniworld_model::world::traffic::AgentKind;
 use uniworld_model::world::traffic::{ego_dims, CURRENT};
-
-pub const GT_COLOR: [u8; 3] = [0x59, 0xa1, 0x4f];
-pub const PRED_COLOR: [u8; 3] = [0xDE, 0x70, 0x61];
-
-/// `p` under a branch's entity root ("" = top level).
-pub fn at(root: &str, p: &str) -> String {
-    if root.is_empty() {
-        p.to_string()
-    } else {
-        format!("{root}/{p}")
-    }
-}
 
 /// Static material sent once per branch before the first step.
 pub struct Setup {
@@ -105,23 +93,6 @@ pub enum RecordMsg {
     },
 }
 
-/// `sim_time`: seconds relative to t (history is negative, which Rerun durations allow).
-fn set_sim_time(rec: &RecordingStream, secs: f64) {
-    rec.set_time("sim_time", rerun::TimeCell::from_duration_nanos((secs * 1e9).round() as i64));
-}
-
-fn jpeg(img: &RgbImage) -> Result<Vec<u8>> {
-    let mut buf = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 85).encode_image(img)?;
-    Ok(buf)
-}
-
-fn png(img: &RgbImage) -> Result<Vec<u8>> {
-    let mut buf = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut buf, image::ImageFormat::Png)?;
-    Ok(buf.into_inner())
-}
-
 /// BEV coordinates: forward is up, left is left.
 fn bev(x: f64, y: f64) -> [f32; 2] {
     [-y as f32, -x as f32]
@@ -130,36 +101,6 @@ fn bev(x: f64, y: f64) -> [f32; 2] {
 fn box_strip(center: &Pose2, length: f64, width: f64) -> Vec<[f32; 2]> {
     let c = center.box_corners(0.0, length, width);
     c.iter().chain(std::iter::once(&c[0])).map(|p| bev(p.0, p.1)).collect()
-}
-
-/// The mask as a picture at most `max_px` wide: allowed cells lit, tinted by row segment.
-fn mask_image(segments: &[Segment], prefix_len: usize, max_px: usize) -> RgbImage {
-    let mask = AllowedMask::build(segments, MaskVariant::Inference { prefix_len });
-    let n = mask.len;
-    let px = n.min(max_px);
-    let mut kind_of = vec![0usize; n];
-    for s in segments {
-        let g = GROUPS.iter().position(|&g| g == segment_group(s, prefix_len)).unwrap_or(0);
-        kind_of[s.start..s.end()].iter_mut().for_each(|k| *k = g);
-    }
-    let tints: [[u8; 3]; 8] = [
-        [200, 200, 200],
-        [110, 170, 230],
-        [90, 120, 220],
-        [240, 200, 80],
-        [190, 190, 150],
-        [120, 220, 160],
-        [230, 120, 100],
-        [220, 120, 220],
-    ];
-    RgbImage::from_fn(px as u32, px as u32, |x, y| {
-        let (r, c) = (y as usize * n / px, x as usize * n / px);
-        if mask.allowed[r * n + c] {
-            image::Rgb(tints[kind_of[r]])
-        } else {
-            image::Rgb([18, 18, 24])
-        }
-    })
 }
 
 /// Colours each code cell by its code, outlining cells that changed from the previous frame.
@@ -276,30 +217,8 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
             &rerun::LineStrips2D::new([box_strip(&e, ego_dims::LENGTH, ego_dims::WIDTH)]).with_colors([[255, 255, 255]]),
         )?;
     }
-    // Attention mask with labelled segment groups.
-    let img = mask_image(&s.segments, s.prefix_len, 512);
-    rec.log_static(
-        at(root, "attention/mask"),
-        &rerun::EncodedImage::from_file_contents(png(&img)?).with_media_type(rerun::MediaType::PNG),
-    )?;
-    let scale = img.width() as f32 / s.segments.last().map(|x| x.end()).unwrap_or(1) as f32;
-    let mut groups: Vec<(&str, usize, usize)> = Vec::new();
-    for seg in &s.segments {
-        let g = segment_group(seg, s.prefix_len);
-        match groups.last_mut() {
-            Some(last) if last.0 == g => last.2 = seg.end(),
-            _ => groups.push((g, seg.start, seg.end())),
-        }
-    }
-    let (centers, halves): (Vec<[f32; 2]>, Vec<[f32; 2]>) = groups
-        .iter()
-        .map(|(_, a, b)| {
-            let (a, b) = (*a as f32 * scale, *b as f32 * scale);
-            ([(a + b) / 2.0, (a + b) / 2.0], [(b - a) / 2.0, (b - a) / 2.0])
-        })
-        .unzip();
-    let labels: Vec<String> = groups.iter().map(|g| g.0.to_string()).collect();
-    rec.log_static(at(root, "attention/mask/segments"), &rerun::Boxes2D::from_centers_and_half_sizes(centers, halves).with_labels(labels))?;
+    super::mask::log_mask(rec, root, &s.segments, s.prefix_len)?;
+    super::bev::log_ego_view(rec, root, &s.scene.meta)?;
     rec.log_static(at(root, "metrics/waypoint_l2"), &rerun::SeriesLines::new().with_names(["waypoint L2 to GT (m)"]))?;
     rec.log_static(at(root, "metrics/frame_psnr"), &rerun::SeriesLines::new().with_names(["predicted frame PSNR vs GT (dB)"]))?;
     rec.log_static(at(root, "metrics/codes_changed"), &rerun::SeriesLines::new().with_names(["fraction of codes changed"]))?;
@@ -344,6 +263,7 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
     let meta = &scene.meta;
     for (&t, w) in s.out.waypoint_tenths.iter().zip(&s.out.waypoints[0]) {
         pred_path.insert(t, bev(w[0] as f64, w[1] as f64));
+        branch.pred_scene.insert(t, [w[0] as f64, w[1] as f64]);
         match meta.camera.project_world_point(&meta.ego_states[CURRENT].pose(), w[0] as f64, w[1] as f64, 0.0) {
             Some((u, v, _)) => pred_px.insert(t, [u as f32, v as f32]),
             None => pred_px.remove(&t),
@@ -353,6 +273,10 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
         at(root, "bev/waypoints/predicted"),
         &rerun::Points2D::new(pred_path.values().copied()).with_colors([PRED_COLOR]).with_radii([0.5]),
     )?;
+    // The ego-centred view until the next step's frame time.
+    let now = s.out.frame_tenths;
+    super::bev::log_ego_predicted(rec, root, meta, &branch.pred_scene, now, if now >= 40 { now + 1 } else { now + 5 })?;
+    set_sim_time(rec, now as f64 / 10.0);
     rec.log(
         at(root, "camera/context/image/waypoints/predicted"),
         &rerun::Points2D::new(pred_px.values().copied()).with_colors([PRED_COLOR]).with_radii([3.0]),
@@ -385,12 +309,20 @@ struct BranchState {
     /// Predicted waypoints by time (tenths), BEV and projected into the camera.
     pred_path: std::collections::BTreeMap<u32, [f32; 2]>,
     pred_px: std::collections::BTreeMap<u32, [f32; 2]>,
+    /// The same predictions in the scene frame (the ego-centred view is redrawn from them).
+    pred_scene: std::collections::BTreeMap<u32, [f64; 2]>,
     /// The last step logged (the PDM score lands there).
     last_step: usize,
 }
 
 /// Sub-scores at the last step, and the tracker's simulated paths (model and PDM-Closed) in BEV.
-fn log_pdm(rec: &RecordingStream, root: &str, last_step: usize, s: &uniworld_model::metrics::pdm::SceneScore) -> Result<()> {
+fn log_pdm(
+    rec: &RecordingStream,
+    root: &str,
+    meta: &uniworld_model::world::SceneMeta,
+    last_step: usize,
+    s: &uniworld_model::metrics::pdm::SceneScore,
+) -> Result<()> {
     let r = s.model();
     rec.set_time_sequence("step", last_step as i64);
     set_sim_time(rec, 4.0);
@@ -401,18 +333,14 @@ fn log_pdm(rec: &RecordingStream, root: &str, last_step: usize, s: &uniworld_mod
     let path = |states: &[uniworld_model::metrics::pdm::state::EgoState]| states.iter().map(|e| bev(e.x, e.y)).collect::<Vec<_>>();
     rec.log(
         at(root, "bev/pdm/simulated_model"),
-        &rerun::LineStrips2D::new([path(&s.simulated[1])])
-            .with_colors([PRED_COLOR])
-            .with_radii([0.12])
-            .with_labels(["model, tracked (LQR + bicycle)"]),
+        &rerun::LineStrips2D::new([path(&s.simulated[1])]).with_colors([[255, 150, 130]]).with_radii([0.12]),
     )?;
     rec.log(
         at(root, "bev/pdm/pdm_closed"),
-        &rerun::LineStrips2D::new([path(&s.simulated[0])])
-            .with_colors([[200, 200, 90]])
-            .with_radii([0.08])
-            .with_labels(["PDM-Closed reference"]),
+        &rerun::LineStrips2D::new([path(&s.simulated[0])]).with_colors([[200, 200, 90]]).with_radii([0.08]),
     )?;
+    let scene_path = |states: &[uniworld_model::metrics::pdm::state::EgoState]| states.iter().map(|e| [e.x, e.y]).collect::<Vec<_>>();
+    super::bev::log_ego_pdm(rec, root, meta, &scene_path(&s.simulated[1]), &scene_path(&s.simulated[0]))?;
     let m = &s.metrics[1];
     let step = |v: Option<usize>| v.map(|t| format!("t+{:.1} s", t as f64 * 0.1)).unwrap_or_else(|| "never".into());
     let line = format!(
@@ -449,7 +377,13 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
                         &rerun::SeriesLines::new().with_names(["fraction of predicted codes that differ"]),
                     )?;
                 }
-                branches.push(BranchState { setup: s, pred_path: Default::default(), pred_px: Default::default(), last_step: 0 });
+                branches.push(BranchState {
+                    setup: s,
+                    pred_path: Default::default(),
+                    pred_px: Default::default(),
+                    pred_scene: Default::default(),
+                    last_step: 0,
+                });
             }
             RecordMsg::Step { branch, record } => {
                 let st = branches.get_mut(branch).ok_or_else(|| anyhow::anyhow!("step for branch {branch} before its setup"))?;
@@ -468,7 +402,7 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
             }
             RecordMsg::Pdm { branch, score } => {
                 let st = branches.get(branch).ok_or_else(|| anyhow::anyhow!("PDM score for branch {branch} before its setup"))?;
-                log_pdm(rec, &st.setup.root, st.last_step, &score)?;
+                log_pdm(rec, &st.setup.root, &st.setup.scene.meta, st.last_step, &score)?;
             }
             RecordMsg::Finished { note } => {
                 for b in &branches {
@@ -479,16 +413,4 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
         }
     }
     Ok(steps)
-}
-
-/// BEV colour of an agent kind: vehicles blue, vulnerable road users orange and yellow, static
-/// objects grey-violet.
-fn agent_color(kind: AgentKind) -> [u8; 3] {
-    match kind {
-        AgentKind::Vehicle => [80, 160, 255],
-        AgentKind::ParkedVehicle => [60, 110, 180],
-        AgentKind::Pedestrian => [255, 150, 40],
-        AgentKind::Bicycle => [240, 210, 60],
-        AgentKind::TrafficCone | AgentKind::Barrier | AgentKind::CzoneSign | AgentKind::GenericObject => [170, 140, 200],
-    }
 }
