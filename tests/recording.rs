@@ -416,3 +416,36 @@ fn the_ego_centred_bev_stays_inside_its_64_m_square() {
     let gt = positions_under(&out, "/bev_ego/waypoints/ground_truth");
     assert!(gt.iter().any(|p| p[1] < -5.0), "ground-truth waypoints ahead of the ego: {gt:?}");
 }
+
+#[test]
+fn properties_name_files_without_the_machines_absolute_paths() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = uniworld().args(["synth", "--seed", "2", "--out"]).arg(dir.path()).output().unwrap();
+    assert!(o.status.success());
+    let scene = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let out = dir.path().join("r.rrd");
+    let o = uniworld().args(["record", "--scene"]).arg(&scene).arg("--out").arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let file = std::io::BufReader::new(std::fs::File::open(&out).unwrap());
+    let mut props = BTreeMap::new();
+    for msg in re_log_encoding::DecoderApp::decode_lazy(file) {
+        if let re_log_types::LogMsg::ArrowMsg(store, arrow) = msg.expect("decodable message") {
+            let chunk = re_chunk::Chunk::from_arrow_msg(&arrow).expect("chunk");
+            let entity = chunk.entity_path().to_string();
+            if !store.is_recording() || !entity.starts_with("/__properties/") {
+                continue;
+            }
+            for row in chunk.iter_component::<rerun::components::Text>("TextDocument:text".into()) {
+                for t in row.iter() {
+                    props.insert(entity.clone(), t.as_str().to_string());
+                }
+            }
+        }
+    }
+    assert_eq!(props["/__properties/checkpoint"], "checkpoints/small-depth.safetensors", "shipped: relative to the project");
+    assert_eq!(props["/__properties/scene"], scene.file_name().unwrap().to_string_lossy(), "a user's file: its name");
+    let here = std::fs::canonicalize(env!("CARGO_MANIFEST_DIR")).unwrap();
+    for (k, v) in &props {
+        assert!(!v.contains(here.to_str().unwrap()) && !v.contains(dir.path().to_str().unwrap()), "{k} names an absolute path: {v}");
+    }
+}

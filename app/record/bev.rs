@@ -4,7 +4,7 @@
 //! scorer trajectories as their own entities, and a legend instead of labels on the lines.
 //! The whole-map overview stays under `bev/*`.
 
-use super::common::{agent_color, at, set_sim_time, GT_COLOR, PRED_COLOR};
+use super::common::{agent_color, at, branch_color, set_sim_time, GT_COLOR, PRED_COLOR};
 use anyhow::Result;
 use rerun::RecordingStream;
 use std::collections::BTreeMap;
@@ -153,7 +153,7 @@ pub fn log_ego_view(rec: &RecordingStream, root: &str, meta: &SceneMeta) -> Resu
 /// frame time from `from_tenths` up to (not including) `until_tenths`.
 pub fn log_ego_predicted(
     rec: &RecordingStream,
-    root: &str,
+    (root, branch): (&str, usize),
     meta: &SceneMeta,
     predicted: &BTreeMap<u32, [f64; 2]>,
     from_tenths: u32,
@@ -164,7 +164,28 @@ pub fn log_ego_predicted(
         let Some(e) = meta.ego_states.get(i).filter(|_| i < meta.frame_times.len()) else { break };
         set_sim_time(rec, meta.frame_times[i]);
         let pts: Vec<[f32; 2]> = predicted.values().map(|p| ego_point(&e.pose(), p[0], p[1])).filter(inside).collect();
-        rec.log(at(root, "bev_ego/waypoints/predicted"), &rerun::Points2D::new(pts).with_colors([PRED_COLOR]).with_radii([0.6]))?;
+        rec.log(at(root, "bev_ego/waypoints/predicted"), &rerun::Points2D::new(pts).with_colors([branch_color(branch)]).with_radii([0.6]))?;
+    }
+    Ok(())
+}
+
+/// `compare`'s legend for the one BEV that shows every branch: this branch's colour and name
+/// (and, for the first branch, the ground truth), one row per branch at the top edge.
+pub fn log_compare_legend(rec: &RecordingStream, root: &str, branch: usize) -> Result<()> {
+    let row = |j: usize| [0.0, -half() + 2.0 + 2.8 * j as f32];
+    rec.log_static(
+        format!("compare/legend/{branch}"),
+        &rerun::Points2D::new([row(branch + 1)])
+            .with_colors([branch_color(branch)])
+            .with_radii([0.6])
+            .with_labels([format!("{root}: predicted")])
+            .with_show_labels(true),
+    )?;
+    if branch == 0 {
+        rec.log_static(
+            "compare/legend/ground_truth",
+            &rerun::Points2D::new([row(0)]).with_colors([GT_COLOR]).with_radii([0.6]).with_labels(["ground truth"]).with_show_labels(true),
+        )?;
     }
     Ok(())
 }

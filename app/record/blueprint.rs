@@ -1,4 +1,4 @@
-//! The viewer's default layout: one branch's views, or the branches side by side.
+//! The viewer's default layout: one branch's views, or `compare`'s branches in one picture.
 
 use super::common::at;
 
@@ -45,19 +45,69 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
     )
 }
 
+/// `compare`'s layout: the camera, each branch's predicted frame (titled by branch) and the
+/// ground truth on top; one ego-centred BEV with every branch's waypoints and the ground truth
+/// in distinct colours (legend at its top edge); the divergence plot and, in tabs, each
+/// branch's attention-mask detail, plots and log.
+fn compare_views(roots: &[String]) -> rerun::blueprint::ContainerLike {
+    use rerun::blueprint::{ContainerLike, Horizontal, Spatial2DView, Tabs, TextLogView, TimeSeriesView, Vertical};
+    let first = &roots[0];
+    let mut top: Vec<ContainerLike> = vec![Spatial2DView::new("camera history").with_origin(at(first, "camera/context")).into()];
+    top.extend(roots.iter().map(|r| Spatial2DView::new(format!("{r}: predicted frame")).with_origin(at(r, "prediction/frame")).into()));
+    top.push(Spatial2DView::new("ground truth frame").with_origin(at(first, "prediction/ground_truth")).into());
+    let mut bev_contents: Vec<String> = ["map/**", "agents/**", "ego", "frame", "waypoints/ground_truth"]
+        .iter()
+        .map(|p| format!("/{}", at(first, &format!("bev_ego/{p}"))))
+        .collect();
+    bev_contents.extend(roots.iter().map(|r| format!("/{}", at(r, "bev_ego/waypoints/predicted"))));
+    bev_contents.push("/compare/legend/**".into());
+    let names = roots.join(" vs ");
+    let mut tabs: Vec<ContainerLike> = Vec::new();
+    for r in roots {
+        tabs.push(Spatial2DView::new(format!("{r}: attention mask, generated part")).with_origin(at(r, "attention/mask_detail")).into());
+        tabs.push(
+            TimeSeriesView::new(format!("{r}: waypoints and frames"))
+                .with_origin(at(r, "metrics"))
+                .with_contents(["$origin/**", "- $origin/pdm/**"])
+                .into(),
+        );
+        tabs.push(TimeSeriesView::new(format!("{r}: PDM score")).with_origin(at(r, "metrics/pdm")).into());
+        tabs.push(TextLogView::new(format!("{r}: log")).with_origin(at(r, "log")).into());
+    }
+    ContainerLike::from(
+        Vertical::new([
+            ContainerLike::from(Horizontal::new(top)),
+            ContainerLike::from(
+                Horizontal::new([
+                    Spatial2DView::new(format!("BEV (ego-centred, 64 m): {names} vs ground truth"))
+                        .with_origin("/")
+                        .with_contents(bev_contents)
+                        .into(),
+                    ContainerLike::from(Vertical::new([
+                        TimeSeriesView::new("divergence between branches")
+                            .with_origin("compare")
+                            .with_contents(["$origin/waypoint_distance", "$origin/codes_differ"])
+                            .into(),
+                        ContainerLike::from(Tabs::new(tabs)),
+                    ])),
+                ])
+                .with_column_shares([0.45, 0.55]),
+            ),
+        ])
+        .with_row_shares([0.32, 0.68]),
+    )
+}
+
 /// The default layout: one branch's views, or the branches side by side with the divergence
 /// plots below.
 pub fn blueprint(roots: &[String]) -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{Blueprint, ContainerLike, Horizontal, TimePanel, TimeSeriesView, Vertical};
+    use rerun::blueprint::{Blueprint, TimePanel};
     // Open at the end of the rollout on sim_time: every waypoint and the last predicted frame
     // are on screen; scrub back from there.
     let time = TimePanel::new().with_timeline("sim_time").with_play_state(rerun::blueprint::components::PlayState::Following);
     let bp = match roots {
         [one] => Blueprint::new(branch_views(one)),
-        many => Blueprint::new(Vertical::new([
-            ContainerLike::from(Horizontal::new(many.iter().map(|r| branch_views(r)).collect::<Vec<_>>())),
-            ContainerLike::from(Horizontal::new([TimeSeriesView::new("divergence between branches").with_origin("compare").into()])),
-        ])),
+        many => Blueprint::new(compare_views(many)),
     };
     bp.with_time_panel(time)
 }

@@ -9,6 +9,12 @@ use uniworld_model::world::traffic::AgentKind;
 pub const GT_COLOR: [u8; 3] = [0x59, 0xa1, 0x4f];
 pub const PRED_COLOR: [u8; 3] = [0xDE, 0x70, 0x61];
 
+/// The predicted-waypoint colour of branch `i` in the ego BEV: the first is the usual red, so a
+/// single rollout looks the same; `compare` tells its branches apart in one picture.
+pub fn branch_color(i: usize) -> [u8; 3] {
+    [PRED_COLOR, [0x76, 0x6F, 0xE0], [0xE0, 0xB0, 0x40], [0x40, 0xC0, 0xD0]][i % 4]
+}
+
 /// `p` under a branch's entity root ("" = top level).
 pub fn at(root: &str, p: &str) -> String {
     if root.is_empty() {

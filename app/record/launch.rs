@@ -11,7 +11,7 @@ use uniworld_model::world::{self, io};
 /// A scene folder, or the synthetic scene of `seed`, and how the recording names it.
 fn scene_or_synthetic(scene: &Option<PathBuf>, seed: u64) -> Result<(world::Scene, String)> {
     Ok(match scene {
-        Some(p) => (io::read_scene(p)?, p.display().to_string()),
+        Some(p) => (io::read_scene(p)?, uniworld_model::files::shareable_name(p)),
         None => (world::generate(seed), format!("synthetic seed {seed} (in memory)")),
     })
 }

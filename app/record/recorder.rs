@@ -219,6 +219,9 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
     }
     super::mask::log_mask(rec, root, &s.segments, s.prefix_len)?;
     super::bev::log_ego_view(rec, root, &s.scene.meta)?;
+    if !root.is_empty() {
+        super::bev::log_compare_legend(rec, root, s.branch)?;
+    }
     rec.log_static(at(root, "metrics/waypoint_l2"), &rerun::SeriesLines::new().with_names(["waypoint L2 to GT (m)"]))?;
     rec.log_static(at(root, "metrics/frame_psnr"), &rerun::SeriesLines::new().with_names(["predicted frame PSNR vs GT (dB)"]))?;
     rec.log_static(at(root, "metrics/codes_changed"), &rerun::SeriesLines::new().with_names(["fraction of codes changed"]))?;
@@ -275,7 +278,14 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
     )?;
     // The ego-centred view until the next step's frame time.
     let now = s.out.frame_tenths;
-    super::bev::log_ego_predicted(rec, root, meta, &branch.pred_scene, now, if now >= 40 { now + 1 } else { now + 5 })?;
+    super::bev::log_ego_predicted(
+        rec,
+        (root, branch.setup.branch),
+        meta,
+        &branch.pred_scene,
+        now,
+        if now >= 40 { now + 1 } else { now + 5 },
+    )?;
     set_sim_time(rec, now as f64 / 10.0);
     rec.log(
         at(root, "camera/context/image/waypoints/predicted"),

@@ -86,3 +86,29 @@ mod tests {
         assert_eq!(read_text(&big, 10, "test file").unwrap(), "{}");
     }
 }
+
+/// How a file is named where others will read it (a recording's properties): its path relative
+/// to this project for files the project ships, else its file name alone — never the recording
+/// machine's absolute path. Pair it with the file's SHA-256 to identify it.
+pub fn shareable_name(path: &Path) -> String {
+    let project = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap_or(Path::new("."));
+    let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+    let project = std::fs::canonicalize(project).unwrap_or_else(|_| project.to_path_buf());
+    match abs.strip_prefix(&project) {
+        Ok(rel) => rel.display().to_string(),
+        Err(_) => path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| path.display().to_string()),
+    }
+}
+
+#[cfg(test)]
+mod shareable_tests {
+    use super::shareable_name;
+    use std::path::Path;
+
+    #[test]
+    fn shipped_files_are_named_relative_to_the_project_others_by_file_name() {
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/small-depth.safetensors");
+        assert_eq!(shareable_name(&shipped), "checkpoints/small-depth.safetensors");
+        assert_eq!(shareable_name(Path::new("/home/someone/runs/ckpt.safetensors")), "ckpt.safetensors");
+    }
+}

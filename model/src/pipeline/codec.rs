@@ -201,12 +201,14 @@ impl FrameCodec {
         let (model, source) = match choice {
             TokenizerChoice::Placeholder | TokenizerChoice::Patch(_) => {
                 let decoder = match choice {
-                    TokenizerChoice::Patch(Some(path)) => Some((Box::new(load_patch_decoder(path, cfg)?), path.display().to_string())),
+                    TokenizerChoice::Patch(Some(path)) => {
+                        Some((Box::new(load_patch_decoder(path, cfg)?), crate::files::shareable_name(path)))
+                    }
                     // The shipped decoder reads preset `small`'s codes; other code sizes (preset
                     // tiny) decode by colour shifts, and the recording's tokenizer says so.
                     TokenizerChoice::Patch(None) if shipped_decoder_fits(cfg) => {
                         let path = super::load::shipped_patch_decoder()?;
-                        Some((Box::new(load_patch_decoder(&path, cfg)?), path.display().to_string()))
+                        Some((Box::new(load_patch_decoder(&path, cfg)?), crate::files::shareable_name(&path)))
                     }
                     TokenizerChoice::Patch(None) => {
                         tracing::info!(
@@ -236,7 +238,7 @@ impl FrameCodec {
                     format!("random-init:{preset}:seed{seed}"),
                 )
             }
-            TokenizerChoice::File(p) => (load_file(p)?, p.display().to_string()),
+            TokenizerChoice::File(p) => (load_file(p)?, crate::files::shareable_name(p)),
         };
         check_fits(&model.config, cfg, &source)?;
         Ok(FrameCodec::Magvit { model: Box::new(model), source, decode, pair_cache: PairCache::default() })

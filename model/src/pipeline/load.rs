@@ -120,7 +120,7 @@ pub fn load(cfg: &Config, checkpoint: Option<&Path>, seed: u64, dtype: DType) ->
             };
             let model = load_model(p, cfg, dtype, &Device::Cpu)?;
             let sha = sha256_file(p)?;
-            Ok((model, Provenance { checkpoint: p.display().to_string(), sha256: sha, random_init: false }))
+            Ok((model, Provenance { checkpoint: crate::files::shareable_name(p), sha256: sha, random_init: false }))
         }
         None => {
             let t = random_tensors(cfg, seed)?;
