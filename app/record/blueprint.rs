@@ -13,7 +13,10 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
         Vertical::new([
             ContainerLike::from(Horizontal::new([
                 view("camera history", "camera/context"),
-                view("predicted frame", "prediction/frame"),
+                Spatial2DView::new(name("predicted frame"))
+                    .with_origin(at(root, "prediction/frame"))
+                    .with_contents(["$origin/**", "- $origin/uncertainty"])
+                    .into(),
                 view("ground truth frame", "prediction/ground_truth"),
             ])),
             ContainerLike::from(
@@ -23,6 +26,7 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
                         view("attention mask: generated part", "attention/mask_detail"),
                         view("attention mask: whole sequence", "attention/mask"),
                         view("BEV: whole map", "bev"),
+                        view("predicted frame: uncertainty (1 - top-1 probability per code)", "prediction/frame"),
                         view("predicted codes", "prediction/codes"),
                         view("depth", "camera/dynamic"),
                     ])),

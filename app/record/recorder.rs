@@ -257,6 +257,7 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
         &rerun::EncodedImage::from_file_contents(jpeg(&s.ground_truth)?).with_media_type(rerun::MediaType::JPEG),
     )?;
     let (rows, cols) = dynamic_grid;
+    log_uncertainty(rec, root, s, rows, cols)?;
     rec.log(
         at(root, "prediction/codes"),
         &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.codes, &s.changed, rows, cols, 24))?)
@@ -310,6 +311,40 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
         s.out.frame_pass.as_secs_f64() * 1e3, s.out.action_pass.as_secs_f64() * 1e3
     );
     rec.log(at(root, "log"), &rerun::TextLog::new(line).with_level(rerun::TextLogLevel::INFO))?;
+    Ok(())
+}
+
+/// Where the model was unsure of its predicted frame: 1 - top-1 probability of each code cell,
+/// one pixel per cell (blue sure … red unsure), scaled onto the predicted frame and laid over
+/// it half transparent (`prediction/frame/uncertainty`).
+fn log_uncertainty(rec: &RecordingStream, root: &str, s: &StepRecord, rows: usize, cols: usize) -> Result<()> {
+    let top = &s.out.logits.top_k;
+    if top.len() != rows * cols || cols == 0 {
+        return Ok(());
+    }
+    let ramp = |u: f32| -> [u8; 3] {
+        let lerp = |a: [u8; 3], b: [u8; 3], t: f32| [0, 1, 2].map(|i| (a[i] as f32 + (b[i] as f32 - a[i] as f32) * t) as u8);
+        if u < 0.5 {
+            lerp([20, 40, 120], [240, 200, 60], u * 2.0)
+        } else {
+            lerp([240, 200, 60], [220, 40, 30], (u - 0.5) * 2.0)
+        }
+    };
+    let img = RgbImage::from_fn(cols as u32, rows as u32, |x, y| {
+        let p1 = top[y as usize * cols + x as usize].first().map_or(0.0, |t| t.1);
+        image::Rgb(ramp((1.0 - p1).clamp(0.0, 1.0)))
+    });
+    let scale = s.predicted.width() as f32 / cols as f32;
+    rec.log_static(at(root, "prediction/frame/uncertainty"), &rerun::Transform3D::from_scale([scale, scale, 1.0]))?;
+    rec.log(
+        at(root, "prediction/frame/uncertainty"),
+        &rerun::EncodedImage::from_file_contents(png(&img)?)
+            .with_media_type(rerun::MediaType::PNG)
+            .with_opacity(0.45)
+            // Above the predicted frame (images draw at -10 by default).
+            .with_draw_order(-5.0)
+            .with_magnification_filter(rerun::components::MagnificationFilter::Nearest),
+    )?;
     Ok(())
 }
 
