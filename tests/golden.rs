@@ -84,7 +84,13 @@ fn digest(rrd: &Path) -> Vec<String> {
                 if list.is_null(row) {
                     continue;
                 }
-                let value = format!("{:?}", list.value(row));
+                // A compact copy of the row: Debug of a slice of a union prints its parents'
+                // whole child arrays, which hold whatever else the batcher put in the chunk.
+                let row_value = list.value(row);
+                let data = row_value.to_data();
+                let mut copy = re_chunk::external::arrow::array::MutableArrayData::new(vec![&data], false, data.len());
+                copy.extend(0, 0, data.len());
+                let value = format!("{:?}", re_chunk::external::arrow::array::make_array(copy.freeze()));
                 let value = without_timings(&value.replace(repo, "<repo>"));
                 let hash = Sha256::digest(value.as_bytes());
                 let at: Vec<String> = times.iter().map(|(n, t)| format!("{n}={}", t[row])).collect();

@@ -12,7 +12,10 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
     ContainerLike::from(
         Vertical::new([
             ContainerLike::from(Horizontal::new([
-                view("camera history", "camera/context"),
+                Spatial2DView::new(name("camera history"))
+                    .with_origin(at(root, "camera/context"))
+                    .with_contents(["$origin/**", "- $origin/image/attention"])
+                    .into(),
                 Spatial2DView::new(name("predicted frame"))
                     .with_origin(at(root, "prediction/frame"))
                     .with_contents(["$origin/**", "- $origin/uncertainty"])
@@ -23,12 +26,24 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
                 Horizontal::new([
                     view("BEV (ego-centred, 64 m)", "bev_ego"),
                     ContainerLike::from(Tabs::new([
+                        view("where the action query looks: the imagined frame it sees", "attention/imagined_frame"),
+                        view("where the action query looks: context frame t", "camera/context"),
+                        Spatial2DView::new(name("where the action query looks: current frame t"))
+                            .with_origin(at(root, "camera/dynamic"))
+                            .with_contents(["$origin/image/**"])
+                            .into(),
+                        rerun::blueprint::TensorView::new(name("action query attention (layer x key)"))
+                            .with_origin(at(root, "attention/action_query/layers"))
+                            .into(),
                         view("attention mask: generated part", "attention/mask_detail"),
                         view("attention mask: whole sequence", "attention/mask"),
                         view("BEV: whole map", "bev"),
                         view("predicted frame: uncertainty (1 - top-1 probability per code)", "prediction/frame"),
                         view("predicted codes", "prediction/codes"),
-                        view("depth", "camera/dynamic"),
+                        Spatial2DView::new(name("depth"))
+                            .with_origin(at(root, "camera/dynamic"))
+                            .with_contents(["$origin/**", "- $origin/image/attention"])
+                            .into(),
                     ])),
                     ContainerLike::from(Tabs::new([
                         TimeSeriesView::new(name("waypoints and frames"))

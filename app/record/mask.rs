@@ -61,12 +61,8 @@ pub fn log_mask(rec: &RecordingStream, root: &str, segments: &[Segment], prefix_
     rec.log_static(at(root, "attention/mask/legend"), &legend(&present, overview_px as f32))?;
 
     // The generated part: from the current frame slot (the last slot of the prefix) to the end.
-    let from = segments
-        .iter()
-        .filter(|s| s.kind == SegmentKind::FrameSlot && s.end() <= prefix_len)
-        .map(|s| s.start)
-        .last()
-        .unwrap_or(prefix_len.min(n - 1));
+    let from =
+        segments.iter().rfind(|s| s.kind == SegmentKind::FrameSlot && s.end() <= prefix_len).map_or(prefix_len.min(n - 1), |s| s.start);
     let span = n - from;
     let scale = (640 / span.max(1)).max(1);
     let px = span * scale;

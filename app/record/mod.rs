@@ -4,13 +4,14 @@
 //! `FILE.partial` and renamed when whole.
 //!
 //! `session` drives the branches, `recorder` logs (with `bev` for the ego-centred BEV and
-//! `mask` for the attention-mask pictures), `blueprint` lays out the viewer, `sinks` opens the
+//! `mask` for the attention-mask pictures, `heatmaps` for where the action query looks), `blueprint` lays out the viewer, `sinks` opens the
 //! file/server/viewer streams, `signals` handles Ctrl-C, `launch` turns the CLI's arguments
 //! into a session.
 
 mod bev;
 pub mod blueprint;
 pub mod common;
+mod heatmaps;
 pub mod launch;
 mod mask;
 pub mod recorder;

@@ -258,6 +258,7 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
     )?;
     let (rows, cols) = dynamic_grid;
     log_uncertainty(rec, root, s, rows, cols)?;
+    super::heatmaps::log_attention_maps(rec, root, s, (scene.meta.camera.width, scene.meta.camera.height), branch.last_predicted.as_ref())?;
     rec.log(
         at(root, "prediction/codes"),
         &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.codes, &s.changed, rows, cols, 24))?)
@@ -356,6 +357,8 @@ struct BranchState {
     pred_px: std::collections::BTreeMap<u32, [f32; 2]>,
     /// The same predictions in the scene frame (the ego-centred view is redrawn from them).
     pred_scene: std::collections::BTreeMap<u32, [f64; 2]>,
+    /// The previous step's predicted frame: the imagined frame the next action query sees.
+    last_predicted: Option<RgbImage>,
     /// The last step logged (the PDM score lands there).
     last_step: usize,
 }
@@ -427,12 +430,14 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
                     pred_path: Default::default(),
                     pred_px: Default::default(),
                     pred_scene: Default::default(),
+                    last_predicted: None,
                     last_step: 0,
                 });
             }
             RecordMsg::Step { branch, record } => {
                 let st = branches.get_mut(branch).ok_or_else(|| anyhow::anyhow!("step for branch {branch} before its setup"))?;
                 log_step(rec, &record, st)?;
+                st.last_predicted = Some(record.predicted.clone());
                 st.last_step = record.out.step;
                 steps += 1;
             }

@@ -4,6 +4,7 @@
 //! as the model sees it) and `runner` (one branch stepped
 //! pair by pair, its frames decoded and measured).
 
+pub mod attention_maps;
 pub mod codec;
 pub mod layout;
 pub mod load;

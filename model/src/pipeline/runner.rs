@@ -36,6 +36,8 @@ pub struct StepRecord {
     pub decode_time: Duration,
     /// (segment group, share of the action query's attention mass), layer-averaged.
     pub attention_groups: Vec<(&'static str, f32)>,
+    /// The same attention inside each visible image block, on its token grid.
+    pub image_attention: Vec<super::attention_maps::ImageAttention>,
 }
 
 pub struct Runner<'m> {
@@ -89,6 +91,11 @@ impl<'m> Runner<'m> {
         let sequence = &self.prepared.sequence;
         let attention_groups =
             out.attention.as_ref().map(|a| attention_by_group(a, &sequence.segments, sequence.prefix_len())).unwrap_or_default();
+        let image_attention = out
+            .attention
+            .as_ref()
+            .map(|a| super::attention_maps::image_attention(a, &sequence.segments, &self.model.config.layout))
+            .unwrap_or_default();
         self.prev_codes = codes.clone();
         Ok(StepRecord {
             psnr: crate::metrics::video::psnr(&predicted, &ground_truth),
@@ -100,6 +107,7 @@ impl<'m> Runner<'m> {
             gt_waypoint,
             l2,
             attention_groups,
+            image_attention,
             out,
         })
     }
