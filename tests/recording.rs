@@ -459,3 +459,22 @@ fn properties_name_files_without_the_machines_absolute_paths() {
         assert!(!v.contains(here.to_str().unwrap()) && !v.contains(dir.path().to_str().unwrap()), "{k} names an absolute path: {v}");
     }
 }
+
+#[test]
+fn compare_b_frames_ground_truth_and_blank_name_their_frame_source() {
+    for (flag, root) in [("ground-truth", "frames_ground_truth"), ("blank", "frames_blank")] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("b.rrd");
+        let o = uniworld().args(["compare", "--b-frames", flag, "--out"]).arg(&out).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let e = read_back(&out);
+        for p in [
+            "/frames_imagined/bev_ego/waypoints/predicted".to_string(),
+            format!("/{root}/bev_ego/waypoints/predicted"),
+            format!("/__properties/{root}.frame_source"),
+            "/compare/waypoint_distance".to_string(),
+        ] {
+            assert!(e.contains_key(&p), "missing {p}; have {:?}", e.keys().filter(|k| k.contains("propert")).collect::<Vec<_>>());
+        }
+    }
+}

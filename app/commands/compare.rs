@@ -5,7 +5,7 @@
 
 use crate::cli::{CheckpointArg, CommandArg, DepthArg, ModelArgs, SessionArgs};
 use crate::record::launch::run_session;
-use crate::record::{BranchSpec, Pace};
+use crate::record::{BranchSpec, FrameSource, Pace};
 use anyhow::{bail, Result};
 use clap::ValueEnum;
 use std::path::PathBuf;
@@ -29,12 +29,37 @@ pub struct Args {
     /// Override branch B's driving command.
     #[arg(long, value_enum)]
     pub b_command: Option<CommandArg>,
+    /// What branch B's action queries see in the frame slots: the frames it imagines, the
+    /// tokenised ground truth (teacher-forced), or nothing (`blank`: the slots are hidden from
+    /// them) — how much the imagined future steers the plan.
+    #[arg(long, value_enum)]
+    pub b_frames: Option<BFrames>,
     #[arg(long, default_value = "recordings/compare.rrd")]
     pub out: PathBuf,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, Debug, ValueEnum)]
+pub enum BFrames {
+    Imagined,
+    GroundTruth,
+    Blank,
+}
+
+impl BFrames {
+    fn source(self) -> FrameSource {
+        match self {
+            BFrames::Imagined => FrameSource::Imagined,
+            BFrames::GroundTruth => FrameSource::GroundTruth,
+            BFrames::Blank => FrameSource::Blank,
+        }
+    }
+}
+
 pub fn run(a: Args) -> Result<()> {
-    let branches = branches(&a.session.model, a.b_checkpoint, a.b_depth, a.a_command, a.b_command)?;
+    let mut branches = branches(&a.session.model, a.b_checkpoint, a.b_depth, a.a_command, a.b_command, a.b_frames)?;
+    if let Some(f) = a.b_frames {
+        branches[1].frames = f.source();
+    }
     run_session(&a.session, a.out, a.scene, Pace::Run, branches)
 }
 
@@ -45,8 +70,10 @@ fn branches(
     b_depth: Option<DepthArg>,
     a_command: Option<CommandArg>,
     b_command: Option<CommandArg>,
+    b_frames: Option<BFrames>,
 ) -> Result<Vec<BranchSpec>> {
-    let untouched = b_checkpoint.is_none() && b_depth.is_none() && a_command.is_none() && b_command.is_none();
+    let frames_differ = b_frames.is_some_and(|f| f != BFrames::Imagined);
+    let untouched = b_checkpoint.is_none() && b_depth.is_none() && a_command.is_none() && b_command.is_none() && !frames_differ;
     // Default comparison: depth (paper) vs no depth.
     let (a_depth, b_depth) = if untouched { (DepthArg::Paper, DepthArg::Off) } else { (model.depth, b_depth.unwrap_or(model.depth)) };
     let a_ckpt = model.checkpoint(a_depth != DepthArg::Off)?;
@@ -84,15 +111,31 @@ fn branches(
         names.0.push(n(a_command));
         names.1.push(n(b_command));
     }
+    if let Some(f) = b_frames.filter(|_| frames_differ) {
+        names.0.push("frames_imagined".into());
+        names.1.push(if f == BFrames::Blank { "frames_blank" } else { "frames_ground_truth" }.into());
+    }
     let (mut a, mut b) = (names.0.join("+"), names.1.join("+"));
     if a.is_empty() {
-        bail!("compare: branch B is identical to branch A; give --b-checkpoint, --b-depth or a --a-/--b-command that differs");
+        bail!("compare: branch B is identical to branch A; give --b-checkpoint, --b-depth, --b-frames ground-truth|blank or a --a-/--b-command that differs");
     }
     if a == b {
         (a, b) = (format!("a_{a}"), format!("b_{b}"));
     }
     Ok(vec![
-        BranchSpec { root: a, checkpoint: a_ckpt, depth: a_depth.mode(), command: a_command.map(CommandArg::command) },
-        BranchSpec { root: b, checkpoint: b_ckpt, depth: b_depth.mode(), command: b_command.map(CommandArg::command) },
+        BranchSpec {
+            root: a,
+            checkpoint: a_ckpt,
+            depth: a_depth.mode(),
+            command: a_command.map(CommandArg::command),
+            frames: FrameSource::Imagined,
+        },
+        BranchSpec {
+            root: b,
+            checkpoint: b_ckpt,
+            depth: b_depth.mode(),
+            command: b_command.map(CommandArg::command),
+            frames: FrameSource::Imagined,
+        },
     ])
 }

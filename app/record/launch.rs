@@ -1,6 +1,6 @@
 //! From the CLI's model arguments to a recording session (demo, record, step, compare).
 
-use super::session::{self, BranchSpec, Pace, SessionSpec};
+use super::session::{self, BranchSpec, FrameSource, Pace, SessionSpec};
 use crate::cli::{DepthArg, ModelArgs, SessionArgs};
 use anyhow::Result;
 use std::path::PathBuf;
@@ -23,6 +23,7 @@ pub fn single_branch(model: &ModelArgs) -> Result<Vec<BranchSpec>> {
         checkpoint: model.checkpoint(model.depth != DepthArg::Off)?,
         depth: model.depth.mode(),
         command: None,
+        frames: FrameSource::Imagined,
     }])
 }
 

@@ -19,4 +19,4 @@ pub mod session;
 pub mod signals;
 pub mod sinks;
 
-pub use session::{BranchSpec, Pace};
+pub use session::{BranchSpec, FrameSource, Pace};

@@ -13,7 +13,8 @@ use std::sync::Arc;
 use uniworld_model::depth::DepthMode;
 use uniworld_model::pipeline::codec::{DecodeContext, FrameCodec, TokenizerChoice};
 use uniworld_model::pipeline::load::{self, FrameDecodeChoice, Provenance};
-use uniworld_model::pipeline::prepare::{prepare_with, Prepared};
+use uniworld_model::pipeline::prepare::{ground_truth_slot_codes, prepare_with, Prepared};
+pub use uniworld_model::pipeline::runner::FrameSource;
 use uniworld_model::pipeline::runner::{Runner, StepRecord};
 use uniworld_model::vla::prompts::Prompts;
 use uniworld_model::vla::rollout::{FrameDecode, RolloutOptions};
@@ -38,6 +39,8 @@ pub struct BranchSpec {
     pub depth: Option<DepthMode>,
     /// Overrides the scene's driving command in the ego feature.
     pub command: Option<Command>,
+    /// What fills the frame slots after the current frame (`compare --b-frames`).
+    pub frames: FrameSource,
 }
 
 pub struct SessionSpec {
@@ -102,6 +105,8 @@ struct Branch {
     depth: DepthMode,
     frame_decode: FrameDecode,
     prepared: Prepared,
+    /// The ground-truth slot codes fed instead of the imagined frames (FrameSource::GroundTruth).
+    given_slots: Option<Vec<Vec<u32>>>,
 }
 
 impl Branch {
@@ -126,6 +131,7 @@ impl Branch {
             ),
             (p("depth_mode"), depth_note(self.depth)),
             (p("frame_codes"), self.frame_decode.describe()),
+            (p("frame_source"), self.spec.frames.describe().into()),
             (p("driving_command"), command),
             (p("prompt_ids"), self.prepared.prompts.clone()),
             (p("scheme"), {
@@ -201,7 +207,11 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
             None => base,
         };
         let frame_decode = load::frame_decode(spec.frame_decode, b.checkpoint.as_deref())?;
-        branches.push(Branch { spec: b.clone(), model, prov, depth, frame_decode, prepared });
+        let given_slots = match b.frames {
+            FrameSource::Imagined | FrameSource::Blank => None,
+            FrameSource::GroundTruth => Some(ground_truth_slot_codes(&spec.scene, &model.config, &mut codec, &prepared)?),
+        };
+        branches.push(Branch { spec: b.clone(), model, prov, depth, frame_decode, prepared, given_slots });
     }
     let roots: Vec<String> = branches.iter().map(|b| b.spec.root.clone()).collect();
     let result = (|| -> Result<(SessionResult, Option<rerun::RecordingStream>)> {
@@ -319,8 +329,17 @@ fn step_loop(
     let mut runners: Vec<Runner> = Vec::with_capacity(branches.len());
     for (i, b) in branches.iter().enumerate() {
         let start = clock.elapsed().as_secs_f64();
-        let opts = RolloutOptions { capture_attention: true, frame_decode: b.frame_decode, ..Default::default() };
-        runners.push(Runner::start(&b.model, &b.prepared, b.depth, opts)?);
+        let opts = RolloutOptions {
+            capture_attention: true,
+            frame_decode: b.frame_decode,
+            hide_imagined_frames: b.spec.frames == FrameSource::Blank,
+            ..Default::default()
+        };
+        let runner = Runner::start(&b.model, &b.prepared, b.depth, opts)?;
+        runners.push(match &b.given_slots {
+            Some(slots) => runner.feeding(slots.clone()),
+            None => runner,
+        });
         send(RecordMsg::Phases {
             branch: i,
             phases: vec![("prefill + frame pass 1".into(), start), ("idle".into(), clock.elapsed().as_secs_f64())],

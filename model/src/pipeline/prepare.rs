@@ -135,6 +135,17 @@ pub fn prepare_with(scene: &Scene, cfg: &Config, prompts: &Prompts, codec: &mut 
     })
 }
 
+/// The ground-truth codes of the frame slots after the first (slot k holds the frame at its
+/// step's input time), tokenised with the context pair of that input's second (spec §3.1,
+/// scheme E: pair floor(k/2)) — what training teacher-forces and `--b-frames ground-truth`
+/// feeds.
+pub fn ground_truth_slot_codes(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, prep: &Prepared) -> Result<Vec<Vec<u32>>> {
+    let rgb: Vec<image::RgbImage> = prep.dynamic_frames.iter().map(|f| f.rgb.clone()).collect();
+    let plan = cfg.plan();
+    let frames: Vec<(u32, usize)> = plan.iter().skip(1).map(|p| (p.input, (p.input / 10) as usize)).collect();
+    codec.future_codes(scene, &rgb, cfg, &frames)
+}
+
 /// Starts the rollout: prefix embeddings, depth fused in as `depth` says, then the prefill.
 pub fn start_rollout<'m>(model: &'m UniWorldVla, prep: &Prepared, depth: DepthMode, opts: RolloutOptions) -> Result<Rollout<'m>> {
     let embeds = model.prefix_embeddings(&prep.sequence, &prep.ids, &prep.ego)?;

@@ -48,13 +48,44 @@ pub struct Runner<'m> {
     prev_codes: Vec<u32>,
     /// Every action query's waypoint (batch row 0), in order of prediction.
     queries: Vec<[f32; 3]>,
+    /// Codes fed into frame slots 1.. instead of the imagined frames (teacher forcing).
+    given_slots: Option<Vec<Vec<u32>>>,
+}
+
+/// What fills the frame slots after the current frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FrameSource {
+    /// The frames the model imagines (the rollout as it is).
+    #[default]
+    Imagined,
+    /// The ground-truth frames, tokenised: teacher-forced, so the plan sees the real future.
+    GroundTruth,
+    /// Imagined as usual, but hidden from the action queries (`RolloutOptions::hide_imagined_frames`).
+    Blank,
+}
+
+impl FrameSource {
+    pub fn describe(self) -> &'static str {
+        match self {
+            FrameSource::Imagined => "imagined: each frame slot holds the frame the model predicted",
+            FrameSource::GroundTruth => "ground truth: each frame slot holds the tokenised ground-truth frame (teacher-forced)",
+            FrameSource::Blank => "blank: the action queries do not see the imagined frame slots (the frames are still imagined and shown)",
+        }
+    }
 }
 
 impl<'m> Runner<'m> {
     /// The prefill over `prepared` with depth fused in as `depth` says.
     pub fn start(model: &'m UniWorldVla, prepared: &'m Prepared, depth: DepthMode, opts: RolloutOptions) -> Result<Self> {
         let roll = start_rollout(model, prepared, depth, opts)?;
-        Ok(Self { model, prepared, roll, prev_codes: prepared.history.current_dynamic.clone(), queries: Vec::new() })
+        Ok(Self { model, prepared, roll, prev_codes: prepared.history.current_dynamic.clone(), queries: Vec::new(), given_slots: None })
+    }
+
+    /// Feeds these codes into frame slots 1.. (one per step but the last) instead of the
+    /// imagined frames: `ground_truth_slot_codes` for `FrameSource::GroundTruth`.
+    pub fn feeding(mut self, slots: Vec<Vec<u32>>) -> Self {
+        self.given_slots = Some(slots);
+        self
     }
 
     pub fn is_done(&self) -> bool {
@@ -68,8 +99,10 @@ impl<'m> Runner<'m> {
 
     /// The next frame-action pair and its frame's codes.
     pub fn step(&mut self) -> Result<Step> {
-        let out = self.roll.step()?;
         let tokens = self.model.config.tokens();
+        let given =
+            self.given_slots.as_ref().and_then(|g| g.get(self.roll.steps_done())).map(|codes| vec![tokens.dynamic_frame_ids(codes)]);
+        let out = self.roll.step_feeding(given.as_deref())?;
         let ids = &out.frame_ids[0];
         // `<|sod|> codes <|eod|>`
         let codes: Vec<u32> = ids[1..ids.len() - 1].iter().map(|&id| tokens.dynamic_code(id)).collect();

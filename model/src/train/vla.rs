@@ -36,7 +36,7 @@ pub fn build_example(scene: &Scene, cfg: &Config, codec: &mut FrameCodec, depth:
     let second = |input: u32| (input / 10) as usize;
     let future = codec.future_codes(scene, &rgb, cfg, &plan.iter().map(|p| (p.frame, second(p.input))).collect::<Vec<_>>())?;
     let mut slots = vec![prep.history.current_dynamic.clone()];
-    slots.extend(codec.future_codes(scene, &rgb, cfg, &plan[1..].iter().map(|p| (p.input, second(p.input))).collect::<Vec<_>>())?);
+    slots.extend(crate::pipeline::prepare::ground_truth_slot_codes(scene, cfg, codec, &prep)?);
     let seq = build_sequence(cfg, &prep.history, &slots)?;
     let target = build_sequence(cfg, &prep.history, &future).context("the target sequence")?;
     let frame_slot_rows: Vec<bool> = {

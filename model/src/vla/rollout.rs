@@ -25,11 +25,22 @@ pub struct RolloutOptions {
     /// Frame passes compute the lm_head over the whole vocabulary, as upstream does, instead
     /// of over the image codes the decoding reads (for benchmarking; a trace always does).
     pub full_logits: bool,
+    /// The action queries do not see the imagined frame slots (slots after the prefix): the
+    /// counterfactual of `compare --b-frames blank`. Frames are still imagined and decoded.
+    pub hide_imagined_frames: bool,
 }
 
 impl Default for RolloutOptions {
     fn default() -> Self {
-        Self { capture_attention: false, trace: false, no_cache: false, top_k: 5, frame_decode: FrameDecode::Argmax, full_logits: false }
+        Self {
+            capture_attention: false,
+            trace: false,
+            no_cache: false,
+            top_k: 5,
+            frame_decode: FrameDecode::Argmax,
+            full_logits: false,
+            hide_imagined_frames: false,
+        }
     }
 }
 
@@ -121,6 +132,9 @@ pub struct StepOutput {
     pub kv_len: usize,
     /// Per layer, the action query's attention over all keys (batch row 0).
     pub attention: Option<Vec<Vec<f32>>>,
+    /// The ids fed into the next frame slot (the predicted frame unless the caller gave
+    /// another); None after the last step.
+    pub fed_frame_ids: Option<Vec<Vec<u32>>>,
 }
 
 pub struct Rollout<'m> {
@@ -147,6 +161,8 @@ pub struct Rollout<'m> {
     queries: Tensor,
     /// Per batch row, the 30 ids the pending frame pass ran over (`<|sod|>` 28 `<|eod|>`).
     frame_input: Vec<Vec<u32>>,
+    /// Key ranges of the imagined frame slots (the slots after the prefix).
+    imagined_slots: Vec<std::ops::Range<usize>>,
 }
 
 impl<'m> Rollout<'m> {
@@ -174,6 +190,15 @@ impl<'m> Rollout<'m> {
         if ids.dim(1)? < prefix_len || ids.dim(0)? != embeds.dim(0)? {
             candle_core::bail!("prefill ids are {:?}, expected ({}, >= {prefix_len})", ids.dims(), embeds.dim(0)?);
         }
+        if opts.hide_imagined_frames && opts.no_cache {
+            candle_core::bail!("hiding the imagined frames needs the KV cache (no_cache is for parity checks)");
+        }
+        let imagined_slots = seq
+            .segments
+            .iter()
+            .filter(|s| s.kind == super::sequence::SegmentKind::FrameSlot && s.start >= prefix_len)
+            .map(|s| s.start..s.end())
+            .collect();
         let frame_input = ids.narrow(1, prefix_len - 30, 30)?.to_dtype(DType::U32)?.to_vec2::<u32>()?;
         let device = model.device();
         let full_mask = AllowedMask::build(&seq.segments, MaskVariant::Inference { prefix_len });
@@ -205,6 +230,7 @@ impl<'m> Rollout<'m> {
             queries_done: 0,
             queries: model.action_query_embeddings(ego)?,
             frame_input,
+            imagined_slots,
         })
     }
 
@@ -229,12 +255,29 @@ impl<'m> Rollout<'m> {
         self.plan.get(self.steps_done).map(|p| p.frame)
     }
 
-    /// One incremental pass over `embeds` (B, n, H): all-zero mask over cache + new tokens.
+    /// The additive mask (n, past + n) that hides the imagined frame slots from `n` new tokens.
+    fn hiding_imagined(&self, n: usize) -> Result<Tensor> {
+        let past = self.cache.len();
+        let mut m = vec![0f32; n * (past + n)];
+        for r in self.imagined_slots.iter().filter(|r| r.start < past) {
+            for row in 0..n {
+                m[row * (past + n) + r.start..row * (past + n) + r.end.min(past)].fill(f32::NEG_INFINITY);
+            }
+        }
+        Tensor::from_vec(m, (n, past + n), self.model.device())
+    }
+
+    /// One incremental pass over `embeds` (B, n, H): all-zero mask over cache + new tokens, or
+    /// `mask` (n, past + n).
     fn pass(&mut self, embeds: &Tensor, capture: Capture) -> Result<(Tensor, Vec<Tensor>)> {
+        self.pass_masked(embeds, None, capture)
+    }
+
+    fn pass_masked(&mut self, embeds: &Tensor, mask: Option<&Tensor>, capture: Capture) -> Result<(Tensor, Vec<Tensor>)> {
         let n = embeds.dim(1)?;
         match &self.all_embeds {
             None => {
-                let out = self.model.forward(embeds, None, Some(&mut self.cache), capture)?;
+                let out = self.model.forward(embeds, mask, Some(&mut self.cache), capture)?;
                 Ok((out.hidden, out.attention))
             }
             Some(prev) => {
@@ -258,6 +301,13 @@ impl<'m> Rollout<'m> {
 
     /// The next frame-action step.
     pub fn step(&mut self) -> Result<StepOutput> {
+        self.step_feeding(None)
+    }
+
+    /// The next step, feeding `next_frame` (per batch row the 30 ids `<|sod|> codes <|eod|>`)
+    /// into the following frame slot instead of the frame the step predicted — e.g. the
+    /// ground-truth frame, teacher-forced (`compare --b-frames ground-truth`).
+    pub fn step_feeding(&mut self, next_frame: Option<&[Vec<u32>]>) -> Result<StepOutput> {
         let model = self.model;
         let k = self.steps_done;
         let Some(plan) = self.plan.get(k).cloned() else { candle_core::bail!("rollout already finished after {k} frame-action steps") };
@@ -274,7 +324,8 @@ impl<'m> Rollout<'m> {
         let act = model.action_pass_embeddings(first, n, &self.queries)?;
         let rows: Vec<usize> = (1..=n).collect();
         let capture = if self.opts.capture_attention { Capture::Rows(&rows) } else { Capture::None };
-        let (hidden, attention) = self.pass(&act, capture)?;
+        let hide = if self.opts.hide_imagined_frames { Some(self.hiding_imagined(act.dim(1)?)?) } else { None };
+        let (hidden, attention) = self.pass_masked(&act, hide.as_ref(), capture)?;
         let q_hidden = hidden.narrow(1, 1, n)?;
         let wp = match &self.prior {
             Some(p) => (model.waypoints(&q_hidden)? + p.narrow(1, first, n)?)?,
@@ -297,9 +348,22 @@ impl<'m> Rollout<'m> {
         self.queries_done += n;
 
         // Frame pass for the next step (not after the last action).
+        let mut fed_frame_ids = None;
         if self.steps_done < self.plan.len() {
+            let fed = match next_frame {
+                Some(f) if f.len() == frame_ids.len() && f.iter().zip(&frame_ids).all(|(a, b)| a.len() == b.len()) => f.to_vec(),
+                Some(f) => candle_core::bail!(
+                    "step {}: the frame to feed has {} rows of {:?} ids, expected {} of {}",
+                    k + 1,
+                    f.len(),
+                    f.first().map(|r| r.len()),
+                    frame_ids.len(),
+                    frame_ids.first().map_or(0, |r| r.len())
+                ),
+                None => frame_ids.clone(),
+            };
             let start = Instant::now();
-            let ids = Tensor::new(frame_ids.clone(), model.device())?;
+            let ids = Tensor::new(fed.clone(), model.device())?;
             let embeds = model.embed(&ids)?;
             let (hidden, _) = self.pass(&embeds, Capture::None)?;
             let logits = frame_logits(model, &hidden, self.opts.trace || self.opts.full_logits)?;
@@ -308,7 +372,8 @@ impl<'m> Rollout<'m> {
                 self.traces.push(PassTrace { kind: PassKind::Frame, embeds, hidden, logits: logits.clone() });
             }
             self.pending = Some(logits);
-            self.frame_input.clone_from(&frame_ids);
+            self.frame_input.clone_from(&fed);
+            fed_frame_ids = Some(fed);
         }
         Ok(StepOutput {
             step: k + 1,
@@ -323,6 +388,7 @@ impl<'m> Rollout<'m> {
             action_pass,
             kv_len: self.kv_len(),
             attention,
+            fed_frame_ids,
         })
     }
 }

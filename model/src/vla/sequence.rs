@@ -138,11 +138,7 @@ impl<'a> SequenceBuilder<'a> {
     }
 
     fn dynamic_frame(&self, codes: &[u32]) -> Vec<u32> {
-        let t = &self.tokens;
-        std::iter::once(t.special(Special::Sod))
-            .chain(codes.iter().map(|&c| t.dynamic_id(c)))
-            .chain(std::iter::once(t.special(Special::Eod)))
-            .collect()
+        self.tokens.dynamic_frame_ids(codes)
     }
 
     fn context_frame(&self, codes: &[u32]) -> Vec<u32> {

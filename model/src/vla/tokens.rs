@@ -74,6 +74,13 @@ impl TokenSpace {
     pub fn dynamic_id(&self, code: u32) -> u32 {
         code + self.vocab.codebook_size + self.tokenizer_len()
     }
+    /// A dynamic frame's ids: `<|sod|>`, its codes, `<|eod|>`.
+    pub fn dynamic_frame_ids(&self, codes: &[u32]) -> Vec<u32> {
+        std::iter::once(self.special(Special::Sod))
+            .chain(codes.iter().map(|&c| self.dynamic_id(c)))
+            .chain(std::iter::once(self.special(Special::Eod)))
+            .collect()
+    }
     /// Id -> contextual code, as `detokenize` does (clamped).
     pub fn context_code(&self, id: u32) -> u32 {
         (id as i64 - self.tokenizer_len() as i64).clamp(0, self.vocab.codebook_size as i64 - 1) as u32
