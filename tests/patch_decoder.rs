@@ -82,8 +82,11 @@ fn a_recording_decodes_with_the_decoder_file_it_names_and_a_wrong_file_is_refuse
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let tokenizer = property(&rrd, "tokenizer");
+    // By its file name (the SHA-256 identifies it), not this machine's absolute path.
     assert!(
-        tokenizer.contains("trained conditional decoder") && tokenizer.contains(&dec.display().to_string()),
+        tokenizer.contains("trained conditional decoder")
+            && tokenizer.contains("from pd.safetensors")
+            && !tokenizer.contains(&dir.path().display().to_string()),
         "the recording names the decoder file: {tokenizer}"
     );
     // A VLA checkpoint is not a patch decoder: refused, the file and a missing key named.
