@@ -10,7 +10,7 @@ use rerun::RecordingStream;
 use std::collections::BTreeMap;
 use uniworld_model::world::geometry::Pose2;
 use uniworld_model::world::scene::SceneMeta;
-use uniworld_model::world::traffic::{ego_dims, AgentKind, CURRENT};
+use uniworld_model::world::traffic::{ego_dims, CURRENT};
 
 /// Side of the ego-centred square (m): about NAVSIM's 64 m x 64 m.
 pub const EGO_VIEW_M: f64 = 64.0;
@@ -116,12 +116,7 @@ pub fn log_ego_view(rec: &RecordingStream, root: &str, meta: &SceneMeta) -> Resu
         .filter(|p| p.kind.is_drivable_area())
         .map(|p| p.points.iter().chain(p.points.first()).copied().collect())
         .collect();
-    let mut kinds: Vec<AgentKind> = Vec::new();
-    for a in &meta.agents {
-        if !kinds.contains(&a.kind) {
-            kinds.push(a.kind);
-        }
-    }
+    let kinds = meta.agent_kinds();
     for i in 0..meta.frame_times.len() {
         set_sim_time(rec, meta.frame_times[i]);
         let ego = meta.ego_states[i].pose();

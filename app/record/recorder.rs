@@ -185,12 +185,7 @@ fn log_setup(rec: &RecordingStream, s: &Setup) -> Result<()> {
     let gt: Vec<[f32; 2]> = meta.waypoints.iter().map(|w| bev(w.x, w.y)).collect();
     rec.log_static(at(root, "bev/waypoints/ground_truth"), &rerun::Points2D::new(gt).with_colors([GT_COLOR]).with_radii([0.5]))?;
     // Agents and ego over time (10 Hz, t-1.9 .. t+4.0).
-    let mut kinds: Vec<AgentKind> = Vec::new();
-    for a in &meta.agents {
-        if !kinds.contains(&a.kind) {
-            kinds.push(a.kind);
-        }
-    }
+    let kinds = meta.agent_kinds();
     for i in 0..meta.frame_times.len() {
         set_sim_time(rec, meta.frame_times[i]);
         // One entity per kind present (toggleable); states where an agent is not observed are

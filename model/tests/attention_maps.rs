@@ -1,7 +1,7 @@
 //! The heatmaps of where the action query looks are the model's own probabilities: over a real
 //! rollout, each image block's map plus its two delimiters is that block's attention, and the
 //! blocks of a group add up to the group's share the recording plots — not a re-normalised
-//! picture.
+//! picture — and the captured attention is bit-identical from run to run.
 
 use uniworld_model::depth::common::DepthMode;
 use uniworld_model::pipeline::codec::{DecodeContext, FrameCodec, TokenizerChoice};
@@ -11,8 +11,9 @@ use uniworld_model::vla::config::Config;
 use uniworld_model::vla::rollout::RolloutOptions;
 use uniworld_model::vla::sequence::SegmentKind;
 
-#[test]
-fn heatmaps_sum_to_the_attention_shares_they_show() {
+/// An 8-step rollout of the small preset (random weights) with the attention captured: the
+/// prepared inputs and every step's record.
+fn captured_rollout() -> (uniworld_model::pipeline::prepare::Prepared, Vec<uniworld_model::pipeline::runner::StepRecord>) {
     let cfg = Config::small();
     let (model, _) = load::load(&cfg, None, 7, candle_core::DType::F32).unwrap();
     let scene = uniworld_model::world::generate(3);
@@ -20,11 +21,31 @@ fn heatmaps_sum_to_the_attention_shares_they_show() {
     let prepared = prepare(&scene, &cfg, &mut codec, DepthMode::Off).unwrap();
     let opts = RolloutOptions { capture_attention: true, ..Default::default() };
     let mut runner = Runner::start(&model, &prepared, DepthMode::Off, opts).unwrap();
+    let mut records = Vec::new();
+    while !runner.is_done() {
+        records.push(runner.step_record(&scene, &mut codec).unwrap());
+    }
+    (prepared, records)
+}
+
+#[test]
+fn captured_attention_is_the_same_from_run_to_run() {
+    let ((_, a), (_, b)) = (captured_rollout(), captured_rollout());
+    for (step, (x, y)) in a.iter().zip(&b).enumerate() {
+        let bits = |r: &uniworld_model::pipeline::runner::StepRecord| {
+            r.out.attention.as_ref().unwrap().iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(x), bits(y), "step {}", step + 1);
+    }
+}
+
+#[test]
+fn heatmaps_sum_to_the_attention_shares_they_show() {
+    let (prepared, records) = captured_rollout();
     let segments = &prepared.sequence.segments;
     let prefix_len = prepared.sequence.prefix_len();
     let mut steps = 0;
-    while !runner.is_done() {
-        let r = runner.step_record(&scene, &mut codec).unwrap();
+    for r in &records {
         let rows = r.out.attention.as_ref().expect("attention captured");
         let avg = |p: usize| rows.iter().map(|row| row.get(p).copied().unwrap_or(0.0)).sum::<f32>() / rows.len() as f32;
         assert!(!r.image_attention.is_empty());

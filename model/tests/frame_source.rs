@@ -4,18 +4,26 @@
 use uniworld_model::depth::common::DepthMode;
 use uniworld_model::pipeline::codec::{DecodeContext, FrameCodec, TokenizerChoice};
 use uniworld_model::pipeline::load;
-use uniworld_model::pipeline::prepare::{ground_truth_slot_codes, prepare};
+use uniworld_model::pipeline::prepare::{ground_truth_slot_codes, prepare, Prepared};
 use uniworld_model::pipeline::runner::Runner;
 use uniworld_model::vla::config::Config;
+use uniworld_model::vla::model::UniWorldVla;
 use uniworld_model::vla::rollout::RolloutOptions;
+use uniworld_model::world::Scene;
 
-#[test]
-fn ground_truth_frames_are_what_the_slots_get() {
+/// The shipped no-depth model, seed 11's scene, its codec and prepared inputs.
+fn setup() -> (Config, UniWorldVla, Scene, FrameCodec, Prepared) {
     let cfg = Config::small();
     let (model, _) = load::load(&cfg, Some(&load::checkpoints_dir().join(load::SHIPPED_NO_DEPTH)), 0, candle_core::DType::F32).unwrap();
     let scene = uniworld_model::world::generate(11);
     let mut codec = FrameCodec::load(&TokenizerChoice::Placeholder, &cfg, 0, DecodeContext::Causal).unwrap();
     let prepared = prepare(&scene, &cfg, &mut codec, DepthMode::Off).unwrap();
+    (cfg, model, scene, codec, prepared)
+}
+
+#[test]
+fn ground_truth_frames_are_what_the_slots_get() {
+    let (cfg, model, scene, mut codec, prepared) = setup();
     let gt = ground_truth_slot_codes(&scene, &cfg, &mut codec, &prepared).unwrap();
     assert_eq!(gt.len(), cfg.plan().len() - 1, "one slot per step but the last");
     let tokens = cfg.tokens();
@@ -51,11 +59,7 @@ fn ground_truth_frames_are_what_the_slots_get() {
 
 #[test]
 fn hidden_imagined_frames_get_no_attention_from_the_action_queries() {
-    let cfg = Config::small();
-    let (model, _) = load::load(&cfg, Some(&load::checkpoints_dir().join(load::SHIPPED_NO_DEPTH)), 0, candle_core::DType::F32).unwrap();
-    let scene = uniworld_model::world::generate(11);
-    let mut codec = FrameCodec::load(&TokenizerChoice::Placeholder, &cfg, 0, DecodeContext::Causal).unwrap();
-    let prepared = prepare(&scene, &cfg, &mut codec, DepthMode::Off).unwrap();
+    let (_, model, _, _, prepared) = setup();
     let prefix_len = prepared.sequence.prefix_len();
     let imagined: Vec<std::ops::Range<usize>> = prepared
         .sequence

@@ -117,6 +117,16 @@ pub struct SceneMeta {
 }
 
 impl SceneMeta {
+    /// The agent kinds present, in order of first appearance.
+    pub fn agent_kinds(&self) -> Vec<super::traffic::AgentKind> {
+        let mut kinds = Vec::new();
+        for a in &self.agents {
+            if !kinds.contains(&a.kind) {
+                kinds.push(a.kind);
+            }
+        }
+        kinds
+    }
     pub fn current_ego(&self) -> &EgoState {
         &self.ego_states[self.current_frame]
     }
