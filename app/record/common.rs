@@ -35,7 +35,11 @@ pub fn jpeg(img: &RgbImage) -> Result<Vec<u8>> {
     Ok(buf)
 }
 
-pub fn png(img: &RgbImage) -> Result<Vec<u8>> {
+pub fn png<P>(img: &image::ImageBuffer<P, Vec<P::Subpixel>>) -> Result<Vec<u8>>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
     let mut buf = std::io::Cursor::new(Vec::new());
     img.write_to(&mut buf, image::ImageFormat::Png)?;
     Ok(buf.into_inner())

@@ -5,7 +5,7 @@
 //! tensors (`attention/where/*`) and the whole (layer x key) attention row of the query
 //! (`attention/action_query/layers`).
 
-use super::common::at;
+use super::common::{at, png};
 use anyhow::Result;
 use image::RgbaImage;
 use rerun::RecordingStream;
@@ -22,12 +22,6 @@ fn overlay(m: &ImageAttention) -> RgbaImage {
         let (r, g) = ((255.0 * (v * 2.0).min(1.0)) as u8, (255.0 * (v * 2.0 - 1.0).max(0.0)) as u8);
         image::Rgba([r, g, 30, (190.0 * v) as u8])
     })
-}
-
-fn png(img: &RgbaImage) -> Result<Vec<u8>> {
-    let mut buf = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut buf, image::ImageFormat::Png)?;
-    Ok(buf.into_inner())
 }
 
 /// Logs `m` as an overlay at `path` over an image of `size` (w, h), and its probabilities as a

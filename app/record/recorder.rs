@@ -432,8 +432,8 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
             RecordMsg::Step { branch, record } => {
                 let st = branches.get_mut(branch).ok_or_else(|| anyhow::anyhow!("step for branch {branch} before its setup"))?;
                 log_step(rec, &record, st)?;
-                st.last_predicted = Some(record.predicted.clone());
                 st.last_step = record.out.step;
+                st.last_predicted = Some(record.predicted);
                 steps += 1;
             }
             RecordMsg::Divergence(d) => log_divergence(rec, &d)?,
