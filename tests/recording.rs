@@ -21,6 +21,8 @@ struct Entity {
     components: BTreeSet<String>,
     /// (width, height) of every encoded image logged there (decoded from the JPEG/PNG bytes).
     image_sizes: BTreeSet<(u32, u32)>,
+    /// (dimension names, shape) of every tensor logged there.
+    tensor_shapes: BTreeSet<(Vec<String>, Vec<u64>)>,
 }
 
 fn read_back(path: &Path) -> BTreeMap<String, Entity> {
@@ -42,6 +44,12 @@ fn read_back(path: &Path) -> BTreeMap<String, Entity> {
                 for b in blobs.iter() {
                     let img = image::load_from_memory(&b.0 .0[..]).expect("logged image decodes");
                     e.image_sizes.insert((img.width(), img.height()));
+                }
+            }
+            for tensors in chunk.iter_component::<rerun::components::TensorData>("Tensor:data".into()) {
+                for t in tensors.iter() {
+                    let names = t.0.names.iter().flatten().map(|n| n.to_string()).collect();
+                    e.tensor_shapes.insert((names, t.0.shape.to_vec()));
                 }
             }
         }
@@ -81,12 +89,17 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
         "/attention/mask/legend",
         "/camera/context/image/attention",
         "/camera/dynamic/image/attention",
-        "/attention/imagined_frame",
-        "/attention/imagined_frame/attention",
-        "/attention/where/latest_context_frame",
-        "/attention/where/current_frame",
-        "/attention/where/latest_imagined_frame",
-        "/attention/action_query/layers",
+        "/camera/context/image/frame_pass_attention",
+        "/attention/slot_frame",
+        "/attention/slot_frame/action_query",
+        "/attention/slot_frame/frame_pass",
+        "/attention/where/action_query/context_frame",
+        "/attention/where/action_query/current_frame",
+        "/attention/where/action_query/slot_frame",
+        "/attention/where/frame_pass/context_frame",
+        "/attention/where/frame_pass/slot_frame",
+        "/attention/action_query/heads",
+        "/attention/frame_pass/layers",
         "/attention/mask_detail",
         "/attention/mask_detail/labels",
         "/attention/mask_detail/legend",
@@ -117,6 +130,19 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
     ] {
         assert!(e.contains_key(path), "missing entity {path}; have {:?}", e.keys().collect::<Vec<_>>());
     }
+    // The queries' attention: the small preset's 4 layers (x 4 heads) over the keys each saw.
+    for (p, dims, lead) in [
+        ("/attention/action_query/heads", &["layer", "head", "key"][..], &[4u64, 4][..]),
+        ("/attention/frame_pass/layers", &["layer", "key"][..], &[4u64][..]),
+    ] {
+        assert_eq!(e[p].steps, (1..=8).collect(), "{p}: one tensor per step");
+        assert_eq!(e[p].tensor_shapes.len(), 8, "{p}: the keys grow step by step");
+        for (names, shape) in &e[p].tensor_shapes {
+            assert_eq!(names, dims, "{p}");
+            assert!(shape.len() == dims.len() && shape[..lead.len()] == *lead && shape[lead.len()] > 1000, "{p}: {shape:?}");
+        }
+    }
+    assert!(on_disk <= 2048.0, "the demo recording is {on_disk:.0} KiB, over its 2 MiB budget");
     let steps: Vec<i64> = e["/prediction/frame"].steps.iter().copied().collect();
     assert_eq!(steps, (1..=8).collect::<Vec<_>>(), "one predicted frame per step 1..8");
     assert_eq!(e["/bev/waypoints/predicted"].steps.len(), 8);

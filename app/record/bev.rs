@@ -76,6 +76,19 @@ fn inside(p: &[f32; 2]) -> bool {
     p[0].abs() <= half() && p[1].abs() <= half()
 }
 
+/// How far a simplified map line may stray from the original (m): a tenth of a pixel of the
+/// 64 m view at 1600x1000.
+const SIMPLIFY_M: f64 = 0.01;
+
+/// `line` with the points it does not need at the view's scale dropped (Ramer–Douglas–Peucker):
+/// map lines are sampled densely along straight stretches, and the view redraws them at every
+/// frame time.
+fn simplified(line: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
+    use geo::Simplify;
+    let ls: geo::LineString<f64> = line.into_iter().map(|p| geo::coord! { x: p[0], y: p[1] }).collect();
+    ls.simplify(SIMPLIFY_M).0.into_iter().map(|c| [c.x, c.y]).collect()
+}
+
 fn box_outline(center: &Pose2, length: f64, width: f64) -> Vec<[f64; 2]> {
     let c = center.box_corners(0.0, length, width);
     c.iter().chain(std::iter::once(&c[0])).map(|p| [p.0, p.1]).collect()
@@ -114,8 +127,10 @@ pub fn log_ego_view(rec: &RecordingStream, root: &str, meta: &SceneMeta) -> Resu
         .polygons
         .iter()
         .filter(|p| p.kind.is_drivable_area())
-        .map(|p| p.points.iter().chain(p.points.first()).copied().collect())
+        .map(|p| simplified(p.points.iter().chain(p.points.first()).copied().collect()))
         .collect();
+    let lane_lines: Vec<Vec<[f64; 2]>> = meta.map.lane_lines.iter().map(|l| simplified(l.points.clone())).collect();
+    let route = simplified(meta.map.route_centerline.iter().map(|p| [p.x, p.y]).collect());
     let kinds = meta.agent_kinds();
     for i in 0..meta.frame_times.len() {
         set_sim_time(rec, meta.frame_times[i]);
@@ -124,9 +139,9 @@ pub fn log_ego_view(rec: &RecordingStream, root: &str, meta: &SceneMeta) -> Resu
             at(root, "bev_ego/map/drivable_area"),
             &rerun::LineStrips2D::new(strips(&ego, drivable.iter().cloned())).with_colors([[150, 150, 160]]),
         )?;
-        let lines = strips(&ego, meta.map.lane_lines.iter().map(|l| l.points.clone()));
+        let lines = strips(&ego, lane_lines.iter().cloned());
         rec.log(at(root, "bev_ego/map/lane_lines"), &rerun::LineStrips2D::new(lines).with_colors([[230, 230, 200]]).with_radii([0.08]))?;
-        let route = strips(&ego, std::iter::once(meta.map.route_centerline.iter().map(|p| [p.x, p.y]).collect()));
+        let route = strips(&ego, std::iter::once(route.clone()));
         rec.log(at(root, "bev_ego/map/route"), &rerun::LineStrips2D::new(route).with_colors([[90, 140, 220]]).with_radii([0.1]))?;
         for &kind in &kinds {
             let boxes = meta.agents.iter().filter(|a| a.kind == kind && a.states[i].valid).map(|a| {
@@ -217,6 +232,20 @@ mod tests {
         assert_eq!(clip(&inside, 1.0), vec![inside.to_vec()]);
         // A diagonal through the square from corner to corner.
         assert_eq!(clip(&[[-2.0, -2.0], [2.0, 2.0]], 1.0), vec![vec![[-1.0, -1.0], [1.0, 1.0]]]);
+    }
+
+    #[test]
+    fn simplified_lines_drop_straight_run_points_and_keep_corners() {
+        // A densely sampled L: 0..10 m along x, then 0..5 m up, every 10 cm, with 2 mm of wobble.
+        let mut line: Vec<[f64; 2]> = (0..=100).map(|i| [i as f64 * 0.1, if i % 2 == 0 { 0.002 } else { -0.002 }]).collect();
+        line.extend((1..=50).map(|i| [10.0, i as f64 * 0.1]));
+        let s = simplified(line.clone());
+        assert!(s.len() <= 4, "{} points left: {s:?}", s.len());
+        assert_eq!((s[0], *s.last().unwrap()), (line[0], *line.last().unwrap()), "ends kept");
+        assert!(s.iter().any(|p| (p[0] - 10.0).abs() < 0.11 && p[1].abs() < 0.11), "the corner is kept: {s:?}");
+        // A bend wider than the tolerance stays.
+        let bend = vec![[0.0, 0.0], [5.0, 0.05], [10.0, 0.0]];
+        assert_eq!(simplified(bend.clone()), bend);
     }
 
     #[test]

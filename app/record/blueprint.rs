@@ -9,12 +9,21 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
     use rerun::blueprint::{ContainerLike, Horizontal, Spatial2DView, Tabs, TextLogView, TimeSeriesView, Vertical};
     let name = |n: &str| if root.is_empty() { n.to_string() } else { format!("{root}: {n}") };
     let view = |n: &str, origin: &str| -> ContainerLike { Spatial2DView::new(name(n)).with_origin(at(root, origin)).into() };
+    // One picture with one of its overlays left out.
+    let without = |n: &str, origin: &str, hidden: &str| -> ContainerLike {
+        Spatial2DView::new(name(n))
+            .with_origin(at(root, origin))
+            .with_contents(["$origin/**".to_string(), format!("- $origin/{hidden}")])
+            .into()
+    };
+    let tensor =
+        |n: &str, origin: &str| -> ContainerLike { rerun::blueprint::TensorView::new(name(n)).with_origin(at(root, origin)).into() };
     ContainerLike::from(
         Vertical::new([
             ContainerLike::from(Horizontal::new([
                 Spatial2DView::new(name("camera history"))
                     .with_origin(at(root, "camera/context"))
-                    .with_contents(["$origin/**", "- $origin/image/attention"])
+                    .with_contents(["$origin/**", "- $origin/image/attention", "- $origin/image/frame_pass_attention"])
                     .into(),
                 Spatial2DView::new(name("predicted frame"))
                     .with_origin(at(root, "prediction/frame"))
@@ -26,15 +35,16 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
                 Horizontal::new([
                     view("BEV (ego-centred, 64 m)", "bev_ego"),
                     ContainerLike::from(Tabs::new([
-                        view("where the action query looks: the imagined frame it sees", "attention/imagined_frame"),
-                        view("where the action query looks: context frame t", "camera/context"),
+                        without("where the action query looks: the latest frame slot", "attention/slot_frame", "frame_pass"),
+                        without("where the action query looks: context frame t", "camera/context", "image/frame_pass_attention"),
                         Spatial2DView::new(name("where the action query looks: current frame t"))
                             .with_origin(at(root, "camera/dynamic"))
                             .with_contents(["$origin/image/**"])
                             .into(),
-                        rerun::blueprint::TensorView::new(name("action query attention (layer x key)"))
-                            .with_origin(at(root, "attention/action_query/layers"))
-                            .into(),
+                        without("where the predicted frame looks: the frame before it", "attention/slot_frame", "action_query"),
+                        without("where the predicted frame looks: context frame t", "camera/context", "image/attention"),
+                        tensor("action query attention (layer x head x key)", "attention/action_query/heads"),
+                        tensor("frame pass attention (layer x key)", "attention/frame_pass/layers"),
                         view("attention mask: generated part", "attention/mask_detail"),
                         view("attention mask: whole sequence", "attention/mask"),
                         view("BEV: whole map", "bev"),

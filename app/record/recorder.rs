@@ -9,7 +9,9 @@
 //! prediction/ground_truth   ground-truth frame at the same time
 //! prediction/codes          the predicted code grid; changed cells outlined
 //! attention/mask            the whole sequence's attention mask, segments labelled (static)
-//! attention/action_query/*  share of the action query's attention per segment group
+//! attention/action_query/*  share of the action query's attention per segment group; /heads its
+//!                           (layer x head x key) attention; attention/frame_pass/layers the frame pass's
+//! attention/slot_frame      the frame in the latest slot, under both queries' maps (heatmaps.rs)
 //! bev/map/*, bev/agents/<kind>, bev/ego, bev/waypoints/{ground_truth,predicted}
 //! timing/phase              phase lanes on the wall_time timeline (prefill, frame/action passes, decode)
 //! metrics/*, timing/*       per-step scalars; metrics/pdm/* the rollout's PDM sub-scores
@@ -252,8 +254,8 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
         &rerun::EncodedImage::from_file_contents(jpeg(&s.ground_truth)?).with_media_type(rerun::MediaType::JPEG),
     )?;
     let (rows, cols) = dynamic_grid;
-    log_uncertainty(rec, root, s, rows, cols)?;
-    super::heatmaps::log_attention_maps(rec, root, s, (scene.meta.camera.width, scene.meta.camera.height), branch.last_predicted.as_ref())?;
+    super::heatmaps::log_uncertainty(rec, root, s, dynamic_grid)?;
+    super::heatmaps::log_attention_maps(rec, root, s, (scene.meta.camera.width, scene.meta.camera.height), &branch.slot_frame)?;
     rec.log(
         at(root, "prediction/codes"),
         &rerun::EncodedImage::from_file_contents(png(&code_grid_image(&s.codes, &s.changed, rows, cols, 24))?)
@@ -313,37 +315,6 @@ fn log_step(rec: &RecordingStream, s: &StepRecord, branch: &mut BranchState) -> 
 /// Where the model was unsure of its predicted frame: 1 - top-1 probability of each code cell,
 /// one pixel per cell (blue sure … red unsure), scaled onto the predicted frame and laid over
 /// it half transparent (`prediction/frame/uncertainty`).
-fn log_uncertainty(rec: &RecordingStream, root: &str, s: &StepRecord, rows: usize, cols: usize) -> Result<()> {
-    let top = &s.out.logits.top_k;
-    if top.len() != rows * cols || cols == 0 {
-        return Ok(());
-    }
-    let ramp = |u: f32| -> [u8; 3] {
-        let lerp = |a: [u8; 3], b: [u8; 3], t: f32| [0, 1, 2].map(|i| (a[i] as f32 + (b[i] as f32 - a[i] as f32) * t) as u8);
-        if u < 0.5 {
-            lerp([20, 40, 120], [240, 200, 60], u * 2.0)
-        } else {
-            lerp([240, 200, 60], [220, 40, 30], (u - 0.5) * 2.0)
-        }
-    };
-    let img = RgbImage::from_fn(cols as u32, rows as u32, |x, y| {
-        let p1 = top[y as usize * cols + x as usize].first().map_or(0.0, |t| t.1);
-        image::Rgb(ramp((1.0 - p1).clamp(0.0, 1.0)))
-    });
-    let scale = s.predicted.width() as f32 / cols as f32;
-    rec.log_static(at(root, "prediction/frame/uncertainty"), &rerun::Transform3D::from_scale([scale, scale, 1.0]))?;
-    rec.log(
-        at(root, "prediction/frame/uncertainty"),
-        &rerun::EncodedImage::from_file_contents(png(&img)?)
-            .with_media_type(rerun::MediaType::PNG)
-            .with_opacity(0.45)
-            // Above the predicted frame (images draw at -10 by default).
-            .with_draw_order(-5.0)
-            .with_magnification_filter(rerun::components::MagnificationFilter::Nearest),
-    )?;
-    Ok(())
-}
-
 /// What the recorder keeps per branch between steps.
 struct BranchState {
     setup: Box<Setup>,
@@ -352,8 +323,9 @@ struct BranchState {
     pred_px: std::collections::BTreeMap<u32, [f32; 2]>,
     /// The same predictions in the scene frame (the ego-centred view is redrawn from them).
     pred_scene: std::collections::BTreeMap<u32, [f64; 2]>,
-    /// The previous step's predicted frame: the imagined frame the next action query sees.
-    last_predicted: Option<RgbImage>,
+    /// The frame in the latest frame slot, which the next step's queries see: the current
+    /// frame, then each step's fed frame (its prediction, or the ground truth when teacher-forced).
+    slot_frame: RgbImage,
     /// The last step logged (the PDM score lands there).
     last_step: usize,
 }
@@ -420,12 +392,14 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
                         &rerun::SeriesLines::new().with_names(["fraction of predicted codes that differ"]),
                     )?;
                 }
+                let current = s.dynamic_frames.get(s.scene.meta.current_frame).map(|f| f.rgb.clone());
+                let slot_frame = current.ok_or_else(|| anyhow::anyhow!("branch {}: no dynamic frame at the current time", s.branch))?;
                 branches.push(BranchState {
                     setup: s,
                     pred_path: Default::default(),
                     pred_px: Default::default(),
                     pred_scene: Default::default(),
-                    last_predicted: None,
+                    slot_frame,
                     last_step: 0,
                 });
             }
@@ -433,7 +407,8 @@ pub fn run(rec: &RecordingStream, rx: Receiver<RecordMsg>) -> Result<usize> {
                 let st = branches.get_mut(branch).ok_or_else(|| anyhow::anyhow!("step for branch {branch} before its setup"))?;
                 log_step(rec, &record, st)?;
                 st.last_step = record.out.step;
-                st.last_predicted = Some(record.predicted);
+                st.slot_frame =
+                    if record.out.fed_frame_ids.as_ref() == Some(&record.out.frame_ids) { record.predicted } else { record.ground_truth };
                 steps += 1;
             }
             RecordMsg::Divergence(d) => log_divergence(rec, &d)?,

@@ -79,8 +79,10 @@ fn hidden_imagined_frames_get_no_attention_from_the_action_queries() {
     };
     let (hidden, seen) = (run(true), run(false));
     let mass = |s: &uniworld_model::pipeline::runner::Step| -> f32 {
-        let rows = s.out.attention.as_ref().unwrap();
-        rows.iter().map(|r| imagined.iter().flat_map(|q| q.clone()).filter_map(|p| r.get(p)).sum::<f32>()).sum()
+        // Every layer and head, not only their average.
+        let a = s.out.attention.as_ref().unwrap();
+        let heads = (0..a.layers).flat_map(|l| (0..a.heads).map(move |h| (l, h)));
+        heads.map(|(l, h)| imagined.iter().flat_map(|q| q.clone()).filter_map(|p| a.row(l, h).get(p)).sum::<f32>()).sum()
     };
     for (k, (h, s)) in hidden.iter().zip(&seen).enumerate() {
         assert_eq!(mass(h), 0.0, "step {}: hidden slots get no attention", k + 1);

@@ -1,9 +1,10 @@
 //! Where the action query looks inside the images (paper §3, "does the planner look at its
 //! imagined frames, and where?"): its attention over each image block's code positions, on the
 //! block's own token grid — context frames on the contextual grid, history dynamic frames and
-//! frame slots on the dynamic grid. The values are the model's probabilities averaged over the
-//! captured layers (each row is one layer's head-averaged attention), not re-normalised: a
-//! block's cells plus its two delimiters sum to that block's share of the attention.
+//! frame slots on the dynamic grid. The same for a frame pass (where the predicted frame looks).
+//! The values are the model's probabilities averaged over layers and heads
+//! (`QueryAttention::averaged`), not re-normalised: a block's cells plus its two delimiters sum
+//! to that block's share of the attention.
 
 use crate::vla::sequence::{LayoutConfig, Segment, SegmentKind};
 
@@ -17,7 +18,7 @@ pub struct ImageAttention {
     pub time: Option<f64>,
     /// (rows, cols) of the block's token grid.
     pub grid: (usize, usize),
-    /// Layer-averaged probability of each code position, row-major over `grid`.
+    /// Layer- and head-averaged probability of each code position, row-major over `grid`.
     pub values: Vec<f32>,
 }
 
@@ -28,16 +29,12 @@ impl ImageAttention {
     }
 }
 
-/// Layer-averaged attention at key `p` (0 where a row does not reach it: keys after the query).
-fn averaged(rows: &[Vec<f32>], p: usize) -> f32 {
-    rows.iter().map(|r| r.get(p).copied().unwrap_or(0.0)).sum::<f32>() / rows.len().max(1) as f32
-}
-
-/// The maps of every image block the query can see (`rows`: one attention row per layer).
-/// Blocks are `<|sod|>` / `<|soi|>`, grid codes, `<|eod|>` / `<|eoi|>`; a block of another
-/// length is not a grid and is left out.
-pub fn image_attention(rows: &[Vec<f32>], segments: &[Segment], layout: &LayoutConfig) -> Vec<ImageAttention> {
-    let keys = rows.first().map_or(0, |r| r.len());
+/// The maps of every image block the query can see (`averaged`: its attention over the keys,
+/// averaged over layers and heads; blocks at or past its length are not seen). Blocks are
+/// `<|sod|>` / `<|soi|>`, grid codes, `<|eod|>` / `<|eoi|>`; a block of another length is not a
+/// grid and is left out.
+pub fn image_attention(averaged: &[f32], segments: &[Segment], layout: &LayoutConfig) -> Vec<ImageAttention> {
+    let keys = averaged.len();
     segments
         .iter()
         .enumerate()
@@ -48,10 +45,10 @@ pub fn image_attention(rows: &[Vec<f32>], segments: &[Segment], layout: &LayoutC
                 _ => return None,
             };
             let cells = grid.0 * grid.1;
-            if s.len != cells + 2 || s.start >= keys {
+            if s.len != cells + 2 || s.end() > keys {
                 return None;
             }
-            let values = (s.start + 1..s.start + 1 + cells).map(|p| averaged(rows, p)).collect();
+            let values = averaged[s.start + 1..s.start + 1 + cells].to_vec();
             Some(ImageAttention { segment: i, kind: s.kind, time: s.time, grid, values })
         })
         .collect()
@@ -85,17 +82,16 @@ mod tests {
             seg(SegmentKind::ActionGroup, 10, 1),
             seg(SegmentKind::FrameSlot, 11, 4),
         ];
-        let l0: Vec<f32> = vec![0.05, 0.1, 0.2, 0.0, 0.1, 0.05, 0.1, 0.2, 0.1, 0.0, 0.1];
-        let l1: Vec<f32> = vec![0.0, 0.3, 0.0, 0.1, 0.1, 0.0, 0.0, 0.2, 0.2, 0.0, 0.1];
-        let maps = image_attention(&[l0.clone(), l1.clone()], &segments, &layout);
+        let avg: Vec<f32> = vec![0.025, 0.2, 0.1, 0.05, 0.1, 0.025, 0.05, 0.2, 0.15, 0.0, 0.1];
+        let maps = image_attention(&avg, &segments, &layout);
         assert_eq!(maps.len(), 2, "the slot after the query is not visible");
         assert_eq!(maps[0].grid, (2, 2));
         assert_eq!(maps[0].values, vec![0.2, 0.1, 0.05, 0.1]);
         assert_eq!(maps[1].values, vec![0.2, 0.15]);
         // Cells plus delimiters = the block's share, exactly as the group shares count it.
         for (m, s) in maps.iter().zip(&segments) {
-            let share: f32 = (s.start..s.end()).map(|p| (l0[p] + l1[p]) / 2.0).sum();
-            let delimiters = ((l0[s.start] + l1[s.start]) + (l0[s.end() - 1] + l1[s.end() - 1])) / 2.0;
+            let share: f32 = avg[s.start..s.end()].iter().sum();
+            let delimiters = avg[s.start] + avg[s.end() - 1];
             assert!((m.mass() + delimiters - share).abs() < 1e-6);
         }
     }

@@ -34,10 +34,12 @@ pub struct StepRecord {
     pub l2: f64,
     /// Time to decode the predicted frame to RGB.
     pub decode_time: Duration,
-    /// (segment group, share of the action query's attention mass), layer-averaged.
+    /// (segment group, share of the action query's attention mass), layer- and head-averaged.
     pub attention_groups: Vec<(&'static str, f32)>,
     /// The same attention inside each visible image block, on its token grid.
     pub image_attention: Vec<super::attention_maps::ImageAttention>,
+    /// Where the predicted frame looked: its frame pass's attention in each image block.
+    pub frame_image_attention: Vec<super::attention_maps::ImageAttention>,
 }
 
 pub struct Runner<'m> {
@@ -122,12 +124,16 @@ impl<'m> Runner<'m> {
         let wp = out.waypoint_at_frame(0);
         let l2 = ((wp[0] as f64 - gt_waypoint.x).powi(2) + (wp[1] as f64 - gt_waypoint.y).powi(2)).sqrt();
         let sequence = &self.prepared.sequence;
+        let layout = &self.model.config.layout;
+        let action = out.attention.as_ref().map(|a| a.averaged());
         let attention_groups =
-            out.attention.as_ref().map(|a| attention_by_group(a, &sequence.segments, sequence.prefix_len())).unwrap_or_default();
-        let image_attention = out
-            .attention
+            action.as_ref().map(|a| attention_by_group(a, &sequence.segments, sequence.prefix_len())).unwrap_or_default();
+        let image_attention =
+            action.as_ref().map(|a| super::attention_maps::image_attention(a, &sequence.segments, layout)).unwrap_or_default();
+        let frame_image_attention = out
+            .frame_attention
             .as_ref()
-            .map(|a| super::attention_maps::image_attention(a, &sequence.segments, &self.model.config.layout))
+            .map(|a| super::attention_maps::image_attention(&a.averaged(), &sequence.segments, layout))
             .unwrap_or_default();
         self.prev_codes = codes.clone();
         Ok(StepRecord {
@@ -141,6 +147,7 @@ impl<'m> Runner<'m> {
             l2,
             attention_groups,
             image_attention,
+            frame_image_attention,
             out,
         })
     }
@@ -176,15 +183,12 @@ pub const GROUPS: [&str; 8] = [
     "actions",
 ];
 
-/// Layer-averaged attention mass per segment group for one attention row (per layer).
-pub fn attention_by_group(rows: &[Vec<f32>], segments: &[Segment], prefix_len: usize) -> Vec<(&'static str, f32)> {
-    let keys = rows.first().map(|r| r.len()).unwrap_or(0);
+/// Attention mass per segment group of one averaged attention row (`QueryAttention::averaged`).
+pub fn attention_by_group(averaged: &[f32], segments: &[Segment], prefix_len: usize) -> Vec<(&'static str, f32)> {
     let mut shares = vec![0f32; GROUPS.len()];
     for s in segments {
         let g = GROUPS.iter().position(|&n| n == segment_group(s, prefix_len)).expect("known group");
-        for p in s.start..s.end().min(keys) {
-            shares[g] += rows.iter().map(|r| r[p]).sum::<f32>() / rows.len() as f32;
-        }
+        shares[g] += averaged.get(s.start..s.end().min(averaged.len())).map_or(0.0, |r| r.iter().sum::<f32>());
     }
     GROUPS.iter().copied().zip(shares).collect()
 }

@@ -44,11 +44,23 @@ impl Rotary {
     }
 }
 
-/// Which query rows should return attention probabilities (head-averaged, per layer).
+/// Which query rows should return their attention probabilities (per layer and head).
 #[derive(Debug, Clone, Copy)]
 pub enum Capture<'a> {
     None,
     Rows(&'a [usize]),
+}
+
+/// The attention probabilities (B, heads, rows, keys) of query `rows` of a pass: the softmax
+/// of their scaled scores plus their mask rows, the same row-wise softmax the pass applies.
+fn row_probabilities(q: &Tensor, k: &Tensor, scale: f64, mask: Option<&Tensor>, rows: &[usize]) -> Result<Tensor> {
+    let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), q.device())?;
+    let scores = (q.index_select(&idx, 2)?.matmul(&k.t()?)? * scale)?;
+    let scores = match mask {
+        Some(m) => scores.broadcast_add(&m.index_select(&idx, m.rank() - 2)?.to_dtype(DType::F32)?)?,
+        None => scores,
+    };
+    crate::nn::softmax_last_dim(&scores)
 }
 
 #[derive(Debug)]
@@ -121,32 +133,28 @@ impl Attention {
         };
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         // An incremental pass sees every cached key (no mask), the prefill a prefix of the keys
-        // per query (the omni-attention mask, as `limits`): both go through the fused kernel
-        // unless their attention is captured; any other mask stays on candle's path.
-        let fused = match capture {
-            Capture::None if mask.is_none() || limits.is_some() => {
-                crate::kernels::attention::fused_attention(&q, &k, &v, scale as f32, limits)?
-            }
-            _ => None,
+        // per query (the omni-attention mask, as `limits`): both go through the fused kernel;
+        // any other mask stays on candle's path. Capturing does not change the path, so a
+        // recorded rollout computes exactly what an unrecorded one does.
+        let fused = if mask.is_none() || limits.is_some() {
+            crate::kernels::attention::fused_attention(&q, &k, &v, scale as f32, limits)?
+        } else {
+            None
         };
-        let (out, captured) = match fused {
-            Some(out) => (out, None),
+        let out = match fused {
+            Some(out) => out,
             None => {
                 let scores = (q.matmul(&k.t()?)? * scale)?;
                 let scores = match mask {
                     Some(m) => scores.broadcast_add(m)?,
                     None => scores,
                 };
-                let probs = crate::nn::softmax_last_dim(&scores)?;
-                let captured = match capture {
-                    Capture::None => None,
-                    Capture::Rows(rows) => {
-                        let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), x.device())?;
-                        Some(probs.index_select(&idx, 2)?.mean(1)?)
-                    }
-                };
-                (probs.matmul(&v)?, captured)
+                crate::nn::softmax_last_dim(&scores)?.matmul(&v)?
             }
+        };
+        let captured = match capture {
+            Capture::None => None,
+            Capture::Rows(rows) => Some(row_probabilities(&q, &k, scale, mask, rows)?),
         };
         let out = out.to_dtype(in_dtype)?.transpose(1, 2)?.reshape((b, t, self.heads * self.head_dim))?;
         Ok((self.dense.forward(&out)?, captured))
@@ -203,7 +211,7 @@ impl Cache {
 pub struct PassOutput {
     /// Final LayerNorm output (B, T, H).
     pub hidden: Tensor,
-    /// Per layer, head-averaged probabilities (B, rows, keys) of the captured rows.
+    /// Per layer, the probabilities (B, heads, rows, keys) of the captured rows.
     pub attention: Vec<Tensor>,
 }
 

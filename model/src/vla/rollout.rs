@@ -3,6 +3,7 @@
 //! pass) and one action pass (scheme E: one waypoint; other schemes: the step's group of
 //! waypoints, `Config::plan`), over a KV cache.
 
+use super::captured::{CapturedRows, QueryAttention};
 use super::mask::{AllowedMask, MaskVariant};
 use super::model::UniWorldVla;
 use super::phi::{Cache, Capture};
@@ -12,7 +13,8 @@ use std::time::{Duration, Instant};
 
 #[derive(Debug, Clone, Copy)]
 pub struct RolloutOptions {
-    /// Return the action query's attention rows (head-averaged, per layer).
+    /// Capture, per layer and head, the attention of each step's action query and of the
+    /// frame pass that predicted its frame (`StepOutput::attention`, `frame_attention`).
     pub capture_attention: bool,
     /// Keep every pass's embeddings, hidden states and logits (parity checks).
     pub trace: bool,
@@ -130,8 +132,11 @@ pub struct StepOutput {
     pub action_pass: Duration,
     /// KV length after this step.
     pub kv_len: usize,
-    /// Per layer, the action query's attention over all keys (batch row 0).
-    pub attention: Option<Vec<Vec<f32>>>,
+    /// The attention of the step's last action query over every key it sees.
+    pub attention: Option<QueryAttention>,
+    /// The attention of the pass that predicted the step's frame (the prefill for step 1),
+    /// averaged over its code queries: what the predicted frame attends to.
+    pub frame_attention: Option<QueryAttention>,
     /// The ids fed into the next frame slot (the predicted frame unless the caller gave
     /// another); None after the last step.
     pub fed_frame_ids: Option<Vec<Vec<u32>>>,
@@ -144,6 +149,8 @@ pub struct Rollout<'m> {
     /// Logits of the last frame pass, to be turned into the next frame.
     pending: Option<Tensor>,
     pending_duration: Duration,
+    /// The attention of the pass that left `pending`, when captured.
+    pending_attention: Option<QueryAttention>,
     steps_done: usize,
     /// For `no_cache`: every embedding so far, and the inference mask of the full sequence.
     all_embeds: Option<Tensor>,
@@ -205,7 +212,11 @@ impl<'m> Rollout<'m> {
         let mask = full_mask.additive(prefix_len, prefix_len, device)?.to_dtype(DType::F32)?;
         let mut cache = model.phi.new_cache(seq.len());
         let start = Instant::now();
-        let out = model.forward(&embeds, Some(&mask), Some(&mut cache), Capture::None)?;
+        // The current frame slot's code queries predict the first frame.
+        let code_rows: Vec<usize> = (prefix_len - 29..prefix_len - 1).collect();
+        let capture = if opts.capture_attention { Capture::Rows(&code_rows) } else { Capture::None };
+        let out = model.forward(&embeds, Some(&mask), Some(&mut cache), capture)?;
+        let pending_attention = QueryAttention::from_layers(&out.attention, CapturedRows::Mean)?;
         let last30 = out.hidden.narrow(1, prefix_len - 30, 30)?;
         let logits = frame_logits(model, &last30, opts.trace || opts.full_logits)?;
         let prefill_duration = start.elapsed();
@@ -219,6 +230,7 @@ impl<'m> Rollout<'m> {
             cache,
             pending: Some(logits),
             pending_duration: prefill_duration,
+            pending_attention,
             steps_done: 0,
             all_embeds: opts.no_cache.then_some(embeds),
             full_mask,
@@ -315,6 +327,7 @@ impl<'m> Rollout<'m> {
         // frame pass always leaves one while steps remain).
         let Some(logits) = self.pending.take() else { candle_core::bail!("no frame pass pending before step {}", k + 1) };
         let frame_pass = self.pending_duration;
+        let frame_attention = self.pending_attention.take();
         let frame_ids = model.greedy_frame(&logits, &self.frame_input, self.opts.frame_decode.copy_bonus())?;
         let summary = summarize(&logits, model, self.opts.top_k)?;
 
@@ -338,12 +351,8 @@ impl<'m> Rollout<'m> {
             let logits = model.logits(&hidden)?;
             self.traces.push(PassTrace { kind: PassKind::Action, embeds: act, hidden, logits });
         }
-        // Per layer, the attention of the step's last query (scheme E: its only one).
-        let attention = if attention.is_empty() {
-            None
-        } else {
-            Some(attention.iter().map(|a| a.i((0, n - 1))?.to_dtype(DType::F32)?.to_vec1::<f32>()).collect::<Result<Vec<_>>>()?)
-        };
+        // The step's last query (scheme E: its only one).
+        let attention = QueryAttention::from_layers(&attention, CapturedRows::Last)?;
         self.steps_done += 1;
         self.queries_done += n;
 
@@ -365,9 +374,12 @@ impl<'m> Rollout<'m> {
             let start = Instant::now();
             let ids = Tensor::new(fed.clone(), model.device())?;
             let embeds = model.embed(&ids)?;
-            let (hidden, _) = self.pass(&embeds, Capture::None)?;
+            let code_rows: Vec<usize> = (1..embeds.dim(1)? - 1).collect();
+            let capture = if self.opts.capture_attention { Capture::Rows(&code_rows) } else { Capture::None };
+            let (hidden, captured) = self.pass(&embeds, capture)?;
             let logits = frame_logits(model, &hidden, self.opts.trace || self.opts.full_logits)?;
             self.pending_duration = start.elapsed();
+            self.pending_attention = QueryAttention::from_layers(&captured, CapturedRows::Mean)?;
             if self.opts.trace {
                 self.traces.push(PassTrace { kind: PassKind::Frame, embeds, hidden, logits: logits.clone() });
             }
@@ -388,6 +400,7 @@ impl<'m> Rollout<'m> {
             action_pass,
             kv_len: self.kv_len(),
             attention,
+            frame_attention,
             fed_frame_ids,
         })
     }
