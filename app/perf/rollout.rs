@@ -481,7 +481,10 @@ pub fn rayon_threads() -> usize {
 }
 
 /// Recorder overhead: the same demo rollout with and without recording, alternated `reps`
-/// times in one run; medians, their ratio, and `.rrd` bytes per step.
+/// times in one run; medians, their ratio, and `.rrd` bytes per step. Beside the wall-clock
+/// ratio (noisy on a shared box), the recorder's CPU cost: the whole session's process CPU with
+/// minus without recording, against the rollout's CPU without — an upper bound on what it can
+/// take from the model when the cores are busy, and steadier than wall time.
 pub fn recording_overhead(cfg: &Config, reps: usize) -> Result<String> {
     use crate::record::session::{self, BranchSpec, Pace, SessionSpec};
     let scene = std::sync::Arc::new(uniworld_model::world::generate(0));
@@ -507,9 +510,17 @@ pub fn recording_overhead(cfg: &Config, reps: usize) -> Result<String> {
         })
     };
     let (mut with, mut without, mut bytes) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut cpu_with, mut cpu_without, mut rollout_cpu) = (Vec::new(), Vec::new(), Vec::new());
+    let cpu = session::process_cpu_seconds;
     for i in 0..reps.max(1) {
-        without.push(once(false, i)?.rollout_seconds);
+        let c = cpu();
+        let r = once(false, i)?;
+        cpu_without.push(cpu() - c);
+        without.push(r.rollout_seconds);
+        rollout_cpu.push(r.rollout_cpu_seconds);
+        let c = cpu();
         let r = once(true, i)?;
+        cpu_with.push(cpu() - c);
         with.push(r.rollout_seconds);
         bytes.push(r.bytes as f64 / r.steps.max(1) as f64);
     }
@@ -519,12 +530,17 @@ pub fn recording_overhead(cfg: &Config, reps: usize) -> Result<String> {
         v[v.len() / 2]
     };
     let (a, b, per_step) = (med(&mut without), med(&mut with), med(&mut bytes));
+    let (recorder_cpu, model_cpu) = (med(&mut cpu_with) - med(&mut cpu_without), med(&mut rollout_cpu));
     Ok(format!(
-        "recording overhead, preset {}, median of {reps}: rollout {a:.3} s without recording, {b:.3} s with -> x{:.3} ({:+.1} %); {:.0} KiB per step, {:.2} MB per 8-step rollout\n",
+        "recording overhead, preset {}, median of {reps}: rollout {a:.3} s without recording, {b:.3} s with -> x{:.3} ({:+.1} %); {:.0} KiB per step, {:.2} MB per 8-step rollout\n\
+         recorder CPU: {:.0} ms per session (process CPU with recording minus without) = {:.1} % of the rollout's {:.0} ms of CPU\n",
         cfg.name,
         b / a,
         (b / a - 1.0) * 100.0,
         per_step / 1024.0,
-        per_step * 8.0 / 1e6
+        per_step * 8.0 / 1e6,
+        recorder_cpu * 1e3,
+        recorder_cpu / model_cpu * 100.0,
+        model_cpu * 1e3
     ))
 }

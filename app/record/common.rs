@@ -29,9 +29,12 @@ pub fn set_sim_time(rec: &RecordingStream, secs: f64) {
     rec.set_time("sim_time", rerun::TimeCell::from_duration_nanos((secs * 1e9).round() as i64));
 }
 
+/// Baseline JPEG at quality 85, 4:2:0 (jpeg-encoder: its AVX2 path encodes a 448x256 frame ~4x
+/// faster than `image`'s encoder, and the recorder thread shares the cores with the model).
 pub fn jpeg(img: &RgbImage) -> Result<Vec<u8>> {
+    let (w, h) = (u16::try_from(img.width())?, u16::try_from(img.height())?);
     let mut buf = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 85).encode_image(img)?;
+    jpeg_encoder::Encoder::new(&mut buf, 85).encode(img.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
     Ok(buf)
 }
 

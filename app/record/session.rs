@@ -69,8 +69,21 @@ pub struct SessionResult {
     pub steps: usize,
     pub out: Option<PathBuf>,
     pub rollout_seconds: f64,
+    /// CPU time of the whole process (every thread) during the rollout.
+    pub rollout_cpu_seconds: f64,
     pub bytes: u64,
     pub stopped_early: bool,
+}
+
+/// User + system CPU time of this process so far, every thread (NaN where getrusage fails).
+pub fn process_cpu_seconds() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    secs(u.ru_utime) + secs(u.ru_stime)
 }
 
 /// The depth mode a branch runs: an explicit request must be satisfiable; the default
@@ -215,7 +228,10 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
     }
     let roots: Vec<String> = branches.iter().map(|b| b.spec.root.clone()).collect();
     let result = (|| -> Result<(SessionResult, Option<rerun::RecordingStream>)> {
-        let (tx, rx) = crossbeam_channel::bounded::<RecordMsg>(4);
+        // Room for a whole rollout's messages (setup, phases, steps, divergences: ~3 per step),
+        // so the model never waits on the lower-priority recorder while it has cores to use;
+        // still bounded: a step is at most a few MB (two frames and the captured attention).
+        let (tx, rx) = crossbeam_channel::bounded::<RecordMsg>(32);
         // The recorder thread opens the stream itself at a lower CPU priority, so that it and
         // the SDK threads it spawns (batcher, file sink) yield the cores to the model.
         let recorder_thread = match &partial {
@@ -268,9 +284,9 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
                 dynamic_frames: b.prepared.dynamic_frames.clone(),
             })))?;
         }
-        let t0 = std::time::Instant::now();
-        let (steps, stopped) = step_loop(&branches, &spec.scene, &mut codec, &mut spec.pace, spec.progress, &send)?;
-        let rollout_seconds = t0.elapsed().as_secs_f64();
+        let (t0, cpu0) = (std::time::Instant::now(), process_cpu_seconds());
+        let (steps, stopped) = step_loop(&branches, &spec.scene, &mut codec, (&mut spec.pace, spec.progress, spec.record), &send)?;
+        let (rollout_seconds, rollout_cpu_seconds) = (t0.elapsed().as_secs_f64(), process_cpu_seconds() - cpu0);
         let note = if stopped { format!("stopped after {steps} steps") } else { format!("rollout complete: {steps} steps") };
         send(RecordMsg::Finished { note })?;
         drop(tx);
@@ -278,7 +294,7 @@ pub fn run(mut spec: SessionSpec) -> Result<SessionResult> {
             Some(h) => h.join().map_err(|_| anyhow::anyhow!("recorder thread panicked"))??,
             None => None,
         };
-        Ok((SessionResult { steps, out: None, rollout_seconds, bytes: 0, stopped_early: stopped }, rec))
+        Ok((SessionResult { steps, out: None, rollout_seconds, rollout_cpu_seconds, bytes: 0, stopped_early: stopped }, rec))
     })();
     match (result, partial) {
         (Ok((mut r, rec)), Some(p)) => {
@@ -312,8 +328,7 @@ fn step_loop(
     branches: &[Branch],
     scene: &Scene,
     codec: &mut FrameCodec,
-    pace: &mut Pace,
-    progress: bool,
+    (pace, progress, record): (&mut Pace, bool, bool),
     send: &dyn Fn(RecordMsg) -> Result<()>,
 ) -> Result<(usize, bool)> {
     let total: usize = branches.iter().map(|b| b.model.config.plan().len()).sum();
@@ -330,7 +345,8 @@ fn step_loop(
     for (i, b) in branches.iter().enumerate() {
         let start = clock.elapsed().as_secs_f64();
         let opts = RolloutOptions {
-            capture_attention: true,
+            // Only the recording draws the attention.
+            capture_attention: record,
             frame_decode: b.frame_decode,
             hide_imagined_frames: b.spec.frames == FrameSource::Blank,
             ..Default::default()

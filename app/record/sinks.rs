@@ -12,13 +12,19 @@ pub struct Live {
     pub connect: Option<String>,
 }
 
-/// Nice the calling thread (Linux: per thread) so the recorder never competes with the model.
+/// Puts the calling thread (Linux: per thread; threads it spawns inherit it) under SCHED_IDLE,
+/// so the recorder runs in the gaps the model leaves: at a mere nice level it still takes a
+/// core now and then, and every fork-join kernel of the model then waits for its straggler.
+/// Falls back to nice 19 where SCHED_IDLE is refused.
 pub fn lower_thread_priority() {
     #[cfg(target_os = "linux")]
-    // SAFETY: setpriority on the calling thread's id only changes its scheduling priority.
+    // SAFETY: sched_setscheduler / setpriority on the calling thread only change its scheduling.
     unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+        let param = libc::sched_param { sched_priority: 0 };
+        if libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) != 0 {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, 19);
+        }
     }
 }
 
