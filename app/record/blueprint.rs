@@ -2,6 +2,22 @@
 
 use super::common::at;
 
+/// The camera history without the attention overlays (they have their own tabs).
+fn camera_history(name: String, root: &str) -> rerun::blueprint::ContainerLike {
+    rerun::blueprint::Spatial2DView::new(name)
+        .with_origin(at(root, "camera/context"))
+        .with_contents(["$origin/**", "- $origin/image/attention", "- $origin/image/frame_pass_attention"])
+        .into()
+}
+
+/// A branch's predicted frame without its uncertainty overlay (its own tab).
+fn predicted_frame(name: String, root: &str) -> rerun::blueprint::ContainerLike {
+    rerun::blueprint::Spatial2DView::new(name)
+        .with_origin(at(root, "prediction/frame"))
+        .with_contents(["$origin/**", "- $origin/uncertainty"])
+        .into()
+}
+
 /// One branch's views, laid out for 1600x1000 and up: the camera and the predicted frame beside
 /// its ground truth on top; the ego-centred BEV large below, beside tabs of the other pictures
 /// (map overview, attention mask and its generated part, codes, depth) and tabs of the plots.
@@ -21,14 +37,8 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
     ContainerLike::from(
         Vertical::new([
             ContainerLike::from(Horizontal::new([
-                Spatial2DView::new(name("camera history"))
-                    .with_origin(at(root, "camera/context"))
-                    .with_contents(["$origin/**", "- $origin/image/attention", "- $origin/image/frame_pass_attention"])
-                    .into(),
-                Spatial2DView::new(name("predicted frame"))
-                    .with_origin(at(root, "prediction/frame"))
-                    .with_contents(["$origin/**", "- $origin/uncertainty"])
-                    .into(),
+                camera_history(name("camera history"), root),
+                predicted_frame(name("predicted frame"), root),
                 view("ground truth frame", "prediction/ground_truth"),
             ])),
             ContainerLike::from(
@@ -81,8 +91,8 @@ fn branch_views(root: &str) -> rerun::blueprint::ContainerLike {
 fn compare_views(roots: &[String]) -> rerun::blueprint::ContainerLike {
     use rerun::blueprint::{ContainerLike, Horizontal, Spatial2DView, Tabs, TextLogView, TimeSeriesView, Vertical};
     let first = &roots[0];
-    let mut top: Vec<ContainerLike> = vec![Spatial2DView::new("camera history").with_origin(at(first, "camera/context")).into()];
-    top.extend(roots.iter().map(|r| Spatial2DView::new(format!("{r}: predicted frame")).with_origin(at(r, "prediction/frame")).into()));
+    let mut top: Vec<ContainerLike> = vec![camera_history("camera history".into(), first)];
+    top.extend(roots.iter().map(|r| predicted_frame(format!("{r}: predicted frame"), r)));
     top.push(Spatial2DView::new("ground truth frame").with_origin(at(first, "prediction/ground_truth")).into());
     let mut bev_contents: Vec<String> = ["map/**", "agents/**", "ego", "frame", "waypoints/ground_truth"]
         .iter()
@@ -93,7 +103,6 @@ fn compare_views(roots: &[String]) -> rerun::blueprint::ContainerLike {
     let names = roots.join(" vs ");
     let mut tabs: Vec<ContainerLike> = Vec::new();
     for r in roots {
-        tabs.push(Spatial2DView::new(format!("{r}: attention mask, generated part")).with_origin(at(r, "attention/mask_detail")).into());
         tabs.push(
             TimeSeriesView::new(format!("{r}: waypoints and frames"))
                 .with_origin(at(r, "metrics"))
@@ -103,6 +112,11 @@ fn compare_views(roots: &[String]) -> rerun::blueprint::ContainerLike {
         tabs.push(TimeSeriesView::new(format!("{r}: PDM score")).with_origin(at(r, "metrics/pdm")).into());
         tabs.push(TextLogView::new(format!("{r}: log")).with_origin(at(r, "log")).into());
     }
+    tabs.extend(
+        roots
+            .iter()
+            .map(|r| Spatial2DView::new(format!("{r}: attention mask, generated part")).with_origin(at(r, "attention/mask_detail")).into()),
+    );
     ContainerLike::from(
         Vertical::new([
             ContainerLike::from(Horizontal::new(top)),
