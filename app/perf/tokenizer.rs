@@ -1,24 +1,28 @@
 //! `uniworld bench --tokenizer PRESET`: encode and decode time per frame of the MagVIT-v2 at
-//! both resolutions (random weights), and the depth path's CDE + fusion, in one run.
+//! both resolutions (random weights), each op's convolution FLOPs and achieved GFLOP/s against
+//! the f32 FMA peak measured in the same run, with the project's conv kernel and with candle's.
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use std::time::Instant;
+use uniworld_model::kernels::{self, conv, Kernels};
 use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
 use uniworld_model::weights;
 
-/// Median seconds of `reps` runs of `f` (after one warm-up).
-fn median(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+/// Median seconds of `reps` runs of `f` (after one warm-up) and the conv FLOPs of one run.
+fn timed(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, u64)> {
+    let before = conv::flops_so_far();
     f()?;
-    let mut t: Vec<f64> = (0..reps)
+    let flops = conv::flops_so_far() - before;
+    let mut t: Vec<f64> = (0..reps.max(1))
         .map(|_| {
             let s = Instant::now();
             f().map(|_| s.elapsed().as_secs_f64())
         })
         .collect::<Result<_>>()?;
     t.sort_by(f64::total_cmp);
-    Ok(t[t.len() / 2])
+    Ok((t[t.len() / 2], flops))
 }
 
 pub fn run(preset: &str, reps: usize) -> Result<String> {
@@ -32,11 +36,14 @@ pub fn run(preset: &str, reps: usize) -> Result<String> {
         Parts::Full,
         VarBuilder::from_tensors(weights::random_tensors(&expected, 7)?, DType::F32, &Device::Cpu),
     )?;
+    let threads = candle_core::utils::get_num_threads();
+    let peak = kernels::simd::fma_peak_gflops(threads);
     let mut out = format!(
-        "tokenizer `{preset}`: {} tensors, {:.1} M parameters, built in {:.1} s; median of {reps}\n",
+        "tokenizer `{preset}`: {} tensors, {:.1} M parameters, built in {:.1} s; median of {reps}; {threads} threads, f32 FMA peak {} (measured)\n",
         expected.len(),
         params as f64 / 1e6,
-        t0.elapsed().as_secs_f64()
+        t0.elapsed().as_secs_f64(),
+        peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
     );
     let dev = Device::Cpu;
     let (hc, wc) = cfg.context_hw;
@@ -44,17 +51,37 @@ pub fn run(preset: &str, reps: usize) -> Result<String> {
     let ctx = Tensor::rand(-1f32, 1.0, (2, 3, hc, wc), &dev)?;
     let dynamic = Tensor::rand(-1f32, 1.0, (1, 3, hd, wd), &dev)?;
     let enc = tok.encode_context(&ctx)?;
-    let t_ctx = median(reps, || Ok(tok.encode_context(&ctx.narrow(0, 0, 1)?).map(|_| ())?))?;
-    let t_dyn = median(reps, || Ok(tok.encode_dynamic(&dynamic, &enc.cond_features).map(|_| ())?))?;
     let dec = tok.decode_context(&enc.codes)?;
-    let t_dctx = median(reps, || Ok(tok.decode_context(&enc.codes[..1]).map(|_| ())?))?;
     let codes = tok.encode_dynamic(&dynamic, &enc.cond_features)?.codes;
-    let t_ddyn = median(reps, || Ok(tok.decode_dynamic(&codes, &dec.cond_features).map(|_| ())?))?;
-    out.push_str(&format!("  encode context {hc}x{wc}: {:8.1} ms/frame   decode: {:8.1} ms/frame\n", t_ctx * 1e3, t_dctx * 1e3));
-    out.push_str(&format!(
-        "  encode dynamic {hd}x{wd}: {:8.1} ms/frame   decode: {:8.1} ms/frame (conditioned on 2 context frames)\n",
-        t_dyn * 1e3,
-        t_ddyn * 1e3
-    ));
+    let ctx1 = ctx.narrow(0, 0, 1)?;
+    type Op<'a> = (String, Box<dyn Fn() -> Result<()> + 'a>);
+    let ops: Vec<Op> = vec![
+        (format!("encode context {hc}x{wc}"), Box::new(|| Ok(tok.encode_context(&ctx1).map(|_| ())?))),
+        (format!("decode context {hc}x{wc}"), Box::new(|| Ok(tok.decode_context(&enc.codes[..1]).map(|_| ())?))),
+        (format!("encode dynamic {hd}x{wd}"), Box::new(|| Ok(tok.encode_dynamic(&dynamic, &enc.cond_features).map(|_| ())?))),
+        (format!("decode dynamic {hd}x{wd}"), Box::new(|| Ok(tok.decode_dynamic(&codes, &dec.cond_features).map(|_| ())?))),
+    ];
+    out.push_str("  per frame (dynamic: conditioned on 2 context frames) | conv GFLOP | floor at peak | conv kernel: time, GFLOP/s, x floor | candle conv2d: time, x floor | kernel speed-up\n");
+    let before = kernels::switch::current();
+    for (name, op) in &ops {
+        kernels::switch::select(Kernels { conv: true, ..before });
+        let (t_on, flops) = timed(reps, op)?;
+        kernels::switch::select(Kernels { conv: false, ..before });
+        let (t_off, _) = timed(reps, op)?;
+        let gflop = flops as f64 / 1e9;
+        let floor = peak.map(|p| gflop / p);
+        let x_floor = |t: f64| floor.map_or("n/a".into(), |f| format!("x{:.2}", t / f));
+        out.push_str(&format!(
+            "  {name:<24} | {gflop:8.1} | {} | {:8.2} s {:6.1} GFLOP/s {} | {:8.2} s {} | x{:.2}\n",
+            floor.map_or("n/a".into(), |f| format!("{f:7.2} s")),
+            t_on,
+            gflop / t_on,
+            x_floor(t_on),
+            t_off,
+            x_floor(t_off),
+            t_off / t_on
+        ));
+    }
+    kernels::switch::select(before);
     Ok(out)
 }

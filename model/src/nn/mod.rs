@@ -1,9 +1,11 @@
 //! Ops that pick candle's fused CPU kernels for inference and a differentiable composition of
 //! basic ops when a gradient will flow (the fused custom ops have no backward pass).
 
+pub mod conv;
 pub mod linear;
 
 pub use crate::kernels::ops::{convert, gelu};
+pub use conv::{conv2d, Conv2d};
 pub use linear::{linear, Linear};
 
 use candle_core::{DType, Result, Tensor, D};

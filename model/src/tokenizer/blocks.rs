@@ -1,7 +1,8 @@
 //! MagVIT-v2 building blocks (spec §7.1; upstream models/modeling_magvitv2.py, common_modules.py).
 
+use crate::nn::{conv2d, Conv2d};
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{conv2d, group_norm, linear, Conv2d, Conv2dConfig, GroupNorm, Linear, VarBuilder};
+use candle_nn::{group_norm, linear, Conv2dConfig, GroupNorm, Linear, VarBuilder};
 
 /// GroupNorm(32, c, eps 1e-6), affine.
 pub fn norm(c: usize, vb: VarBuilder) -> Result<GroupNorm> {

@@ -3,8 +3,9 @@
 use super::blocks::{conv1x1, conv3x3, norm, AttnBlock, CondTriple, ResnetBlock, Upsample};
 use super::config::MagvitConfig;
 use super::encoder::CONTEXT_FRAMES;
+use crate::nn::Conv2d;
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, GroupNorm, VarBuilder};
+use candle_nn::{GroupNorm, VarBuilder};
 
 #[derive(Debug)]
 struct UpLevel {
