@@ -11,7 +11,7 @@
 //! single-threaded gemm each (no nested pools), or, when there are too few bands to share out,
 //! one after another on gemm's own threads.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -29,13 +29,22 @@ const BAND_COLUMNS: usize = 1024;
 /// Largest im2col buffer per band (floats): 16 MiB.
 const MAX_BAND_FLOATS: usize = 4 << 20;
 
-/// `x` (B, C_in, H, W) convolved with `w` (C_out, C_in, KH, KW) plus `bias` (C_out), at
-/// `stride` and zero `padding` on every side, or `None` where this kernel does not apply
+/// `x` (B, C_in, H, W) convolved with `w` (C_out, C_in, KH, KW), plus `bias` (C_out) and
+/// plus `residual` (the output's shape: a ResnetBlock's skip, added as the gemm accumulates),
+/// at `stride` and zero `padding` on every side; `None` where this kernel does not apply
 /// (switched off, not CPU/f32, gradients tracked, or shapes it does not take).
-pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize) -> Result<Option<Tensor>> {
+pub fn conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+) -> Result<Option<Tensor>> {
+    let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op();
     let applies = crate::kernels::switch::current().conv
-        && [x, w].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.rank() == 4)
-        && bias.is_none_or(|b| b.dtype() == DType::F32 && !b.track_op() && b.dims() == [w.dim(0).unwrap_or(0)])
+        && [x, w].iter().all(|t| f32_cpu(t) && t.rank() == 4)
+        && bias.is_none_or(|b| f32_cpu(b) && b.dims() == [w.dim(0).unwrap_or(0)])
         && x.dim(1)? == w.dim(1)?
         && stride >= 1
         && x.dim(2)? + 2 * padding >= w.dim(2)?
@@ -43,17 +52,22 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, stride: usize, padd
     if !applies {
         return Ok(None);
     }
+    let (oh, ow) = ((x.dim(2)? + 2 * padding - w.dim(2)?) / stride + 1, (x.dim(3)? + 2 * padding - w.dim(3)?) / stride + 1);
+    if residual.is_some_and(|r| !f32_cpu(r) || r.dims() != [x.dim(0).unwrap_or(0), w.dim(0).unwrap_or(0), oh, ow]) {
+        return Ok(None);
+    }
     let (x, w) = (x.contiguous()?, w.contiguous()?);
-    let out = x.apply_op2_no_bwd(&w, &Conv { stride, padding })?;
-    Ok(Some(match bias {
-        Some(b) => out.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?,
-        None => out,
+    let op = Conv { stride, padding, bias: bias.map(|b| b.to_vec1()).transpose()? };
+    Ok(Some(match residual {
+        Some(r) => x.apply_op3_no_bwd(&w, &r.contiguous()?, &op)?,
+        None => x.apply_op2_no_bwd(&w, &op)?,
     }))
 }
 
 struct Conv {
     stride: usize,
     padding: usize,
+    bias: Option<Vec<f32>>,
 }
 
 /// The geometry of one convolution.
@@ -117,7 +131,7 @@ impl Geometry {
     }
 }
 
-/// dst (m, n; row stride `dst_rs`) = lhs (m, k; row-major) · rhs (k, n; row stride `rhs_rs`).
+/// dst (m, n; row stride `dst_rs`) += lhs (m, k; row-major) · rhs (k, n; row stride `rhs_rs`).
 ///
 /// # Safety
 /// `dst` must hold m rows of n at stride `dst_rs`, `lhs` m·k floats and `rhs` k rows of n at
@@ -140,14 +154,14 @@ unsafe fn gemm_into(
         dst,
         1,
         dst_rs as isize,
-        false,
+        true,
         lhs.as_ptr(),
         1,
         k as isize,
         rhs,
         1,
         rhs_rs as isize,
-        0.0,
+        1.0,
         1.0,
         false,
         false,
@@ -169,6 +183,32 @@ impl CustomOp2 for Conv {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run(xs, xl, ws, wl, None)
+    }
+}
+
+impl CustomOp3 for Conv {
+    fn name(&self) -> &'static str {
+        "im2col-band-conv2d-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        rs: &CpuStorage,
+        rl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(r) = rs else { candle_core::bail!("conv2d kernel: f32 residual expected, got {:?}", rs.dtype()) };
+        self.run(xs, xl, ws, wl, Some(&r[rl.start_offset()..rl.start_offset() + rl.shape().elem_count()]))
+    }
+}
+
+impl Conv {
+    /// The convolution of x by w, accumulated onto `residual` (else zeros) plus the bias.
+    fn run(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, residual: Option<&[f32]>) -> Result<(CpuStorage, Shape)> {
         let (CpuStorage::F32(x), CpuStorage::F32(w)) = (xs, ws) else {
             candle_core::bail!("conv2d kernel: f32 input and weight expected, got {:?} and {:?}", xs.dtype(), ws.dtype());
         };
@@ -188,7 +228,17 @@ impl CustomOp2 for Conv {
         };
         let (k_size, plane) = (g.k_size(), g.oh * g.ow);
         FLOPS.fetch_add(2 * (b * c_out * k_size * plane) as u64, Ordering::Relaxed);
-        let mut out = vec![0f32; b * c_out * plane];
+        // The gemm accumulates onto the output: start it at residual + bias.
+        let mut out = match residual {
+            Some(r) => r.to_vec(),
+            None => vec![0f32; b * c_out * plane],
+        };
+        if let Some(bias) = &self.bias {
+            out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| {
+                let v = bias[i % c_out];
+                p.iter_mut().for_each(|o| *o += v);
+            });
+        }
         let rows_per_band = (BAND_COLUMNS.div_ceil(g.ow)).min(MAX_BAND_FLOATS / (k_size * g.ow).max(1)).clamp(1, g.oh);
         let bands: Vec<(usize, usize)> = (0..b).flat_map(|bi| (0..g.oh).step_by(rows_per_band).map(move |oy| (bi, oy))).collect();
         let threads = rayon::current_num_threads();
@@ -236,11 +286,18 @@ mod tests {
         let wt = Tensor::randn(0f32, 0.3, (c_out, c_in, k, k), &dev).unwrap();
         let bias = Tensor::randn(0f32, 1.0, c_out, &dev).unwrap();
         let want = x.conv2d(&wt, padding, stride, 1, 1).unwrap().broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap()).unwrap();
-        let got = conv2d(&x, &wt, Some(&bias), stride, padding).unwrap().expect("kernel applies");
-        assert_eq!(got.dims(), want.dims(), "shape for {b}x{c_in}x{h}x{w} k{k} s{stride} p{padding}");
-        let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        assert!(err <= 1e-5 * scale.max(1.0) * (c_in * k * k) as f32, "{b}x{c_in}x{h}x{w} k{k} s{stride} p{padding}: max error {err}");
+        let skip = Tensor::randn(0f32, 1.0, want.dims(), &dev).unwrap();
+        for (residual, want) in [(None, want.clone()), (Some(&skip), (&want + &skip).unwrap())] {
+            let got = conv2d(&x, &wt, Some(&bias), residual, stride, padding).unwrap().expect("kernel applies");
+            assert_eq!(got.dims(), want.dims(), "shape for {b}x{c_in}x{h}x{w} k{k} s{stride} p{padding}");
+            let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let tol = 1e-5 * scale.max(1.0) * (c_in * k * k) as f32;
+            assert!(err <= tol, "{b}x{c_in}x{h}x{w} k{k} s{stride} p{padding} residual {}: max error {err}", residual.is_some());
+        }
+        let no_bias = x.conv2d(&wt, padding, stride, 1, 1).unwrap();
+        let got = conv2d(&x, &wt, None, None, stride, padding).unwrap().unwrap();
+        assert!((got - no_bias).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap() < 1e-3);
     }
 
     #[test]
@@ -261,7 +318,7 @@ mod tests {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (2, 16, 48, 56), &dev).unwrap();
         let w = Tensor::randn(0f32, 0.1, (24, 16, 3, 3), &dev).unwrap();
-        let run = || conv2d(&x, &w, None, 1, 1).unwrap().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let run = || conv2d(&x, &w, None, None, 1, 1).unwrap().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let a = run();
         for _ in 0..3 {
             assert!(a.iter().zip(run()).all(|(p, q)| p.to_bits() == q.to_bits()));
@@ -273,6 +330,6 @@ mod tests {
         let dev = Device::Cpu;
         let x = candle_core::Var::randn(0f32, 1.0, (1, 2, 5, 5), &dev).unwrap();
         let w = Tensor::randn(0f32, 1.0, (3, 2, 3, 3), &dev).unwrap();
-        assert!(conv2d(x.as_tensor(), &w, None, 1, 1).unwrap().is_none());
+        assert!(conv2d(x.as_tensor(), &w, None, None, 1, 1).unwrap().is_none());
     }
 }

@@ -1,7 +1,7 @@
 //! The CPU kernels behind the model's hot paths, on candle's storage with half and rayon only:
 //! `small_m` (the step loop's few-row matmuls, AVX-512 / AVX2), `amx` (bf16 on the tile unit),
 //! `attention` (fused softmax attention), `ops` (threaded gelu and dtype conversion), `conv` (the tokenizer's
-//! convolutions as im2col bands over gemm), `simd`
+//! convolutions as im2col bands over gemm), `norm` (its GroupNorm + SiLU in one pass), `simd`
 //! (the vector ISAs they are written over), `epilogue` (bias + gelu on each output) and
 //! `switch` (which of them run).
 //!
@@ -14,6 +14,7 @@ pub mod amx;
 pub mod attention;
 pub mod conv;
 pub mod epilogue;
+pub mod norm;
 pub mod ops;
 pub mod simd;
 pub mod small_m;

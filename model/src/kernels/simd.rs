@@ -114,18 +114,51 @@ pub mod isa {
         I::mul(I::mul(I::splat(0.5), v), I::add(I::splat(1.0), tanh::<I>(inner)))
     }
 
-    /// gelu over a slice in place, a vector at a time (the tail through a padded vector).
+    /// SiLU v·σ(v) with e = e^(−|v|) (so e^x only sees x <= 0): σ(v) = 1/(1 + e) for v >= 0,
+    /// e/(1 + e) below, written as ((v >= 0 ? 1 − e : 0) + e)/(1 + e) so the small tail keeps
+    /// its digits; within a few ulp of v / (1 + e^(−v)).
     #[inline(always)]
-    pub unsafe fn gelu_slice<I: Isa>(xs: &mut [f32]) {
+    pub unsafe fn silu<I: Isa>(v: I::V) -> I::V {
+        let one = I::splat(1.0);
+        let e = exp_nonpositive::<I>(I::mul(I::abs(v), I::splat(-1.0)));
+        let numerator = I::add(I::zero_below(v, I::splat(0.0), I::sub(one, e)), e);
+        I::mul(v, I::div(numerator, I::add(one, e)))
+    }
+
+    /// An activation applied a vector at a time. A trait rather than a closure: a closure does
+    /// not inherit its caller's `#[target_feature]`, and its intrinsics then stay calls.
+    pub trait Activation {
+        unsafe fn apply<I: Isa>(v: I::V) -> I::V;
+    }
+
+    pub struct Gelu;
+    impl Activation for Gelu {
+        #[inline(always)]
+        unsafe fn apply<I: Isa>(v: I::V) -> I::V {
+            gelu::<I>(v)
+        }
+    }
+
+    pub struct Silu;
+    impl Activation for Silu {
+        #[inline(always)]
+        unsafe fn apply<I: Isa>(v: I::V) -> I::V {
+            silu::<I>(v)
+        }
+    }
+
+    /// `A` over a slice in place, a vector at a time (the tail through a padded vector).
+    #[inline(always)]
+    pub unsafe fn map_slice<I: Isa, A: Activation>(xs: &mut [f32]) {
         let mut chunks = xs.chunks_exact_mut(I::LANES);
         for c in &mut chunks {
-            I::store(c.as_mut_ptr(), gelu::<I>(I::load(c.as_ptr())));
+            I::store(c.as_mut_ptr(), A::apply::<I>(I::load(c.as_ptr())));
         }
         let tail = chunks.into_remainder();
         if !tail.is_empty() {
             let mut buf = [0f32; 16];
             buf[..tail.len()].copy_from_slice(tail);
-            I::store(buf.as_mut_ptr(), gelu::<I>(I::load(buf.as_ptr())));
+            I::store(buf.as_mut_ptr(), A::apply::<I>(I::load(buf.as_ptr())));
             let n = tail.len();
             tail.copy_from_slice(&buf[..n]);
         }
@@ -368,14 +401,28 @@ pub mod x86 {
     /// The CPU must have AVX-512F.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn gelu_slice_avx512(xs: &mut [f32]) {
-        super::isa::gelu_slice::<super::isa::Avx512>(xs)
+        super::isa::map_slice::<super::isa::Avx512, super::isa::Gelu>(xs)
     }
 
     /// # Safety
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn gelu_slice_avx2(xs: &mut [f32]) {
-        super::isa::gelu_slice::<super::isa::Avx2>(xs)
+        super::isa::map_slice::<super::isa::Avx2, super::isa::Gelu>(xs)
+    }
+
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn silu_slice_avx512(xs: &mut [f32]) {
+        super::isa::map_slice::<super::isa::Avx512, super::isa::Silu>(xs)
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn silu_slice_avx2(xs: &mut [f32]) {
+        super::isa::map_slice::<super::isa::Avx2, super::isa::Silu>(xs)
     }
 }
 
@@ -425,6 +472,23 @@ mod isa_tests {
     }
 
     #[test]
+    fn vector_silu_matches_the_formula_on_every_isa() {
+        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 / 200.0).chain([0.0, -0.0, 1e-6, -1e-6, 90.0, -90.0, 1e4, -1e4]).collect();
+        for &isa in super::vector_isas() {
+            let mut got = xs.clone();
+            // SAFETY: each variant runs only where its ISA is present.
+            match isa {
+                super::VectorIsa::Avx512 => unsafe { super::x86::silu_slice_avx512(&mut got) },
+                super::VectorIsa::Avx2 => unsafe { super::x86::silu_slice_avx2(&mut got) },
+            }
+            for (x, g) in xs.iter().zip(got) {
+                let want = (*x as f64 / (1.0 + (-*x as f64).exp())) as f32;
+                assert!((g - want).abs() <= 4e-7 * (1.0 + want.abs()), "{isa:?}: silu({x}) = {g}, formula {want}");
+            }
+        }
+    }
+
+    #[test]
     fn vector_exp_is_within_two_ulp_of_libm_on_every_isa() {
         let xs: Vec<f32> =
             (0..=20000).map(|i| -90.0 * i as f32 / 20000.0).chain([0.0, -1e-30, -0.5, -87.3, -88.0, f32::NEG_INFINITY]).collect();
@@ -463,6 +527,20 @@ pub fn gelu_in_place(xs: &mut [f32]) {
     }
     for v in xs {
         *v = scalar_gelu(*v);
+    }
+}
+
+/// SiLU v / (1 + e^(−v)) in place, on the widest vector ISA here (scalar elsewhere).
+pub fn silu_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: each variant runs only where its ISA is present.
+    match vector_isas().first() {
+        Some(VectorIsa::Avx512) => return unsafe { x86::silu_slice_avx512(xs) },
+        Some(VectorIsa::Avx2) => return unsafe { x86::silu_slice_avx2(xs) },
+        None => {}
+    }
+    for v in xs {
+        *v /= 1.0 + (-*v).exp();
     }
 }
 

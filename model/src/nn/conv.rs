@@ -19,16 +19,29 @@ impl Conv2d {
     pub fn weight(&self) -> &Tensor {
         self.inner.weight()
     }
+
+    fn on_kernel(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Option<Tensor>> {
+        let cfg = self.inner.config();
+        if cfg.dilation != 1 || cfg.groups != 1 || self.inner.weight().track_op() {
+            return Ok(None);
+        }
+        crate::kernels::conv::conv2d(x, self.inner.weight(), self.inner.bias(), residual, cfg.stride, cfg.padding)
+    }
+
+    /// conv(x) + `residual` (a skip connection), the sum formed as the output accumulates.
+    pub fn forward_plus(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        match self.on_kernel(x, Some(residual))? {
+            Some(y) => Ok(y),
+            None => self.inner.forward(x)? + residual,
+        }
+    }
 }
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let cfg = self.inner.config();
-        if cfg.dilation == 1 && cfg.groups == 1 && !self.inner.weight().track_op() {
-            if let Some(y) = crate::kernels::conv::conv2d(x, self.inner.weight(), self.inner.bias(), cfg.stride, cfg.padding)? {
-                return Ok(y);
-            }
+        match self.on_kernel(x, None)? {
+            Some(y) => Ok(y),
+            None => self.inner.forward(x),
         }
-        self.inner.forward(x)
     }
 }

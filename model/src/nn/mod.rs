@@ -2,10 +2,12 @@
 //! basic ops when a gradient will flow (the fused custom ops have no backward pass).
 
 pub mod conv;
+pub mod group_norm;
 pub mod linear;
 
 pub use crate::kernels::ops::{convert, gelu};
 pub use conv::{conv2d, Conv2d};
+pub use group_norm::{group_norm, GroupNorm};
 pub use linear::{linear, Linear};
 
 use candle_core::{DType, Result, Tensor, D};

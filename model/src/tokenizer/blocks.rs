@@ -1,8 +1,8 @@
 //! MagVIT-v2 building blocks (spec §7.1; upstream models/modeling_magvitv2.py, common_modules.py).
 
-use crate::nn::{conv2d, Conv2d};
+use crate::nn::{conv2d, group_norm, Conv2d, GroupNorm};
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{group_norm, linear, Conv2dConfig, GroupNorm, Linear, VarBuilder};
+use candle_nn::{linear, Conv2dConfig, Linear, VarBuilder};
 
 /// GroupNorm(32, c, eps 1e-6), affine.
 pub fn norm(c: usize, vb: VarBuilder) -> Result<GroupNorm> {
@@ -42,12 +42,12 @@ impl ResnetBlock {
 
 impl Module for ResnetBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?;
-        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?)?;
-        match &self.nin_shortcut {
-            Some(s) => s.forward(x)? + h,
-            None => x + h,
-        }
+        let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
+        let skip = match &self.nin_shortcut {
+            Some(s) => s.forward(x)?,
+            None => x.clone(),
+        };
+        self.conv2.forward_plus(&self.norm2.forward_silu(&h)?, &skip)
     }
 }
 

@@ -3,9 +3,9 @@
 use super::blocks::{conv1x1, conv3x3, norm, AttnBlock, CondTriple, ResnetBlock, Upsample};
 use super::config::MagvitConfig;
 use super::encoder::CONTEXT_FRAMES;
-use crate::nn::Conv2d;
+use crate::nn::{Conv2d, GroupNorm};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{GroupNorm, VarBuilder};
+use candle_nn::VarBuilder;
 
 #[derive(Debug)]
 struct UpLevel {
@@ -163,7 +163,7 @@ impl Decoder {
                 }
             }
         }
-        let image = self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)?;
+        let image = self.conv_out.forward(&self.norm_out.forward_silu(&h)?)?;
         Ok(DecoderOutput { image, cond_features })
     }
 }

@@ -2,9 +2,9 @@
 
 use super::blocks::{conv1x1, conv3x3, norm, AttnBlock, CondTriple, Downsample, ResnetBlock};
 use super::config::MagvitConfig;
-use crate::nn::Conv2d;
+use crate::nn::{Conv2d, GroupNorm};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{GroupNorm, VarBuilder};
+use candle_nn::VarBuilder;
 
 /// Frames of context each dynamic frame is conditioned on (`context_length`).
 pub const CONTEXT_FRAMES: usize = 2;
