@@ -74,7 +74,21 @@ enum Command {
 /// Exit status of a run the user stopped before it was done (128 + SIGINT).
 const STOPPED: i32 = 130;
 
+/// Keeps large freed buffers in the heap for reuse (glibc): by default every allocation above
+/// 32 MiB is a fresh mmap, so each tokenizer activation (58 MB at 128 x 256 x 448) faults in and
+/// zeroes ~14 k new pages, and gives them back when dropped — a third of a real-size encode
+/// outside the convolutions. What PyTorch's caching allocator does, at the C allocator.
+fn keep_large_buffers() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes glibc's allocation thresholds; it is called before any thread.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() {
+    keep_large_buffers();
     if let Err(e) = run() {
         // The whole chain on one line: what failed, then why.
         eprintln!("error: {e:#}");

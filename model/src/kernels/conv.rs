@@ -29,35 +29,47 @@ const BAND_COLUMNS: usize = 1024;
 /// Largest im2col buffer per band (floats): 16 MiB.
 const MAX_BAND_FLOATS: usize = 4 << 20;
 
-/// `x` (B, C_in, H, W) convolved with `w` (C_out, C_in, KH, KW), plus `bias` (C_out) and
-/// plus `residual` (the output's shape: a ResnetBlock's skip, added as the gemm accumulates),
-/// at `stride` and zero `padding` on every side; `None` where this kernel does not apply
-/// (switched off, not CPU/f32, gradients tracked, or shapes it does not take).
-pub fn conv2d(
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    residual: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-) -> Result<Option<Tensor>> {
+/// How the input is read: `stride`, zero `padding` on every side plus `pad_after` more at the
+/// bottom and right (MagVIT's Downsample pads right and bottom by one), over the input
+/// upsampled `upsample` times by nearest neighbour (its Upsample), never materialised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvSpec {
+    pub stride: usize,
+    pub padding: usize,
+    pub pad_after: usize,
+    pub upsample: usize,
+}
+
+impl ConvSpec {
+    pub fn new(stride: usize, padding: usize) -> Self {
+        ConvSpec { stride, padding, pad_after: 0, upsample: 1 }
+    }
+
+    /// Output (rows, cols) of an (h, w) input under a (kh, kw) kernel, if the kernel fits.
+    fn out_hw(&self, (h, w): (usize, usize), (kh, kw): (usize, usize)) -> Option<(usize, usize)> {
+        let span = |n: usize, k: usize| (n * self.upsample + 2 * self.padding + self.pad_after).checked_sub(k).map(|d| d / self.stride + 1);
+        Some((span(h, kh)?, span(w, kw)?))
+    }
+}
+
+/// `x` (B, C_in, H, W) convolved with `w` (C_out, C_in, KH, KW) as `spec` reads it, plus
+/// `bias` (C_out) and plus `residual` (the output's shape: a ResnetBlock's skip, added as the
+/// gemm accumulates); `None` where this kernel does not apply (switched off, not CPU/f32,
+/// gradients tracked, or shapes it does not take).
+pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>, spec: ConvSpec) -> Result<Option<Tensor>> {
     let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op();
     let applies = crate::kernels::switch::current().conv
         && [x, w].iter().all(|t| f32_cpu(t) && t.rank() == 4)
         && bias.is_none_or(|b| f32_cpu(b) && b.dims() == [w.dim(0).unwrap_or(0)])
         && x.dim(1)? == w.dim(1)?
-        && stride >= 1
-        && x.dim(2)? + 2 * padding >= w.dim(2)?
-        && x.dim(3)? + 2 * padding >= w.dim(3)?;
-    if !applies {
-        return Ok(None);
-    }
-    let (oh, ow) = ((x.dim(2)? + 2 * padding - w.dim(2)?) / stride + 1, (x.dim(3)? + 2 * padding - w.dim(3)?) / stride + 1);
+        && spec.stride >= 1
+        && spec.upsample >= 1;
+    let Some((oh, ow)) = spec.out_hw((x.dim(2)?, x.dim(3)?), (w.dim(2)?, w.dim(3)?)).filter(|_| applies) else { return Ok(None) };
     if residual.is_some_and(|r| !f32_cpu(r) || r.dims() != [x.dim(0).unwrap_or(0), w.dim(0).unwrap_or(0), oh, ow]) {
         return Ok(None);
     }
     let (x, w) = (x.contiguous()?, w.contiguous()?);
-    let op = Conv { stride, padding, bias: bias.map(|b| b.to_vec1()).transpose()? };
+    let op = Conv { spec, bias: bias.map(|b| b.to_vec1()).transpose()? };
     Ok(Some(match residual {
         Some(r) => x.apply_op3_no_bwd(&w, &r.contiguous()?, &op)?,
         None => x.apply_op2_no_bwd(&w, &op)?,
@@ -65,12 +77,11 @@ pub fn conv2d(
 }
 
 struct Conv {
-    stride: usize,
-    padding: usize,
+    spec: ConvSpec,
     bias: Option<Vec<f32>>,
 }
 
-/// The geometry of one convolution.
+/// The geometry of one convolution (h, w: the stored input; it is read `up` times larger).
 #[derive(Clone, Copy)]
 struct Geometry {
     c_in: usize,
@@ -80,6 +91,7 @@ struct Geometry {
     kw: usize,
     stride: usize,
     pad: usize,
+    up: usize,
     oh: usize,
     ow: usize,
 }
@@ -90,8 +102,8 @@ impl Geometry {
     }
 
     /// Fills `col` ([k_size, rows·ow], row-major) with the im2col of output rows `oy0..oy0+rows`
-    /// of one image `img` (C_in, H, W): row (c, i, j) holds, per output pixel, the input at
-    /// (c, oy·s + i − p, ox·s + j − p), zero outside.
+    /// of one image `img` (C_in, H, W): row (c, i, j) holds, per output pixel, the (upsampled)
+    /// input at (c, oy·s + i − p, ox·s + j − p), zero outside.
     fn im2col(&self, img: &[f32], oy0: usize, rows: usize, col: &mut [f32]) {
         let n = rows * self.ow;
         col.par_chunks_mut(n * self.kh * self.kw).enumerate().for_each(|(c, chunk)| {
@@ -107,24 +119,26 @@ impl Geometry {
 
     /// One im2col row: kernel tap (i, j) of plane `plane` over output rows `oy0..oy0+rows`.
     fn fill_row(&self, plane: &[f32], oy0: usize, rows: usize, i: usize, j: usize, row: &mut [f32]) {
+        let (h, w) = (self.h * self.up, self.w * self.up);
         // Output columns whose input column ox·s + j − p lies inside 0..w.
         let first = (self.pad.saturating_sub(j)).div_ceil(self.stride).min(self.ow);
-        let last = if self.w + self.pad > j { ((self.w + self.pad - j - 1) / self.stride + 1).min(self.ow) } else { 0 };
+        let last = if w + self.pad > j { ((w + self.pad - j - 1) / self.stride + 1).min(self.ow) } else { 0 };
         for (r, out) in row.chunks_exact_mut(self.ow).take(rows).enumerate() {
             let iy = (oy0 + r) * self.stride + i;
-            if iy < self.pad || iy - self.pad >= self.h || first >= last {
+            if iy < self.pad || iy - self.pad >= h || first >= last {
                 out.fill(0.0);
                 continue;
             }
-            let src = &plane[(iy - self.pad) * self.w..(iy - self.pad + 1) * self.w];
+            let y = (iy - self.pad) / self.up;
+            let src = &plane[y * self.w..(y + 1) * self.w];
             out[..first].fill(0.0);
             out[last..].fill(0.0);
             let x0 = first * self.stride + j - self.pad;
-            if self.stride == 1 {
+            if self.stride == 1 && self.up == 1 {
                 out[first..last].copy_from_slice(&src[x0..x0 + (last - first)]);
             } else {
                 for (o, x) in out[first..last].iter_mut().zip((x0..).step_by(self.stride)) {
-                    *o = src[x];
+                    *o = src[x / self.up];
                 }
             }
         }
@@ -215,17 +229,11 @@ impl Conv {
         let (b, c_in, h, wd) = xl.shape().dims4()?;
         let (c_out, _, kh, kw) = wl.shape().dims4()?;
         let (x, w) = (&x[xl.start_offset()..], &w[wl.start_offset()..]);
-        let g = Geometry {
-            c_in,
-            h,
-            w: wd,
-            kh,
-            kw,
-            stride: self.stride,
-            pad: self.padding,
-            oh: (h + 2 * self.padding - kh) / self.stride + 1,
-            ow: (wd + 2 * self.padding - kw) / self.stride + 1,
-        };
+        let spec = self.spec;
+        let (oh, ow) = spec
+            .out_hw((h, wd), (kh, kw))
+            .ok_or_else(|| candle_core::Error::Msg(format!("conv2d kernel: a {kh}x{kw} kernel does not fit {h}x{wd} under {spec:?}")))?;
+        let g = Geometry { c_in, h, w: wd, kh, kw, stride: spec.stride, pad: spec.padding, up: spec.upsample, oh, ow };
         let (k_size, plane) = (g.k_size(), g.oh * g.ow);
         FLOPS.fetch_add(2 * (b * c_out * k_size * plane) as u64, Ordering::Relaxed);
         // The gemm accumulates onto the output: start it at residual + bias.
@@ -249,7 +257,7 @@ impl Conv {
             let img = &x[bi * c_in * h * wd..(bi + 1) * c_in * h * wd];
             // A 1x1 stride-1 unpadded conv reads the image itself as its im2col: channel rows
             // of h·w, the band's columns from oy0·w.
-            let (rhs, rhs_rs) = if kh == 1 && kw == 1 && g.stride == 1 && g.pad == 0 {
+            let (rhs, rhs_rs) = if kh == 1 && kw == 1 && g.stride == 1 && g.pad == 0 && g.up == 1 && spec.pad_after == 0 {
                 (img[oy0 * wd..].as_ptr(), h * wd)
             } else {
                 col.resize(k_size * n, 0.0);
@@ -279,38 +287,53 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
-    /// The kernel against candle's conv2d on `x` (b, c_in, h, w) and a (c_out, c_in, k, k) kernel.
-    fn check(b: usize, c_in: usize, c_out: usize, (h, w): (usize, usize), k: usize, stride: usize, padding: usize) {
+    /// The kernel against candle's conv2d on `x` (b, c_in, h, w) and a (c_out, c_in, k, k) kernel,
+    /// read as `spec` says (candle: the upsampled and padded input formed first).
+    fn check(b: usize, c_in: usize, c_out: usize, (h, w): (usize, usize), k: usize, spec: ConvSpec) {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (b, c_in, h, w), &dev).unwrap();
         let wt = Tensor::randn(0f32, 0.3, (c_out, c_in, k, k), &dev).unwrap();
         let bias = Tensor::randn(0f32, 1.0, c_out, &dev).unwrap();
-        let want = x.conv2d(&wt, padding, stride, 1, 1).unwrap().broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap()).unwrap();
+        let read = x.upsample_nearest2d(h * spec.upsample, w * spec.upsample).unwrap();
+        let read = read.pad_with_zeros(3, 0, spec.pad_after).unwrap().pad_with_zeros(2, 0, spec.pad_after).unwrap();
+        let plain = read.conv2d(&wt, spec.padding, spec.stride, 1, 1).unwrap();
+        let want = plain.broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap()).unwrap();
         let skip = Tensor::randn(0f32, 1.0, want.dims(), &dev).unwrap();
-        for (residual, want) in [(None, want.clone()), (Some(&skip), (&want + &skip).unwrap())] {
-            let got = conv2d(&x, &wt, Some(&bias), residual, stride, padding).unwrap().expect("kernel applies");
-            assert_eq!(got.dims(), want.dims(), "shape for {b}x{c_in}x{h}x{w} k{k} s{stride} p{padding}");
-            let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-            let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-            let tol = 1e-5 * scale.max(1.0) * (c_in * k * k) as f32;
-            assert!(err <= tol, "{b}x{c_in}x{h}x{w} k{k} s{stride} p{padding} residual {}: max error {err}", residual.is_some());
+        let max_abs = |t: Tensor| t.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let tol = 1e-5 * max_abs(want.clone()).max(1.0) * (c_in * k * k) as f32;
+        for (bias, residual, want) in
+            [(Some(&bias), None, want.clone()), (Some(&bias), Some(&skip), (&want + &skip).unwrap()), (None, None, plain)]
+        {
+            let got = conv2d(&x, &wt, bias, residual, spec).unwrap().expect("kernel applies");
+            assert_eq!(got.dims(), want.dims(), "shape for {b}x{c_in}x{h}x{w} k{k} {spec:?}");
+            let err = max_abs((got - &want).unwrap());
+            assert!(
+                err <= tol,
+                "{b}x{c_in}x{h}x{w} k{k} {spec:?} bias {} residual {}: max error {err}",
+                bias.is_some(),
+                residual.is_some()
+            );
         }
-        let no_bias = x.conv2d(&wt, padding, stride, 1, 1).unwrap();
-        let got = conv2d(&x, &wt, None, None, stride, padding).unwrap().unwrap();
-        assert!((got - no_bias).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap() < 1e-3);
     }
 
     #[test]
     fn matches_candle_on_edge_shapes() {
-        check(1, 3, 8, (7, 9), 3, 1, 1); // odd sizes, padding 1
-        check(2, 5, 7, (16, 28), 3, 1, 1); // channel counts not a multiple of the vector width
-        check(1, 4, 6, (9, 13), 3, 2, 0); // stride 2, no padding (the downsampler's)
-        check(1, 4, 6, (10, 14), 3, 2, 1); // stride 2, padding
-        check(2, 17, 9, (5, 11), 1, 1, 0); // 1x1
-        check(1, 6, 5, (6, 7), 1, 2, 0); // 1x1 strided
-        check(1, 3, 4, (2, 3), 3, 1, 1); // smaller than the kernel, padded
-        check(1, 2, 3, (40, 60), 3, 1, 1); // several bands
-        check(1, 8, 4, (3, 3), 3, 1, 0); // one output pixel
+        let s = ConvSpec::new;
+        check(1, 3, 8, (7, 9), 3, s(1, 1)); // odd sizes, padding 1
+        check(2, 5, 7, (16, 28), 3, s(1, 1)); // channel counts not a multiple of the vector width
+        check(1, 4, 6, (9, 13), 3, s(2, 0)); // stride 2, no padding
+        check(1, 4, 6, (10, 14), 3, s(2, 1)); // stride 2, padding
+        check(2, 17, 9, (5, 11), 1, s(1, 0)); // 1x1
+        check(1, 6, 5, (6, 7), 1, s(2, 0)); // 1x1 strided
+        check(1, 3, 4, (2, 3), 3, s(1, 1)); // smaller than the kernel, padded
+        check(1, 2, 3, (40, 60), 3, s(1, 1)); // several bands
+        check(1, 8, 4, (3, 3), 3, s(1, 0)); // one output pixel
+                                            // MagVIT's Downsample (right/bottom pad 1, stride 2) and Upsample (nearest x2, conv3x3).
+        check(2, 6, 5, (16, 28), 3, ConvSpec { pad_after: 1, ..s(2, 0) });
+        check(1, 5, 4, (7, 9), 3, ConvSpec { pad_after: 1, ..s(2, 0) });
+        check(2, 6, 5, (8, 14), 3, ConvSpec { upsample: 2, ..s(1, 1) });
+        check(1, 3, 7, (5, 3), 3, ConvSpec { upsample: 2, ..s(1, 1) });
+        check(1, 4, 4, (4, 6), 1, ConvSpec { upsample: 2, ..s(1, 0) });
     }
 
     #[test]
@@ -318,7 +341,7 @@ mod tests {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (2, 16, 48, 56), &dev).unwrap();
         let w = Tensor::randn(0f32, 0.1, (24, 16, 3, 3), &dev).unwrap();
-        let run = || conv2d(&x, &w, None, None, 1, 1).unwrap().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let run = || conv2d(&x, &w, None, None, ConvSpec::new(1, 1)).unwrap().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let a = run();
         for _ in 0..3 {
             assert!(a.iter().zip(run()).all(|(p, q)| p.to_bits() == q.to_bits()));
@@ -330,6 +353,6 @@ mod tests {
         let dev = Device::Cpu;
         let x = candle_core::Var::randn(0f32, 1.0, (1, 2, 5, 5), &dev).unwrap();
         let w = Tensor::randn(0f32, 1.0, (3, 2, 3, 3), &dev).unwrap();
-        assert!(conv2d(x.as_tensor(), &w, None, None, 1, 1).unwrap().is_none());
+        assert!(conv2d(x.as_tensor(), &w, None, None, ConvSpec::new(1, 1)).unwrap().is_none());
     }
 }

@@ -2,7 +2,8 @@
 //! project's im2col-band kernel (`kernels::conv`), training (a gradient to flow) and the
 //! shapes it does not take stay on candle's conv2d.
 
-use candle_core::{Module, Result, Tensor};
+use crate::kernels::conv::ConvSpec;
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Conv2dConfig, VarBuilder};
 
 #[derive(Debug, Clone)]
@@ -20,28 +21,49 @@ impl Conv2d {
         self.inner.weight()
     }
 
-    fn on_kernel(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Option<Tensor>> {
+    /// The convolution of `x` upsampled `upsample` times (nearest) and zero-padded `pad_after`
+    /// at the bottom and right beyond the layer's own padding, plus `residual`: on the kernel
+    /// without forming the upsampled or padded input, else on candle's ops.
+    fn run(&self, x: &Tensor, pad_after: usize, upsample: usize, residual: Option<&Tensor>) -> Result<Tensor> {
         let cfg = self.inner.config();
-        if cfg.dilation != 1 || cfg.groups != 1 || self.inner.weight().track_op() {
-            return Ok(None);
+        if cfg.dilation == 1 && cfg.groups == 1 && !self.inner.weight().track_op() {
+            let spec = ConvSpec { stride: cfg.stride, padding: cfg.padding, pad_after, upsample };
+            if let Some(y) = crate::kernels::conv::conv2d(x, self.inner.weight(), self.inner.bias(), residual, spec)? {
+                return Ok(y);
+            }
         }
-        crate::kernels::conv::conv2d(x, self.inner.weight(), self.inner.bias(), residual, cfg.stride, cfg.padding)
+        let x = if upsample > 1 {
+            let (_, _, h, w) = x.dims4()?;
+            x.upsample_nearest2d(upsample * h, upsample * w)?
+        } else {
+            x.clone()
+        };
+        let x = if pad_after > 0 { x.pad_with_zeros(D::Minus1, 0, pad_after)?.pad_with_zeros(D::Minus2, 0, pad_after)? } else { x };
+        let y = self.inner.forward(&x)?;
+        match residual {
+            Some(r) => y + r,
+            None => Ok(y),
+        }
     }
 
     /// conv(x) + `residual` (a skip connection), the sum formed as the output accumulates.
     pub fn forward_plus(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        match self.on_kernel(x, Some(residual))? {
-            Some(y) => Ok(y),
-            None => self.inner.forward(x)? + residual,
-        }
+        self.run(x, 0, 1, Some(residual))
+    }
+
+    /// conv of `x` zero-padded by `n` at the bottom and right (MagVIT's Downsample).
+    pub fn forward_padded_after(&self, x: &Tensor, n: usize) -> Result<Tensor> {
+        self.run(x, n, 1, None)
+    }
+
+    /// conv of `x` upsampled `factor` times by nearest neighbour (MagVIT's Upsample).
+    pub fn forward_upsampled(&self, x: &Tensor, factor: usize) -> Result<Tensor> {
+        self.run(x, 0, factor, None)
     }
 }
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match self.on_kernel(x, None)? {
-            Some(y) => Ok(y),
-            None => self.inner.forward(x),
-        }
+        self.run(x, 0, 1, None)
     }
 }
