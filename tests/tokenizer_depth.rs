@@ -71,8 +71,18 @@ fn tokenizer_round_trip_shapes_ranges_and_determinism() {
     let frames: Vec<&image::RgbImage> = scene.frames.iter().map(|f| &f.rgb).collect();
     let dynamic: Vec<image::RgbImage> = (0..scene.frames.len()).map(|i| scene.dynamic_frame(i).rgb).collect();
     let dy: Vec<&image::RgbImage> = dynamic.iter().collect();
-    let a = uniworld_model::tokenizer::history::tokenize_history(&tok, &frames, &dy, 19, 9, 9, &Device::Cpu).unwrap();
-    let b = uniworld_model::tokenizer::history::tokenize_history(&tok, &frames, &dy, 19, 9, 9, &Device::Cpu).unwrap();
+    let tokenized = uniworld_model::tokenizer::history::tokenize_history(&tok, &frames, &dy, 19, 9, 9, &Device::Cpu).unwrap();
+    let b = uniworld_model::tokenizer::history::tokenize_history(&tok, &frames, &dy, 19, 9, 9, &Device::Cpu).unwrap().codes;
+    // The current pair's codes come from the same encode as the sequence's current context.
+    let pair = &tokenized.current_pair;
+    assert_eq!(pair[1], tokenized.codes.current_context);
+    let a = tokenized.codes;
+    let fresh = tok
+        .encode_context(
+            &uniworld_model::tokenizer::resize::images_to_tensor(&[frames[18], frames[19]], cfg.context_hw, &Device::Cpu).unwrap(),
+        )
+        .unwrap();
+    assert_eq!(&fresh.codes, pair, "the current pair's codes equal a fresh encode of (h18, h19)");
     assert_eq!(a.prev_1s_dynamic, b.prev_1s_dynamic);
     assert_eq!(a.current_context, b.current_context);
     assert_eq!(a.prev_1s_dynamic.len(), 9);

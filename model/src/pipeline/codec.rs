@@ -116,11 +116,25 @@ impl<T> Default for PairCache<T> {
 }
 
 impl<T> PairCache<T> {
-    fn get_or_try_insert(&mut self, scene: &Scene, s: usize, make: impl FnOnce() -> Result<T>) -> Result<&T> {
+    /// Forgets what another scene left.
+    fn for_scene(&mut self, scene: &Scene) -> &mut HashMap<usize, T> {
         if self.scene != scene.meta.name {
             self.scene = scene.meta.name.clone();
             self.by_second.clear();
         }
+        &mut self.by_second
+    }
+
+    fn insert(&mut self, scene: &Scene, s: usize, v: T) {
+        self.for_scene(scene).insert(s, v);
+    }
+
+    fn get(&self, scene: &Scene, s: usize) -> Option<&T> {
+        (self.scene == scene.meta.name).then(|| self.by_second.get(&s)).flatten()
+    }
+
+    fn get_or_try_insert(&mut self, scene: &Scene, s: usize, make: impl FnOnce() -> Result<T>) -> Result<&T> {
+        self.for_scene(scene);
         if let std::collections::hash_map::Entry::Vacant(e) = self.by_second.entry(s) {
             let v = make()?;
             e.insert(v);
@@ -145,6 +159,9 @@ pub enum FrameCodec {
         source: String,
         decode: DecodeContext,
         pair_cache: PairCache<Vec<Tensor>>,
+        /// Context codes of the current pair, from tokenising the history (decoding second 0
+        /// starts from them instead of encoding the pair again).
+        history_pair: PairCache<Vec<Vec<u32>>>,
     },
 }
 
@@ -241,7 +258,13 @@ impl FrameCodec {
             TokenizerChoice::File(p) => (load_file(p)?, crate::files::shareable_name(p)),
         };
         check_fits(&model.config, cfg, &source)?;
-        Ok(FrameCodec::Magvit { model: Box::new(model), source, decode, pair_cache: PairCache::default() })
+        Ok(FrameCodec::Magvit {
+            model: Box::new(model),
+            source,
+            decode,
+            pair_cache: PairCache::default(),
+            history_pair: PairCache::default(),
+        })
     }
 
     /// What the recording says about the tokenizer and frame decoding.
@@ -285,10 +308,12 @@ impl FrameCodec {
                     current_dynamic: frames[now].codes.clone(),
                 })
             }
-            FrameCodec::Magvit { model, .. } => {
+            FrameCodec::Magvit { model, history_pair, .. } => {
                 let ctx: Vec<&RgbImage> = scene.frames.iter().map(|f| &f.rgb).collect();
                 let dy: Vec<&RgbImage> = dynamic.iter().collect();
-                Ok(tokenize_history(model, &ctx, &dy, now, l.prev_1s_dynamic_frames, l.prev_2s_dynamic_frames, &Device::Cpu)?)
+                let t = tokenize_history(model, &ctx, &dy, now, l.prev_1s_dynamic_frames, l.prev_2s_dynamic_frames, &Device::Cpu)?;
+                history_pair.insert(scene, 0, t.current_pair.to_vec());
+                Ok(t.codes)
             }
         }
     }
@@ -363,12 +388,17 @@ impl FrameCodec {
                     }
                 }
             }
-            FrameCodec::Magvit { model, decode, pair_cache, .. } => {
+            FrameCodec::Magvit { model, decode, pair_cache, history_pair, .. } => {
                 let s = decode.pair_second(tenths);
                 let pair = checked_pair(scene, tenths, s)?;
                 let cond = pair_cache.get_or_try_insert(scene, s, || {
-                    let px = images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?;
-                    let codes = model.encode_context(&px)?.codes;
+                    let codes = match history_pair.get(scene, s) {
+                        Some(c) => c.clone(),
+                        None => {
+                            let px = images_to_tensor(&pair.map(|i| &scene.frames[i].rgb), model.config.context_hw, &Device::Cpu)?;
+                            model.encode_context(&px)?.codes
+                        }
+                    };
                     Ok(model.decode_context(&codes)?.cond_features)
                 })?;
                 let codes = codes.context("the MagVIT decoder needs codes")?;

@@ -26,6 +26,14 @@ pub struct HistoryCodes {
     pub current_dynamic: Vec<u32>,
 }
 
+/// The history's codes and, encoded on the way, the context codes of the current pair
+/// (h[now-1], h[now]): what decoding the frames of second 0 starts from.
+#[derive(Debug, Clone)]
+pub struct TokenizedHistory {
+    pub codes: HistoryCodes,
+    pub current_pair: [Vec<u32>; 2],
+}
+
 /// Frame index pair (t+s-0.1, t+s) that conditions future second `s` (0 = the present).
 pub fn context_pair(now: usize, s: usize) -> [usize; 2] {
     let t = now + FRAMES_PER_SECOND * s;
@@ -49,7 +57,7 @@ pub fn tokenize_history(
     n1: usize,
     n2: usize,
     device: &Device,
-) -> Result<HistoryCodes> {
+) -> Result<TokenizedHistory> {
     let cfg = &tok.config;
     if now < 19 || context.len() <= now || dynamic.len() <= now {
         candle_core::bail!(
@@ -69,11 +77,12 @@ pub fn tokenize_history(
     };
     let p1: Vec<usize> = (0..n1).collect();
     let p2: Vec<usize> = (start_2s..start_2s + n2).collect();
-    Ok(HistoryCodes {
+    let codes = HistoryCodes {
         prev_1s_dynamic: dyn_codes(&p1, 0)?,
         prev_2s_context: ctx.codes[3].clone(),
         prev_2s_dynamic: dyn_codes(&p2, 1)?,
         current_context: ctx.codes[5].clone(),
         current_dynamic: dyn_codes(&[now], 2)?.remove(0),
-    })
+    };
+    Ok(TokenizedHistory { codes, current_pair: [ctx.codes[4].clone(), ctx.codes[5].clone()] })
 }
