@@ -11,7 +11,7 @@
 //! single-threaded gemm each (no nested pools), or, when there are too few bands to share out,
 //! one after another on gemm's own threads.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{backend::BackendStorage, CpuStorage, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -191,40 +191,25 @@ struct SharedOut(*mut f32);
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
 
-impl CustomOp2 for Conv {
-    fn name(&self) -> &'static str {
-        "im2col-band-conv2d"
-    }
+optional_third_operand!(Conv, "im2col-band-conv2d", "im2col-band-conv2d-residual");
 
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
-        self.run(xs, xl, ws, wl, None)
-    }
-}
-
-impl CustomOp3 for Conv {
-    fn name(&self) -> &'static str {
-        "im2col-band-conv2d-residual"
-    }
-
-    fn cpu_fwd(
+impl Conv {
+    /// The convolution of x by w, accumulated onto `residual` (else zeros) plus the bias.
+    fn run(
         &self,
         xs: &CpuStorage,
         xl: &Layout,
         ws: &CpuStorage,
         wl: &Layout,
-        rs: &CpuStorage,
-        rl: &Layout,
+        residual: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(r) = rs else { candle_core::bail!("conv2d kernel: f32 residual expected, got {:?}", rs.dtype()) };
-        self.run(xs, xl, ws, wl, Some(&r[rl.start_offset()..rl.start_offset() + rl.shape().elem_count()]))
-    }
-}
-
-impl Conv {
-    /// The convolution of x by w, accumulated onto `residual` (else zeros) plus the bias.
-    fn run(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, residual: Option<&[f32]>) -> Result<(CpuStorage, Shape)> {
         let (CpuStorage::F32(x), CpuStorage::F32(w)) = (xs, ws) else {
             candle_core::bail!("conv2d kernel: f32 input and weight expected, got {:?} and {:?}", xs.dtype(), ws.dtype());
+        };
+        let residual = match residual {
+            Some((CpuStorage::F32(r), rl)) => Some(&r[rl.start_offset()..rl.start_offset() + rl.shape().elem_count()]),
+            Some((rs, _)) => candle_core::bail!("conv2d kernel: f32 residual expected, got {:?}", rs.dtype()),
+            None => None,
         };
         let (b, c_in, h, wd) = xl.shape().dims4()?;
         let (c_out, _, kh, kw) = wl.shape().dims4()?;

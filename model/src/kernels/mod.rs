@@ -10,6 +10,46 @@
 //! `# Safety` section; register-block loops index their accumulators by position on purpose.
 #![allow(clippy::missing_safety_doc, clippy::needless_range_loop)]
 
+/// `CustomOp2` and `CustomOp3` for an op whose third operand is optional (a bias, a residual):
+/// both forward to its `run(xs, xl, ws, wl, Option<(&CpuStorage, &Layout)>)`.
+macro_rules! optional_third_operand {
+    ($op:ty, $name2:literal, $name3:literal) => {
+        impl candle_core::CustomOp2 for $op {
+            fn name(&self) -> &'static str {
+                $name2
+            }
+
+            fn cpu_fwd(
+                &self,
+                xs: &candle_core::CpuStorage,
+                xl: &candle_core::Layout,
+                ws: &candle_core::CpuStorage,
+                wl: &candle_core::Layout,
+            ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+                self.run(xs, xl, ws, wl, None)
+            }
+        }
+
+        impl candle_core::CustomOp3 for $op {
+            fn name(&self) -> &'static str {
+                $name3
+            }
+
+            fn cpu_fwd(
+                &self,
+                xs: &candle_core::CpuStorage,
+                xl: &candle_core::Layout,
+                ws: &candle_core::CpuStorage,
+                wl: &candle_core::Layout,
+                ts: &candle_core::CpuStorage,
+                tl: &candle_core::Layout,
+            ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+                self.run(xs, xl, ws, wl, Some((ts, tl)))
+            }
+        }
+    };
+}
+
 pub mod amx;
 pub mod attention;
 pub mod conv;

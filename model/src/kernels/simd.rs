@@ -400,29 +400,15 @@ pub mod x86 {
     /// # Safety
     /// The CPU must have AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn gelu_slice_avx512(xs: &mut [f32]) {
-        super::isa::map_slice::<super::isa::Avx512, super::isa::Gelu>(xs)
+    pub unsafe fn map_slice_avx512<A: super::isa::Activation>(xs: &mut [f32]) {
+        super::isa::map_slice::<super::isa::Avx512, A>(xs)
     }
 
     /// # Safety
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn gelu_slice_avx2(xs: &mut [f32]) {
-        super::isa::map_slice::<super::isa::Avx2, super::isa::Gelu>(xs)
-    }
-
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn silu_slice_avx512(xs: &mut [f32]) {
-        super::isa::map_slice::<super::isa::Avx512, super::isa::Silu>(xs)
-    }
-
-    /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn silu_slice_avx2(xs: &mut [f32]) {
-        super::isa::map_slice::<super::isa::Avx2, super::isa::Silu>(xs)
+    pub unsafe fn map_slice_avx2<A: super::isa::Activation>(xs: &mut [f32]) {
+        super::isa::map_slice::<super::isa::Avx2, A>(xs)
     }
 }
 
@@ -453,39 +439,29 @@ mod isa_tests {
         exp_lanes::<Avx2>(xs)
     }
 
-    #[test]
-    fn vector_gelu_matches_the_scalar_formula_on_every_isa() {
-        // A length that leaves a tail on both ISAs.
-        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 / 400.0).chain([0.0, -0.0, 1e-6, -1e-6, 30.0, -30.0, 1e4, -1e4]).collect();
+    /// `A` on every ISA here against `want`, within `tol` relative (of 1 + |want|).
+    fn activation_matches<A: Activation>(xs: &[f32], want: impl Fn(f32) -> f32, tol: f32, name: &str) {
         for &isa in super::vector_isas() {
-            let mut got = xs.clone();
-            // SAFETY: each variant runs only where its ISA is present.
-            match isa {
-                super::VectorIsa::Avx512 => unsafe { super::x86::gelu_slice_avx512(&mut got) },
-                super::VectorIsa::Avx2 => unsafe { super::x86::gelu_slice_avx2(&mut got) },
-            }
+            let mut got = xs.to_vec();
+            super::map_on::<A>(isa, &mut got);
             for (x, g) in xs.iter().zip(got) {
-                let want = super::scalar_gelu(*x);
-                assert!((g - want).abs() <= 2e-7 * (1.0 + want.abs()), "{isa:?}: gelu({x}) = {g}, scalar {want}");
+                let w = want(*x);
+                assert!((g - w).abs() <= tol * (1.0 + w.abs()), "{isa:?}: {name}({x}) = {g}, expected {w}");
             }
         }
     }
 
     #[test]
+    fn vector_gelu_matches_the_scalar_formula_on_every_isa() {
+        // A length that leaves a tail on both ISAs.
+        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 / 400.0).chain([0.0, -0.0, 1e-6, -1e-6, 30.0, -30.0, 1e4, -1e4]).collect();
+        activation_matches::<Gelu>(&xs, super::scalar_gelu, 2e-7, "gelu");
+    }
+
+    #[test]
     fn vector_silu_matches_the_formula_on_every_isa() {
         let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 / 200.0).chain([0.0, -0.0, 1e-6, -1e-6, 90.0, -90.0, 1e4, -1e4]).collect();
-        for &isa in super::vector_isas() {
-            let mut got = xs.clone();
-            // SAFETY: each variant runs only where its ISA is present.
-            match isa {
-                super::VectorIsa::Avx512 => unsafe { super::x86::silu_slice_avx512(&mut got) },
-                super::VectorIsa::Avx2 => unsafe { super::x86::silu_slice_avx2(&mut got) },
-            }
-            for (x, g) in xs.iter().zip(got) {
-                let want = (*x as f64 / (1.0 + (-*x as f64).exp())) as f32;
-                assert!((g - want).abs() <= 4e-7 * (1.0 + want.abs()), "{isa:?}: silu({x}) = {g}, formula {want}");
-            }
-        }
+        activation_matches::<Silu>(&xs, |x| (x as f64 / (1.0 + (-x as f64).exp())) as f32, 4e-7, "silu");
     }
 
     #[test]
@@ -517,31 +493,38 @@ pub fn vector_gelu_enabled() -> bool {
 /// elsewhere or when switched off); within 2e-7 relative of the scalar formula.
 pub fn gelu_in_place(xs: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if vector_gelu_enabled() {
-        // SAFETY: each variant runs only where its ISA is present.
-        match vector_isas().first() {
-            Some(VectorIsa::Avx512) => return unsafe { x86::gelu_slice_avx512(xs) },
-            Some(VectorIsa::Avx2) => return unsafe { x86::gelu_slice_avx2(xs) },
-            None => {}
-        }
+    if vector_gelu_enabled() && map_widest::<isa::Gelu>(xs) {
+        return;
     }
-    for v in xs {
-        *v = scalar_gelu(*v);
-    }
+    xs.iter_mut().for_each(|v| *v = scalar_gelu(*v));
 }
 
 /// SiLU v / (1 + e^(−v)) in place, on the widest vector ISA here (scalar elsewhere).
 pub fn silu_in_place(xs: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: each variant runs only where its ISA is present.
-    match vector_isas().first() {
-        Some(VectorIsa::Avx512) => return unsafe { x86::silu_slice_avx512(xs) },
-        Some(VectorIsa::Avx2) => return unsafe { x86::silu_slice_avx2(xs) },
-        None => {}
+    if map_widest::<isa::Silu>(xs) {
+        return;
     }
-    for v in xs {
-        *v /= 1.0 + (-*v).exp();
+    xs.iter_mut().for_each(|v| *v /= 1.0 + (-*v).exp());
+}
+
+/// `A` over `xs` in place on `isa`, one of `vector_isas()`.
+#[cfg(target_arch = "x86_64")]
+fn map_on<A: isa::Activation>(isa: VectorIsa, xs: &mut [f32]) {
+    assert!(vector_isas().contains(&isa), "{isa:?} is not available here");
+    // SAFETY: the ISA was just checked to be this CPU's.
+    match isa {
+        VectorIsa::Avx512 => unsafe { x86::map_slice_avx512::<A>(xs) },
+        VectorIsa::Avx2 => unsafe { x86::map_slice_avx2::<A>(xs) },
     }
+}
+
+/// `A` over `xs` on the widest vector ISA here; false (nothing done) where there is none.
+#[cfg(target_arch = "x86_64")]
+fn map_widest<A: isa::Activation>(xs: &mut [f32]) -> bool {
+    let Some(&isa) = vector_isas().first() else { return false };
+    map_on::<A>(isa, xs);
+    true
 }
 
 /// candle's `gelu` formula, one value.

@@ -14,7 +14,7 @@
 //! count; elsewhere bf16 products beyond the kernel's rows (the prefill's) run on candle's f32
 //! gemm over widened copies (`widened_linear`), which beat its bf16 gemm.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{backend::BackendStorage, CpuStorage, DType, Layout, Result, Shape, Tensor};
 use half::bf16;
 use rayon::prelude::*;
 
@@ -167,33 +167,7 @@ impl SmallM {
     }
 }
 
-impl CustomOp2 for SmallM {
-    fn name(&self) -> &'static str {
-        "small-m-matmul-t"
-    }
-
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
-        self.run(xs, xl, ws, wl, None)
-    }
-}
-
-impl CustomOp3 for SmallM {
-    fn name(&self) -> &'static str {
-        "small-m-matmul-t-bias"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.run(xs, xl, ws, wl, Some((bs, bl)))
-    }
-}
+optional_third_operand!(SmallM, "small-m-matmul-t", "small-m-matmul-t-bias");
 
 /// A weight element: widened to f32 (and, on x86_64, 16 or 8 of them loaded as f32 lanes).
 pub trait Weight: Copy + Send + Sync {
