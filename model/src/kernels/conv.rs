@@ -81,7 +81,8 @@ struct Conv {
     bias: Option<Vec<f32>>,
 }
 
-/// The geometry of one convolution (h, w: the stored input; it is read `up` times larger).
+/// The geometry of one convolution (h, w: the stored input, read as `spec` says; oh, ow
+/// already count `spec.pad_after`).
 #[derive(Clone, Copy)]
 struct Geometry {
     c_in: usize,
@@ -89,9 +90,7 @@ struct Geometry {
     w: usize,
     kh: usize,
     kw: usize,
-    stride: usize,
-    pad: usize,
-    up: usize,
+    spec: ConvSpec,
     oh: usize,
     ow: usize,
 }
@@ -119,26 +118,27 @@ impl Geometry {
 
     /// One im2col row: kernel tap (i, j) of plane `plane` over output rows `oy0..oy0+rows`.
     fn fill_row(&self, plane: &[f32], oy0: usize, rows: usize, i: usize, j: usize, row: &mut [f32]) {
-        let (h, w) = (self.h * self.up, self.w * self.up);
+        let ConvSpec { stride, padding: pad, upsample: up, .. } = self.spec;
+        let (h, w) = (self.h * up, self.w * up);
         // Output columns whose input column ox·s + j − p lies inside 0..w.
-        let first = (self.pad.saturating_sub(j)).div_ceil(self.stride).min(self.ow);
-        let last = if w + self.pad > j { ((w + self.pad - j - 1) / self.stride + 1).min(self.ow) } else { 0 };
+        let first = (pad.saturating_sub(j)).div_ceil(stride).min(self.ow);
+        let last = if w + pad > j { ((w + pad - j - 1) / stride + 1).min(self.ow) } else { 0 };
         for (r, out) in row.chunks_exact_mut(self.ow).take(rows).enumerate() {
-            let iy = (oy0 + r) * self.stride + i;
-            if iy < self.pad || iy - self.pad >= h || first >= last {
+            let iy = (oy0 + r) * stride + i;
+            if iy < pad || iy - pad >= h || first >= last {
                 out.fill(0.0);
                 continue;
             }
-            let y = (iy - self.pad) / self.up;
+            let y = (iy - pad) / up;
             let src = &plane[y * self.w..(y + 1) * self.w];
             out[..first].fill(0.0);
             out[last..].fill(0.0);
-            let x0 = first * self.stride + j - self.pad;
-            if self.stride == 1 && self.up == 1 {
+            let x0 = first * stride + j - pad;
+            if stride == 1 && up == 1 {
                 out[first..last].copy_from_slice(&src[x0..x0 + (last - first)]);
             } else {
-                for (o, x) in out[first..last].iter_mut().zip((x0..).step_by(self.stride)) {
-                    *o = src[x / self.up];
+                for (o, x) in out[first..last].iter_mut().zip((x0..).step_by(stride)) {
+                    *o = src[x / up];
                 }
             }
         }
@@ -187,7 +187,7 @@ unsafe fn gemm_into(
 /// A raw pointer the band tasks share; each writes only its own output columns.
 #[derive(Clone, Copy)]
 struct SharedOut(*mut f32);
-// SAFETY: the bands write disjoint columns of the output (see `cpu_fwd`).
+// SAFETY: the bands write disjoint columns of the output (see `Conv::run`).
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
 
@@ -218,7 +218,7 @@ impl Conv {
         let (oh, ow) = spec
             .out_hw((h, wd), (kh, kw))
             .ok_or_else(|| candle_core::Error::Msg(format!("conv2d kernel: a {kh}x{kw} kernel does not fit {h}x{wd} under {spec:?}")))?;
-        let g = Geometry { c_in, h, w: wd, kh, kw, stride: spec.stride, pad: spec.padding, up: spec.upsample, oh, ow };
+        let g = Geometry { c_in, h, w: wd, kh, kw, spec, oh, ow };
         let (k_size, plane) = (g.k_size(), g.oh * g.ow);
         FLOPS.fetch_add(2 * (b * c_out * k_size * plane) as u64, Ordering::Relaxed);
         // The gemm accumulates onto the output: start it at residual + bias.
@@ -242,7 +242,7 @@ impl Conv {
             let img = &x[bi * c_in * h * wd..(bi + 1) * c_in * h * wd];
             // A 1x1 stride-1 unpadded conv reads the image itself as its im2col: channel rows
             // of h·w, the band's columns from oy0·w.
-            let (rhs, rhs_rs) = if kh == 1 && kw == 1 && g.stride == 1 && g.pad == 0 && g.up == 1 && spec.pad_after == 0 {
+            let (rhs, rhs_rs) = if kh == 1 && kw == 1 && spec == ConvSpec::new(1, 0) {
                 (img[oy0 * wd..].as_ptr(), h * wd)
             } else {
                 col.resize(k_size * n, 0.0);
