@@ -4,7 +4,7 @@
 //! ops (mean, subtract, square, mean, sqrt, divide, scale, shift), each a pass over memory with
 //! its own output, and SiLU another; at 128 x 256 x 448 that held one core for ~1 s per block.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use candle_core::{backend::BackendStorage, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// GroupNorm of `x` (B, C, …) over `groups` groups with per-channel `gamma`, `beta` and `eps`,
@@ -40,48 +40,238 @@ impl CustomOp1 for GroupNorm {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(x) = s else { candle_core::bail!("group norm kernel: f32 expected, got {:?}", s.dtype()) };
+        let x = f32_slice(s, l, "input")?;
+        let g = Groups::of(l, self.groups);
+        Ok((CpuStorage::F32(normalize(&g, x, &self.gamma, &self.beta, self.eps, self.silu)), l.shape().clone()))
+    }
+}
+
+/// How an NCHW input splits into groups: `channels` per group, `plane` values per channel.
+#[derive(Clone, Copy)]
+struct Groups {
+    groups: usize,
+    channels: usize,
+    plane: usize,
+}
+
+impl Groups {
+    fn of(l: &Layout, groups: usize) -> Self {
         let dims = l.shape().dims();
-        let (c, plane) = (dims[1], dims[2..].iter().product::<usize>());
-        let x = &x[l.start_offset()..l.start_offset() + l.shape().elem_count()];
-        let per_group = c / self.groups;
-        let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(per_group * plane).zip(x.par_chunks(per_group * plane)).enumerate().for_each(|(bg, (o, xs))| {
-            let n = xs.len() as f64;
-            let mean = lane_sum(xs, |v| v) / n;
-            let m = mean as f32;
-            let var = lane_sum(xs, |v| (v - m) * (v - m)) / n;
-            let inv = 1.0 / (var + self.eps).sqrt();
-            let c0 = (bg % self.groups) * per_group;
-            for (ci, (oc, xc)) in o.chunks_mut(plane).zip(xs.chunks(plane)).enumerate() {
-                // y = (x − mean)·inv·γ + β = x·a + b
-                let a = (inv * self.gamma[c0 + ci] as f64) as f32;
-                let b = (self.beta[c0 + ci] as f64 - mean * inv * self.gamma[c0 + ci] as f64) as f32;
-                for (y, &v) in oc.iter_mut().zip(xc) {
-                    *y = v * a + b;
-                }
-                if self.silu {
-                    crate::kernels::simd::silu_in_place(oc);
-                }
+        Groups { groups, channels: dims[1] / groups, plane: dims[2..].iter().product() }
+    }
+
+    /// Values in one (image, group) block.
+    fn len(&self) -> usize {
+        self.channels * self.plane
+    }
+}
+
+/// One (image, group) block's mean and 1/√(var + eps) (two-pass, f64 sums).
+fn statistics(xs: &[f32], eps: f64) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let mean = lane_sum(xs, |v| v) / n;
+    let m = mean as f32;
+    let var = lane_sum(xs, |v| (v - m) * (v - m)) / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// Channel c's affine (a, b) with GroupNorm(x) = x·a + b: a = inv·γ, b = β − mean·inv·γ.
+fn affine((mean, inv): (f64, f64), gamma: f32, beta: f32) -> (f32, f32) {
+    ((inv * gamma as f64) as f32, (beta as f64 - mean * inv * gamma as f64) as f32)
+}
+
+/// GroupNorm (then SiLU when `silu`) of x, one threaded pass per (image, group) block.
+fn normalize(g: &Groups, x: &[f32], gamma: &[f32], beta: &[f32], eps: f64, silu: bool) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    out.par_chunks_mut(g.len()).zip(x.par_chunks(g.len())).enumerate().for_each(|(bg, (o, xs))| {
+        let stats = statistics(xs, eps);
+        let c0 = (bg % g.groups) * g.channels;
+        for (ci, (oc, xc)) in o.chunks_mut(g.plane).zip(xs.chunks(g.plane)).enumerate() {
+            let (a, b) = affine(stats, gamma[c0 + ci], beta[c0 + ci]);
+            oc.iter_mut().zip(xc).for_each(|(y, &v)| *y = v * a + b);
+            if silu {
+                crate::kernels::simd::silu_in_place(oc);
             }
-        });
-        Ok((CpuStorage::F32(out), l.shape().clone()))
+        }
+    });
+    out
+}
+
+/// GroupNorm (+ SiLU) of `x` as `group_norm`, differentiable in x, γ and β: the training path
+/// (the backward below), where gradients are tracked. `None` where it does not apply.
+pub fn group_norm_with_grad(x: &Tensor, groups: usize, gamma: &Tensor, beta: &Tensor, eps: f64, silu: bool) -> Result<Option<Tensor>> {
+    let c = if x.rank() >= 2 { x.dim(1)? } else { 0 };
+    let applies = crate::kernels::switch::current().conv
+        && [x, gamma, beta].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu())
+        && x.rank() >= 3
+        && groups > 0
+        && c % groups == 0
+        && gamma.dims() == [c]
+        && beta.dims() == [c];
+    if !applies {
+        return Ok(None);
+    }
+    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, TrainableGroupNorm { groups, eps, silu }).map(Some)
+}
+
+/// GroupNorm (+ SiLU) with γ, β as operands, so they get gradients.
+struct TrainableGroupNorm {
+    groups: usize,
+    eps: f64,
+    silu: bool,
+}
+
+impl CustomOp3 for TrainableGroupNorm {
+    fn name(&self) -> &'static str {
+        "group-norm-silu-trainable"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, gamma, beta) = (f32_slice(xs, xl, "input")?, f32_slice(gs, gl, "gamma")?, f32_slice(bs, bl, "beta")?);
+        Ok((CpuStorage::F32(normalize(&Groups::of(xl, self.groups), x, gamma, beta, self.eps, self.silu)), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let c = gamma.dim(0)?;
+        // One pass computes all three gradients, packed [dx | dγ | dβ].
+        let packed = x.apply_op3_no_bwd(
+            &Tensor::cat(&[gamma, beta], 0)?,
+            &dy.contiguous()?,
+            &GroupNormGradient { groups: self.groups, eps: self.eps, silu: self.silu },
+        )?;
+        let n = x.elem_count();
+        let dx = packed.narrow(0, 0, n)?.reshape(x.shape())?;
+        Ok((Some(dx), Some(packed.narrow(0, n, c)?), Some(packed.narrow(0, n + c, c)?)))
+    }
+}
+
+/// (x, [γ | β], dout) -> [dx | dγ | dβ]. Per (image, group) block of m values with x̂ =
+/// (x − mean)·inv and dy = dout·silu'(y) (or dout): dβ_c = Σ dy, dγ_c = Σ dy·x̂ (over images
+/// and the plane), dx = inv·(γ_c·dy − mean(γ·dy) − x̂·mean(γ·dy·x̂)), the means over the block.
+struct GroupNormGradient {
+    groups: usize,
+    eps: f64,
+    silu: bool,
+}
+
+impl CustomOp3 for GroupNormGradient {
+    fn name(&self) -> &'static str {
+        "group-norm-silu-gradient"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ps: &CpuStorage,
+        pl: &Layout,
+        ds: &CpuStorage,
+        dl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, params, dout) = (f32_slice(xs, xl, "input")?, f32_slice(ps, pl, "gamma and beta")?, f32_slice(ds, dl, "output gradient")?);
+        let g = Groups::of(xl, self.groups);
+        let c = g.groups * g.channels;
+        let (gamma, beta) = params.split_at(c);
+        let mut out = vec![0f32; x.len() + 2 * c];
+        let (dx, dparams) = out.split_at_mut(x.len());
+        // Per block: (Σ dy, Σ dy·x̂) of each of its channels.
+        let sums: Vec<Vec<(f64, f64)>> = dx
+            .par_chunks_mut(g.len())
+            .zip(x.par_chunks(g.len()).zip(dout.par_chunks(g.len())))
+            .enumerate()
+            .map(|(bg, (dxs, (xs, douts)))| {
+                let (mean, inv) = statistics(xs, self.eps);
+                let c0 = (bg % g.groups) * g.channels;
+                let mut per_channel = Vec::with_capacity(g.channels);
+                // Pass 1: dy into dx's place, and the channel sums.
+                for ci in 0..g.channels {
+                    let span = ci * g.plane..(ci + 1) * g.plane;
+                    let (d, xc, oc) = (&mut dxs[span.clone()], &xs[span.clone()], &douts[span]);
+                    if self.silu {
+                        let (a, b) = affine((mean, inv), gamma[c0 + ci], beta[c0 + ci]);
+                        d.iter_mut().zip(xc).for_each(|(y, &v)| *y = v * a + b);
+                        crate::kernels::simd::silu_derivative_in_place(d);
+                        d.iter_mut().zip(oc).for_each(|(y, &o)| *y *= o);
+                    } else {
+                        d.copy_from_slice(oc);
+                    }
+                    let m = mean as f32;
+                    let sum_dy = lane_sum2(d, xc, |dy, _| dy);
+                    let sum_dy_xhat = lane_sum2(d, xc, |dy, v| dy * (v - m)) * inv;
+                    per_channel.push((sum_dy, sum_dy_xhat));
+                }
+                // Pass 2: dx = dy·(inv·γ_c) + x·q + r, q and r from the block's means.
+                let m = g.len() as f64;
+                let mean_gdy = per_channel.iter().zip(&gamma[c0..]).map(|((s, _), &gm)| s * gm as f64).sum::<f64>() / m;
+                let mean_gdy_xhat = per_channel.iter().zip(&gamma[c0..]).map(|((_, t), &gm)| t * gm as f64).sum::<f64>() / m;
+                let q = (-inv * inv * mean_gdy_xhat) as f32;
+                let r = (-inv * mean_gdy + mean * inv * inv * mean_gdy_xhat) as f32;
+                for (ci, (d, xc)) in dxs.chunks_mut(g.plane).zip(xs.chunks(g.plane)).enumerate() {
+                    let p = (inv * gamma[c0 + ci] as f64) as f32;
+                    d.iter_mut().zip(xc).for_each(|(dy, &v)| *dy = *dy * p + v * q + r);
+                }
+                per_channel
+            })
+            .collect();
+        // dγ, dβ: the blocks' channel sums added over the images, in order.
+        let (dgamma, dbeta) = dparams.split_at_mut(c);
+        let (mut sg, mut sb) = (vec![0f64; c], vec![0f64; c]);
+        for (bg, block) in sums.iter().enumerate() {
+            let c0 = (bg % g.groups) * g.channels;
+            for (ci, (s, t)) in block.iter().enumerate() {
+                sb[c0 + ci] += s;
+                sg[c0 + ci] += t;
+            }
+        }
+        dgamma.iter_mut().zip(sg).for_each(|(d, v)| *d = v as f32);
+        dbeta.iter_mut().zip(sb).for_each(|(d, v)| *d = v as f32);
+        Ok((CpuStorage::F32(out), Shape::from(x.len() + 2 * c)))
+    }
+}
+
+/// The f32 contents of a contiguous operand (`what` names it in the error).
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    match s {
+        CpuStorage::F32(v) if l.is_contiguous() => Ok(&v[l.start_offset()..l.start_offset() + l.shape().elem_count()]),
+        CpuStorage::F32(_) => candle_core::bail!("group norm kernel: contiguous {what} expected"),
+        _ => candle_core::bail!("group norm kernel: f32 {what} expected, got {:?}", s.dtype()),
     }
 }
 
 /// Σ f(x): in 16 f32 lanes over blocks of 1024 (so the loop vectorises), the blocks' sums in
 /// f64 (so a group of ~10^6 values keeps its digits).
 fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f64 {
-    xs.chunks(1024)
-        .map(|block| {
+    lane_sum2(xs, xs, |v, _| f(v))
+}
+
+/// Σ f(a, b) over two equal-length slices, summed as `lane_sum` does.
+fn lane_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
+    a.chunks(1024)
+        .zip(b.chunks(1024))
+        .map(|(ba, bb)| {
             let mut acc = [0f32; 16];
-            let mut lanes = block.chunks_exact(16);
-            for v in &mut lanes {
+            let (mut la, mut lb) = (ba.chunks_exact(16), bb.chunks_exact(16));
+            for (va, vb) in (&mut la).zip(&mut lb) {
                 for l in 0..16 {
-                    acc[l] += f(v[l]);
+                    acc[l] += f(va[l], vb[l]);
                 }
             }
-            let tail: f32 = lanes.remainder().iter().map(|&v| f(v)).sum();
+            let tail: f32 = la.remainder().iter().zip(lb.remainder()).map(|(&p, &q)| f(p, q)).sum();
             acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64
         })
         .sum()
@@ -106,6 +296,35 @@ mod tests {
                 let got = group_norm(&x, groups, &gamma, &beta, 1e-6, silu).unwrap().expect("kernel applies");
                 let err = (got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
                 assert!(err < 2e-5, "{b}x{c}x{h}x{w} / {groups} silu {silu}: max error {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn gradients_match_candles_group_norm_and_silu() {
+        let dev = Device::Cpu;
+        for (b, c, h, w, groups) in [(2, 64, 9, 13, 32), (1, 32, 16, 28, 32), (3, 8, 4, 4, 4)] {
+            let x = candle_core::Var::from_tensor(&(Tensor::randn(0f32, 2.0, (b, c, h, w), &dev).unwrap() + 0.7).unwrap()).unwrap();
+            let gamma = candle_core::Var::from_tensor(&Tensor::randn(1f32, 0.3, c, &dev).unwrap()).unwrap();
+            let beta = candle_core::Var::from_tensor(&Tensor::randn(0f32, 0.3, c, &dev).unwrap()).unwrap();
+            let r = Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap();
+            for silu in [false, true] {
+                let grads = |y: Tensor| {
+                    let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                    [&x, &gamma, &beta].map(|v| g.get(v).expect("a gradient").clone())
+                };
+                let gn = candle_nn::GroupNorm::new(gamma.as_tensor().clone(), beta.as_tensor().clone(), c, groups, 1e-6).unwrap();
+                let want = gn.forward(&x).unwrap();
+                let want = if silu { want.silu().unwrap() } else { want };
+                let got = group_norm_with_grad(&x, groups, &gamma, &beta, 1e-6, silu).unwrap().expect("kernel applies");
+                let max_abs = |t: &Tensor| t.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                assert!(max_abs(&(&got - &want).unwrap()) < 2e-5, "forward {b}x{c}x{h}x{w} silu {silu}");
+                for (name, got, want) in ["dx", "dgamma", "dbeta"].into_iter().zip(grads(got)).zip(grads(want)).map(|((n, g), w)| (n, g, w))
+                {
+                    assert_eq!(got.dims(), want.dims(), "{name}");
+                    let err = max_abs(&(&got - &want).unwrap());
+                    assert!(err <= 1e-4 * max_abs(&want).max(1.0), "{name} {b}x{c}x{h}x{w} / {groups} silu {silu}: max error {err}");
+                }
             }
         }
     }

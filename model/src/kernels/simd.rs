@@ -119,10 +119,23 @@ pub mod isa {
     /// its digits; within a few ulp of v / (1 + e^(−v)).
     #[inline(always)]
     pub unsafe fn silu<I: Isa>(v: I::V) -> I::V {
+        I::mul(v, sigmoid::<I>(v))
+    }
+
+    /// σ(v) = 1/(1 + e^(−v)), as `silu` writes it.
+    #[inline(always)]
+    unsafe fn sigmoid<I: Isa>(v: I::V) -> I::V {
         let one = I::splat(1.0);
         let e = exp_nonpositive::<I>(I::mul(I::abs(v), I::splat(-1.0)));
         let numerator = I::add(I::zero_below(v, I::splat(0.0), I::sub(one, e)), e);
-        I::mul(v, I::div(numerator, I::add(one, e)))
+        I::div(numerator, I::add(one, e))
+    }
+
+    /// SiLU's derivative d(v·σ(v))/dv = σ(v)·(1 + v·(1 − σ(v))).
+    #[inline(always)]
+    pub unsafe fn silu_derivative<I: Isa>(v: I::V) -> I::V {
+        let s = sigmoid::<I>(v);
+        I::mul(s, I::fmadd(v, I::sub(I::splat(1.0), s), I::splat(1.0)))
     }
 
     /// An activation applied a vector at a time. A trait rather than a closure: a closure does
@@ -144,6 +157,14 @@ pub mod isa {
         #[inline(always)]
         unsafe fn apply<I: Isa>(v: I::V) -> I::V {
             silu::<I>(v)
+        }
+    }
+
+    pub struct SiluDerivative;
+    impl Activation for SiluDerivative {
+        #[inline(always)]
+        unsafe fn apply<I: Isa>(v: I::V) -> I::V {
+            silu_derivative::<I>(v)
         }
     }
 
@@ -465,6 +486,16 @@ mod isa_tests {
     }
 
     #[test]
+    fn vector_silu_derivative_matches_the_formula_on_every_isa() {
+        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 / 200.0).chain([0.0, -0.0, 1e-6, -1e-6, 90.0, -90.0, 1e4, -1e4]).collect();
+        let want = |x: f32| {
+            let (x, s) = (x as f64, 1.0 / (1.0 + (-x as f64).exp()));
+            (s * (1.0 + x * (1.0 - s))) as f32
+        };
+        activation_matches::<SiluDerivative>(&xs, want, 1e-6, "silu'");
+    }
+
+    #[test]
     fn vector_exp_is_within_two_ulp_of_libm_on_every_isa() {
         let xs: Vec<f32> =
             (0..=20000).map(|i| -90.0 * i as f32 / 20000.0).chain([0.0, -1e-30, -0.5, -87.3, -88.0, f32::NEG_INFINITY]).collect();
@@ -506,6 +537,19 @@ pub fn silu_in_place(xs: &mut [f32]) {
         return;
     }
     xs.iter_mut().for_each(|v| *v /= 1.0 + (-*v).exp());
+}
+
+/// SiLU's derivative σ(v)·(1 + v·(1 − σ(v))) in place, on the widest vector ISA here (scalar
+/// elsewhere): the GroupNorm + SiLU backward's factor.
+pub fn silu_derivative_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if map_widest::<isa::SiluDerivative>(xs) {
+        return;
+    }
+    xs.iter_mut().for_each(|v| {
+        let s = 1.0 / (1.0 + (-*v).exp());
+        *v = s * (1.0 + *v * (1.0 - s));
+    });
 }
 
 /// `A` over `xs` in place on `isa`, one of `vector_isas()`.

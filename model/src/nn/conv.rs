@@ -1,6 +1,6 @@
-//! 2-D convolution under candle-nn's key names (`weight`, `bias`): inference takes the
-//! project's im2col-band kernel (`kernels::conv`), training (a gradient to flow) and the
-//! shapes it does not take stay on candle's conv2d.
+//! 2-D convolution under candle-nn's key names (`weight`, `bias`): inference and training both
+//! take the project's im2col-band kernels (`kernels::conv`; in training the residual is a
+//! candle add so its gradient flows); the shapes they do not take stay on candle's conv2d.
 
 use crate::kernels::conv::ConvSpec;
 use candle_core::{Module, Result, Tensor, D};
@@ -26,10 +26,17 @@ impl Conv2d {
     /// without forming the upsampled or padded input, else on candle's ops.
     fn run(&self, x: &Tensor, pad_after: usize, upsample: usize, residual: Option<&Tensor>) -> Result<Tensor> {
         let cfg = self.inner.config();
-        if cfg.dilation == 1 && cfg.groups == 1 && !self.inner.weight().track_op() {
+        let (w, bias) = (self.inner.weight(), self.inner.bias());
+        if cfg.dilation == 1 && cfg.groups == 1 {
             let spec = ConvSpec { stride: cfg.stride, padding: cfg.padding, pad_after, upsample };
-            if let Some(y) = crate::kernels::conv::conv2d(x, self.inner.weight(), self.inner.bias(), residual, spec)? {
+            if let Some(y) = crate::kernels::conv::conv2d(x, w, bias, residual, spec)? {
                 return Ok(y);
+            }
+            if let Some(y) = crate::kernels::conv::conv2d_with_grad(x, w, bias, spec)? {
+                return match residual {
+                    Some(r) => y + r,
+                    None => Ok(y),
+                };
             }
         }
         let x = if upsample > 1 {

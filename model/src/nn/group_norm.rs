@@ -1,6 +1,6 @@
-//! GroupNorm under candle-nn's keys (`weight`, `bias`): inference on the project's one-pass
-//! kernel (`kernels::norm`), with the SiLU that follows it fused in where asked; training and
-//! what the kernel does not take on candle's GroupNorm.
+//! GroupNorm under candle-nn's keys (`weight`, `bias`): inference and training on the project's
+//! one-pass kernels (`kernels::norm`, forward and backward), with the SiLU that follows it
+//! fused in where asked; what the kernels do not take on candle's GroupNorm.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -24,7 +24,11 @@ pub fn group_norm(groups: usize, channels: usize, eps: f64, vb: VarBuilder) -> R
 
 impl GroupNorm {
     fn apply(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
-        if let Some(y) = crate::kernels::norm::group_norm(x, self.groups, &self.weight, &self.bias, self.eps, silu)? {
+        use crate::kernels::norm::{group_norm, group_norm_with_grad};
+        if let Some(y) = group_norm(x, self.groups, &self.weight, &self.bias, self.eps, silu)? {
+            return Ok(y);
+        }
+        if let Some(y) = group_norm_with_grad(x, self.groups, &self.weight, &self.bias, self.eps, silu)? {
             return Ok(y);
         }
         let y = self.inner.forward(x)?;

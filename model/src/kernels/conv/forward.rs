@@ -1,0 +1,91 @@
+//! The forward pass: per band of output rows, the im2col into a reused buffer, then one gemm
+//! that writes straight into the NCHW output (bias and residual pre-filled).
+
+use super::gemm::{gemm, SharedOut, View};
+use super::geometry::Geometry;
+use super::{count_flops, f32_slice, ConvSpec};
+use candle_core::{CpuStorage, Layout, Result, Shape};
+use rayon::prelude::*;
+
+/// conv(x, w) as `spec` reads it, plus an optional bias (C_out) and residual (the output).
+pub(super) struct Conv {
+    pub spec: ConvSpec,
+    pub bias: Option<Vec<f32>>,
+}
+
+optional_third_operand!(Conv, "im2col-band-conv2d", "im2col-band-conv2d-residual");
+
+impl Conv {
+    /// The convolution of x by w, accumulated onto `residual` (else zeros) plus the bias.
+    fn run(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        residual: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = Geometry::of(xl, wl, self.spec)?;
+        let (x, w) = (f32_slice(xs, xl, "input")?, f32_slice(ws, wl, "weight")?);
+        let out = forward(&g, x, w, residual.map(|(rs, rl)| f32_slice(rs, rl, "residual")).transpose()?, self.bias.as_deref());
+        Ok((CpuStorage::F32(out), Shape::from((g.b, g.c_out, g.oh, g.ow))))
+    }
+}
+
+/// The (b, c_out, oh, ow) output of `g` for input x and weights w ([c_out, k_size], already the
+/// gemm's left operand), started at residual + bias.
+pub(super) fn forward(g: &Geometry, x: &[f32], w: &[f32], residual: Option<&[f32]>, bias: Option<&[f32]>) -> Vec<f32> {
+    count_flops(g);
+    let (k_size, plane) = (g.k_size(), g.plane());
+    // The gemm accumulates onto the output: start it at residual + bias.
+    let mut out = match residual {
+        Some(r) => r[..g.b * g.c_out * plane].to_vec(),
+        None => vec![0f32; g.b * g.c_out * plane],
+    };
+    if let Some(bias) = bias {
+        out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| {
+            let v = bias[i % g.c_out];
+            p.iter_mut().for_each(|o| *o += v);
+        });
+    }
+    let (rows_per_band, bands) = g.bands();
+    let threads = rayon::current_num_threads();
+    let ptr = SharedOut(out.as_mut_ptr());
+    let band = |(bi, oy0): (usize, usize), col: &mut Vec<f32>, gemm_threads: usize| {
+        let rows = rows_per_band.min(g.oh - oy0);
+        let n = rows * g.ow;
+        let img = &x[bi * g.image()..(bi + 1) * g.image()];
+        let rhs = if g.is_pointwise() {
+            // The band's columns of the image's channel rows, from oy0·w.
+            View::rows(img[oy0 * g.w..].as_ptr(), g.h * g.w)
+        } else {
+            col.resize(k_size * n, 0.0);
+            g.im2col(img, oy0, rows, col);
+            View::rows(col.as_ptr(), n)
+        };
+        let p = ptr;
+        // SAFETY: image bi's output rows oy0..oy0+rows are columns oy0·ow.. of its
+        // (c_out, oh·ow) block, which no other band writes; rhs is k_size rows of n inside
+        // `img` or `col`.
+        unsafe {
+            gemm(
+                p.0.add(bi * g.c_out * plane + oy0 * g.ow),
+                plane,
+                View::rows(w.as_ptr(), k_size),
+                rhs,
+                (g.c_out, k_size, n),
+                true,
+                gemm_threads,
+            )
+        };
+    };
+    if bands.len() >= 2 * threads {
+        bands.par_iter().for_each_init(Vec::new, |col, &bd| band(bd, col, 1));
+    } else {
+        let mut col = Vec::new();
+        for &bd in &bands {
+            band(bd, &mut col, threads);
+        }
+    }
+    out
+}
