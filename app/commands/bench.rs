@@ -23,6 +23,9 @@ pub struct Args {
     /// Time the MagVIT-v2 tokenizer of this preset (small, released) instead of the backbone.
     #[arg(long)]
     pub tokenizer: Option<String>,
+    /// With --tokenizer: time one training step (forward and backward) instead of inference.
+    #[arg(long, requires = "tokenizer")]
+    pub train: bool,
     /// Repetitions per tokenizer or recording timing (median reported).
     #[arg(long, default_value_t = 3)]
     pub reps: usize,
@@ -58,7 +61,7 @@ pub fn run(a: Args) -> Result<()> {
     } else if a.matmul {
         rollout::matmul_kernels(&preset(&a.preset)?, &dtypes, a.reps)?
     } else if let Some(t) = &a.tokenizer {
-        tokenizer::run(t, a.reps)?
+        tokenizer::run(t, a.reps, a.train)?
     } else {
         rollout::run(&preset(&a.preset)?, a.steps, a.no_cache_steps, &dtypes, a.kernel_ab)?
     };

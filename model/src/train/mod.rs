@@ -23,7 +23,7 @@ pub mod vla;
 pub use adamw::{optim_path, save, AdamW};
 pub use card::{Card, DecoderValidation, HeadRefit};
 pub use config::{Example, StepLog, TrainConfig, HEAD_PREFIXES};
-pub use objectives::{patch_decoder_step, tokenizer_step, TokenizerSample, Trainer};
+pub use objectives::{patch_decoder_step, tokenizer_loss, tokenizer_step, TokenizerSample, Trainer};
 pub use seeded::seeded_var_builder;
 pub use spec::TrainSpec;
 pub use vla::build_example;

@@ -111,18 +111,23 @@ pub struct TokenizerSample {
     pub dynamic: Tensor,
 }
 
-/// Tokenizer stage (the VQ autoencoder with LFQ): L1 reconstruction of both branches plus
-/// 0.25 × commitment, through the straight-through quantiser.
+/// The tokenizer stage's loss on one sample: L1 reconstruction of both branches plus 0.25 ×
+/// commitment, through the straight-through quantiser; (total, context L1, dynamic L1).
+pub fn tokenizer_loss(tok: &crate::tokenizer::CompressiveMagvit, s: &TokenizerSample) -> Result<(Tensor, Tensor, Tensor)> {
+    let (rc, rd, commit) = tok.autoencode(&s.context, &s.dynamic)?;
+    let lc = (rc - &s.context)?.abs()?.mean_all()?;
+    let ld = (rd - &s.dynamic)?.abs()?.mean_all()?;
+    Ok((((&lc + &ld)? + (&commit * 0.25)?)?, lc, ld))
+}
+
+/// Tokenizer stage (the VQ autoencoder with LFQ): one AdamW step down `tokenizer_loss`.
 pub fn tokenizer_step(
     tok: &crate::tokenizer::CompressiveMagvit,
     opt: &mut AdamW,
     s: &TokenizerSample,
     cfg: &TrainConfig,
 ) -> Result<StepLog> {
-    let (rc, rd, commit) = tok.autoencode(&s.context, &s.dynamic)?;
-    let lc = (rc - &s.context)?.abs()?.mean_all()?;
-    let ld = (rd - &s.dynamic)?.abs()?.mean_all()?;
-    let total = ((&lc + &ld)? + (&commit * 0.25)?)?;
+    let (total, lc, ld) = tokenizer_loss(tok, s)?;
     descend(opt, cfg, &total, &lc, Some(&ld))
 }
 

@@ -126,8 +126,8 @@ impl Geometry {
             if stride == 1 && up == 1 {
                 out[first..last].copy_from_slice(&src[x0..x0 + (last - first)]);
             } else {
-                for (o, x) in out[first..last].iter_mut().zip((x0..).step_by(stride)) {
-                    *o = src[x / up];
+                for (o, x) in out[first..last].iter_mut().zip(StoredColumns::new(x0, stride, up)) {
+                    *o = src[x];
                 }
             }
         }
@@ -143,10 +143,39 @@ impl Geometry {
             if stride == 1 && up == 1 {
                 dst[x0..x0 + (last - first)].iter_mut().zip(&src[first..last]).for_each(|(d, s)| *d += s);
             } else {
-                for (s, x) in src[first..last].iter().zip((x0..).step_by(stride)) {
-                    dst[x / up] += s;
+                for (s, x) in src[first..last].iter().zip(StoredColumns::new(x0, stride, up)) {
+                    dst[x] += s;
                 }
             }
         }
+    }
+}
+
+/// The stored columns x/up of the upsampled columns x0, x0 + s, x0 + 2s, …, kept as quotient
+/// and remainder so no integer division runs per pixel (one costs more than the copy).
+struct StoredColumns {
+    quotient: usize,
+    remainder: usize,
+    stride: usize,
+    up: usize,
+}
+
+impl StoredColumns {
+    fn new(x0: usize, stride: usize, up: usize) -> Self {
+        StoredColumns { quotient: x0 / up, remainder: x0 % up, stride, up }
+    }
+}
+
+impl Iterator for StoredColumns {
+    type Item = usize;
+
+    fn next(&mut self) -> Option<usize> {
+        let x = self.quotient;
+        self.remainder += self.stride;
+        while self.remainder >= self.up {
+            self.remainder -= self.up;
+            self.quotient += 1;
+        }
+        Some(x)
     }
 }
