@@ -1,7 +1,8 @@
 //! The CPU kernels behind the model's hot paths, on candle's storage with half and rayon only:
 //! `small_m` (the step loop's few-row matmuls, AVX-512 / AVX2), `amx` (bf16 on the tile unit),
-//! `attention` (fused softmax attention), `ops` (threaded gelu and dtype conversion), `conv` (the tokenizer's
-//! convolutions as im2col bands over gemm), `norm` (its GroupNorm + SiLU in one pass), `simd`
+//! `attention` (fused softmax attention), `ops` (threaded gelu and dtype conversion), `conv`
+//! (the tokenizer's convolutions as im2col bands over gemm, with their backward), `norm` (its
+//! GroupNorm + SiLU in one pass, with its backward), `simd`
 //! (the vector ISAs they are written over), `epilogue` (bias + gelu on each output) and
 //! `switch` (which of them run).
 //!

@@ -46,7 +46,23 @@ pub struct Card {
     /// A patch decoder's held-out PSNR per horizon (`train --patch-decoder`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub decoder_val: Option<DecoderValidation>,
+    /// A MagVIT-v2's held-out round trip through its hard quantiser, both branches
+    /// (`train --tokenizer-stage`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokenizer_val: Option<TokenizerValidation>,
     pub curve: Vec<StepLog>,
+}
+
+/// Mean PSNR (dB) and SSIM of held-out frames encoded and decoded: context frames at the
+/// context size, dynamic frames at the dynamic size conditioned on their context pair.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TokenizerValidation {
+    pub context_frames: usize,
+    pub context_psnr: f64,
+    pub context_ssim: f64,
+    pub dynamic_frames: usize,
+    pub dynamic_psnr: f64,
+    pub dynamic_ssim: f64,
 }
 
 /// What `--refit-head` did: ridge regression of `pred_trajectory` on the teacher-forced head
@@ -121,6 +137,7 @@ pub fn card(
             .map(Box::new),
         head_refit: None,
         decoder_val: None,
+        tokenizer_val: None,
         curve: curve.to_vec(),
     }
 }

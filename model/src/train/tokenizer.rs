@@ -1,9 +1,10 @@
 //! The tokenizer stage (`uniworld train --tokenizer-stage PRESET`): the dual-branch MagVIT-v2
-//! autoencoder with LFQ trained on synthetic frames; the card's `val_loss` is the held-out
-//! round-trip PSNR (dB) through the hard quantiser.
+//! autoencoder with LFQ trained on synthetic frames; the card's `tokenizer_val` holds the
+//! held-out round trip through the hard quantiser at both sizes (PSNR, SSIM) and its `val_loss`
+//! the dynamic frames' PSNR (dB).
 
 use super::adamw::{save, AdamW};
-use super::card::{card, resume, write_card, Card};
+use super::card::{card, resume, write_card, Card, TokenizerValidation};
 use super::driver::{self, Schedule};
 use super::objectives::{tokenizer_step, TokenizerSample};
 use super::seeded::seeded_var_builder;
@@ -33,6 +34,34 @@ fn tokenizer_samples(cfg: &MagvitConfig, (a, b): (u64, u64), progress: &dyn Prog
         progress.advance(1);
     }
     Ok(out)
+}
+
+/// Held-out round trip through the real (hard) quantiser: mean PSNR and SSIM of the context
+/// frames and of the dynamic frames (decoded conditioned on the decoded context pair).
+pub fn validate(tok: &CompressiveMagvit, samples: &[TokenizerSample]) -> Result<TokenizerValidation> {
+    let (mut context, mut dynamic) = (Vec::new(), Vec::new());
+    for s in samples {
+        let ctx = tok.encode_context(&s.context)?;
+        let dy = tok.encode_dynamic(&s.dynamic, &ctx.cond_features)?;
+        let dec = tok.decode_context(&ctx.codes)?;
+        let rec = tok.decode_dynamic(&dy.codes, &dec.cond_features)?;
+        let scores = |a: &candle_core::Tensor, b: &candle_core::Tensor| -> Result<Vec<(f64, f64)>> {
+            let (a, b) = (tensor_to_images(a)?, tensor_to_images(b)?);
+            Ok(a.iter().zip(&b).map(|(x, y)| (crate::metrics::video::psnr(x, y), crate::metrics::video::ssim(x, y))).collect())
+        };
+        context.extend(scores(&dec.image, &s.context)?);
+        dynamic.extend(scores(&rec, &s.dynamic)?);
+    }
+    let mean =
+        |v: &[(f64, f64)], f: fn(&(f64, f64)) -> f64| if v.is_empty() { f64::NAN } else { v.iter().map(f).sum::<f64>() / v.len() as f64 };
+    Ok(TokenizerValidation {
+        context_frames: context.len(),
+        context_psnr: mean(&context, |p| p.0),
+        context_ssim: mean(&context, |p| p.1),
+        dynamic_frames: dynamic.len(),
+        dynamic_psnr: mean(&dynamic, |p| p.0),
+        dynamic_ssim: mean(&dynamic, |p| p.1),
+    })
 }
 
 /// Trains the MagVIT-v2 tokenizer of `preset` (stage 0) and writes it with its card.
@@ -77,18 +106,9 @@ pub fn run(spec: &TrainSpec, preset: &str, progress: &dyn Progress) -> Result<Ca
             write_card(&spec.out, &stage_card(opt, curve))
         },
     )?;
-    // Held-out round trip through the real (hard) quantiser: mean PSNR of the dynamic frames.
-    let mut psnr = Vec::new();
-    for s in &val_set {
-        let ctx = tok.encode_context(&s.context)?;
-        let dy = tok.encode_dynamic(&s.dynamic, &ctx.cond_features)?;
-        let dec = tok.decode_context(&ctx.codes)?;
-        let rec = tok.decode_dynamic(&dy.codes, &dec.cond_features)?;
-        let (a, b) = (tensor_to_images(&rec)?, tensor_to_images(&s.dynamic)?);
-        psnr.extend(a.iter().zip(&b).map(|(x, y)| crate::metrics::video::psnr(x, y)));
-    }
+    let val = validate(&tok, &val_set)?;
     save(&varmap, &opt, None, &spec.out)?;
-    let card = Card { val_loss: (!psnr.is_empty()).then(|| psnr.iter().sum::<f64>() / psnr.len() as f64), ..stage_card(&opt, &curve) };
+    let card = Card { val_loss: Some(val.dynamic_psnr), tokenizer_val: Some(val), ..stage_card(&opt, &curve) };
     write_card(&spec.out, &card)?;
     Ok(card)
 }

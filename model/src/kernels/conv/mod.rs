@@ -10,6 +10,9 @@
 //! [c_out, c_in·kh·kw] are already the gemm's left operand; bands run in parallel with a
 //! single-threaded gemm each (no nested pools), or, when there are too few bands to share out,
 //! one after another on gemm's own threads.
+//!
+//! `geometry`: where each tap reads (im2col and its adjoint col2im); `gemm`: the strided
+//! product; `forward`: inference; `backward`: the training path (`conv2d_with_grad`).
 
 mod backward;
 mod forward;
