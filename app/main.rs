@@ -11,7 +11,7 @@ mod record;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use commands::{bench, checkpoint, compare, demo, eval, layout, parity, score, step, synth, train};
+use commands::{bench, checkpoint, compare, demo, eval, layout, parity, roundtrip, score, step, synth, train};
 
 #[derive(Parser)]
 #[command(
@@ -57,6 +57,9 @@ enum Command {
         #[command(flatten)]
         args: eval::Args,
     },
+    /// Each tokenizer's round trip of held-out future frames (tokenised and decoded as a rollout
+    /// does), PSNR/SSIM per horizon beside a copy of frame t: the ceiling on predicted frames.
+    Roundtrip(roundtrip::Args),
     /// Train a preset on synthetic scenes (teacher-forced, scheme E unless --scheme, AdamW,
     /// warm-up + cosine, clipping); writes FILE.safetensors (loader key names),
     /// FILE.optim.safetensors and FILE.card.json; --resume continues from them.
@@ -114,6 +117,7 @@ fn run() -> Result<()> {
         Command::Score(a) => score::run(a),
         Command::Eval { merge: Some(m), .. } => eval::merge_shards(m),
         Command::Eval { merge: None, args } => eval::run(args),
+        Command::Roundtrip(a) => roundtrip::run(a),
         Command::Train(a) => train::run(a),
         Command::Layout(a) => layout::run(a),
         Command::Checkpoint { action } => checkpoint::run(action),

@@ -1,5 +1,6 @@
-//! `uniworld score` and `uniworld eval` end to end: sub-scores by NAVSIM name, clear errors on
-//! bad trajectories, and sharded evaluation merging into the same table as one run.
+//! `uniworld score`, `uniworld eval` and `uniworld roundtrip` end to end: sub-scores by NAVSIM
+//! name, clear errors on bad trajectories, sharded evaluation merging into the same table as
+//! one run, tokenizers' round trips beside copying frame t.
 
 use std::process::Command;
 
@@ -184,4 +185,33 @@ fn parity_checks_the_scorer_against_navsims_fixtures_from_the_cli() {
     assert!(o.status.success() && out.contains("4 fixtures passed"), "{out}{}", String::from_utf8_lossy(&o.stderr));
     let o = uniworld().arg("parity").arg(&dir).args(["--only", "comfort"]).output().unwrap();
     assert!(String::from_utf8_lossy(&o.stdout).contains("1 fixtures passed"));
+}
+
+#[test]
+fn roundtrip_scores_each_tokenizer_on_the_same_frames_beside_copying_frame_t() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str| {
+        let json = dir.path().join(name);
+        let args = ["roundtrip", "--seeds", "1000..1003", "--tokenizer", "patch", "--tokenizer", "placeholder", "--json"];
+        let o = uniworld().args(args).arg(&json).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read_to_string(json).unwrap()
+    };
+    let text = run("a.json");
+    assert_eq!(text, run("b.json"), "the same scenes give the same scores");
+    let rows: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 3, "two tokenizers and the copy baseline");
+    let psnr = |r: &serde_json::Value| r["psnr"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>();
+    let (patch, copy) = (psnr(&rows[0]), psnr(&rows[2]));
+    assert_eq!(patch.len(), 8, "t+0.5 s .. t+4 s");
+    assert!(rows[2]["method"].as_str() == Some("copy frame t") && rows[0]["scenes"] == 3);
+    // The patch codes carry the change: their round trip beats frame t from 1 s on.
+    for h in 1..8 {
+        assert!(patch[h] > copy[h] + 1.0, "t+{} s: patch {} dB vs copy {} dB", (h + 1) as f64 / 2.0, patch[h], copy[h]);
+    }
+    // A tokenizer whose grids do not fit the preset is refused, naming both.
+    let o = uniworld().args(["roundtrip", "--seeds", "1000..1001", "--tokenizer", "random:released"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("does not fit model preset `small`"), "{err}");
 }

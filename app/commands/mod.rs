@@ -9,6 +9,7 @@ pub mod eval;
 pub mod layout;
 pub mod parity;
 pub mod record;
+pub mod roundtrip;
 pub mod score;
 pub mod step;
 pub mod synth;

@@ -3,6 +3,7 @@
 //! model, depth mode and frame decoding, beside constant-velocity and expert baselines;
 //! sharded and mergeable.
 
+pub mod roundtrip;
 pub mod score;
 pub mod table;
 

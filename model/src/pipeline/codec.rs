@@ -81,7 +81,7 @@ impl DecodeContext {
     }
 
     /// The second whose context pair decodes the predicted frame at `tenths` after t.
-    fn pair_second(self, tenths: u32) -> usize {
+    pub fn pair_second(self, tenths: u32) -> usize {
         match self {
             DecodeContext::UpstreamEval => decode_pair_second(tenths),
             DecodeContext::Causal => 0,
@@ -248,6 +248,8 @@ impl FrameCodec {
             TokenizerChoice::Random(preset) => {
                 let tc = MagvitConfig::preset(preset)
                     .with_context(|| format!("--tokenizer random:{preset}: unknown preset (known: {:?})", MagvitConfig::PRESETS))?;
+                // Before drawing the weights (seconds at the released size).
+                check_fits(&tc, cfg, &format!("random-init:{preset}"))?;
                 let expected = weights::probe(|vb| CompressiveMagvit::load(&tc, Parts::Full, vb))?;
                 let t = weights::random_tensors(&expected, seed ^ 0x70c)?;
                 (
