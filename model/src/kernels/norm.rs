@@ -11,19 +11,24 @@ use rayon::prelude::*;
 /// then SiLU when `silu`; `None` where this kernel does not apply (switched off, not CPU/f32,
 /// gradients tracked, C not divisible by `groups`).
 pub fn group_norm(x: &Tensor, groups: usize, gamma: &Tensor, beta: &Tensor, eps: f64, silu: bool) -> Result<Option<Tensor>> {
-    let c = if x.rank() >= 2 { x.dim(1)? } else { 0 };
-    let applies = crate::kernels::switch::current().conv
-        && [x, gamma, beta].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op())
-        && x.rank() >= 3
-        && groups > 0
-        && c % groups == 0
-        && gamma.dims() == [c]
-        && beta.dims() == [c];
-    if !applies {
+    if !applies(x, groups, gamma, beta)? || [x, gamma, beta].iter().any(|t| t.track_op()) {
         return Ok(None);
     }
     let op = GroupNorm { groups, gamma: gamma.to_vec1()?, beta: beta.to_vec1()?, eps, silu };
     x.contiguous()?.apply_op1_no_bwd(&op).map(Some)
+}
+
+/// Whether the kernels take this GroupNorm: switched on, CPU f32, (B, C, …) with C split evenly
+/// into `groups` and per-channel γ, β.
+fn applies(x: &Tensor, groups: usize, gamma: &Tensor, beta: &Tensor) -> Result<bool> {
+    let c = if x.rank() >= 2 { x.dim(1)? } else { 0 };
+    Ok(crate::kernels::switch::current().conv
+        && [x, gamma, beta].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu())
+        && x.rank() >= 3
+        && groups > 0
+        && c % groups == 0
+        && gamma.dims() == [c]
+        && beta.dims() == [c])
 }
 
 struct GroupNorm {
@@ -100,15 +105,7 @@ fn normalize(g: &Groups, x: &[f32], gamma: &[f32], beta: &[f32], eps: f64, silu:
 /// GroupNorm (+ SiLU) of `x` as `group_norm`, differentiable in x, γ and β: the training path
 /// (the backward below), where gradients are tracked. `None` where it does not apply.
 pub fn group_norm_with_grad(x: &Tensor, groups: usize, gamma: &Tensor, beta: &Tensor, eps: f64, silu: bool) -> Result<Option<Tensor>> {
-    let c = if x.rank() >= 2 { x.dim(1)? } else { 0 };
-    let applies = crate::kernels::switch::current().conv
-        && [x, gamma, beta].iter().all(|t| t.dtype() == DType::F32 && t.device().is_cpu())
-        && x.rank() >= 3
-        && groups > 0
-        && c % groups == 0
-        && gamma.dims() == [c]
-        && beta.dims() == [c];
-    if !applies {
+    if !applies(x, groups, gamma, beta)? {
         return Ok(None);
     }
     x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, TrainableGroupNorm { groups, eps, silu }).map(Some)

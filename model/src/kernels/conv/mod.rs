@@ -53,19 +53,29 @@ impl ConvSpec {
     }
 }
 
-/// `x` (B, C_in, H, W) convolved with `w` (C_out, C_in, KH, KW) as `spec` reads it, plus
-/// `bias` (C_out) and plus `residual` (the output's shape: a ResnetBlock's skip, added as the
-/// gemm accumulates); `None` where this kernel does not apply (switched off, not CPU/f32,
-/// gradients tracked, or shapes it does not take).
-pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>, spec: ConvSpec) -> Result<Option<Tensor>> {
-    let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op();
+fn f32_cpu(t: &Tensor) -> bool {
+    t.dtype() == DType::F32 && t.device().is_cpu()
+}
+
+/// The output's (rows, cols) where the kernels take this convolution (switched on, CPU f32,
+/// rank 4, matching channels, a C_out bias, a kernel that fits), else `None`.
+fn output_hw(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> Result<Option<(usize, usize)>> {
     let applies = crate::kernels::switch::current().conv
         && [x, w].iter().all(|t| f32_cpu(t) && t.rank() == 4)
         && bias.is_none_or(|b| f32_cpu(b) && b.dims() == [w.dim(0).unwrap_or(0)])
         && x.dim(1)? == w.dim(1)?
         && spec.stride >= 1
         && spec.upsample >= 1;
-    let Some((oh, ow)) = spec.out_hw((x.dim(2)?, x.dim(3)?), (w.dim(2)?, w.dim(3)?)).filter(|_| applies) else { return Ok(None) };
+    Ok(if applies { spec.out_hw((x.dim(2)?, x.dim(3)?), (w.dim(2)?, w.dim(3)?)) } else { None })
+}
+
+/// `x` (B, C_in, H, W) convolved with `w` (C_out, C_in, KH, KW) as `spec` reads it, plus
+/// `bias` (C_out) and plus `residual` (the output's shape: a ResnetBlock's skip, added as the
+/// gemm accumulates); `None` where this kernel does not apply (switched off, not CPU/f32,
+/// gradients tracked, or shapes it does not take).
+pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>, spec: ConvSpec) -> Result<Option<Tensor>> {
+    let tracked = [Some(x), Some(w), bias, residual].into_iter().flatten().any(|t| t.track_op());
+    let Some((oh, ow)) = output_hw(x, w, bias, spec)?.filter(|_| !tracked) else { return Ok(None) };
     if residual.is_some_and(|r| !f32_cpu(r) || r.dims() != [x.dim(0).unwrap_or(0), w.dim(0).unwrap_or(0), oh, ow]) {
         return Ok(None);
     }
@@ -83,16 +93,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, residual: Option<&T
 /// identity). `None` where this kernel does not apply (switched off, not CPU/f32, shapes it
 /// does not take).
 pub fn conv2d_with_grad(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> Result<Option<Tensor>> {
-    let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && t.rank() == 4;
-    let applies = crate::kernels::switch::current().conv
-        && f32_cpu(x)
-        && f32_cpu(w)
-        && x.dim(1)? == w.dim(1)?
-        && spec.stride >= 1
-        && spec.upsample >= 1
-        && bias.is_none_or(|b| b.dtype() == DType::F32 && b.device().is_cpu() && b.dims() == [w.dim(0).unwrap_or(0)])
-        && spec.out_hw((x.dim(2)?, x.dim(3)?), (w.dim(2)?, w.dim(3)?)).is_some();
-    if !applies {
+    if output_hw(x, w, bias, spec)?.is_none() {
         return Ok(None);
     }
     let (x, w, op) = (x.contiguous()?, w.contiguous()?, backward::TrainableConv { spec });
