@@ -108,7 +108,8 @@ pub fn run(spec: &TrainSpec, preset: &str, progress: &dyn Progress) -> Result<Ca
     )?;
     let val = validate(&tok, &val_set)?;
     save(&varmap, &opt, None, &spec.out)?;
-    let card = Card { val_loss: Some(val.dynamic_psnr), tokenizer_val: Some(val), ..stage_card(&opt, &curve) };
+    let val = (val.dynamic_frames > 0).then_some(val);
+    let card = Card { val_loss: val.as_ref().map(|v| v.dynamic_psnr), tokenizer_val: val, ..stage_card(&opt, &curve) };
     write_card(&spec.out, &card)?;
     Ok(card)
 }
