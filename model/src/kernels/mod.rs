@@ -51,6 +51,17 @@ macro_rules! optional_third_operand {
     };
 }
 
+/// The f32 contents of a contiguous operand of `kernel`'s custom op (`what` names the operand
+/// in the error).
+fn contiguous_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, kernel: &str, what: &str) -> candle_core::Result<&'a [f32]> {
+    use candle_core::backend::BackendStorage;
+    match s {
+        candle_core::CpuStorage::F32(v) if l.is_contiguous() => Ok(&v[l.start_offset()..l.start_offset() + l.shape().elem_count()]),
+        candle_core::CpuStorage::F32(_) => candle_core::bail!("{kernel} kernel: contiguous {what} expected"),
+        _ => candle_core::bail!("{kernel} kernel: f32 {what} expected, got {:?}", s.dtype()),
+    }
+}
+
 pub mod amx;
 pub mod attention;
 pub mod conv;

@@ -4,7 +4,7 @@
 //! ops (mean, subtract, square, mean, sqrt, divide, scale, shift), each a pass over memory with
 //! its own output, and SiLU another; at 128 x 256 x 448 that held one core for ~1 s per block.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// GroupNorm of `x` (B, C, …) over `groups` groups with per-channel `gamma`, `beta` and `eps`,
@@ -243,11 +243,7 @@ impl CustomOp3 for GroupNormGradient {
 
 /// The f32 contents of a contiguous operand (`what` names it in the error).
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match s {
-        CpuStorage::F32(v) if l.is_contiguous() => Ok(&v[l.start_offset()..l.start_offset() + l.shape().elem_count()]),
-        CpuStorage::F32(_) => candle_core::bail!("group norm kernel: contiguous {what} expected"),
-        _ => candle_core::bail!("group norm kernel: f32 {what} expected, got {:?}", s.dtype()),
-    }
+    super::contiguous_f32(s, l, "group norm", what)
 }
 
 /// Σ f(x): in 16 f32 lanes over blocks of 1024 (so the loop vectorises), the blocks' sums in

@@ -9,7 +9,7 @@
 //! transposed operands, single-threaded dot products in places, which kept the small
 //! MagVIT-v2 at ~18 s a training step on 2 cores (issue 28, part 4).
 
-use super::forward::forward;
+use super::forward::run_forward;
 use super::gemm::{gemm, View};
 use super::geometry::Geometry;
 use super::{count_flops, f32_slice, ConvSpec};
@@ -23,9 +23,7 @@ pub(super) struct TrainableConv {
 
 impl TrainableConv {
     fn forward(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bias: Option<&[f32]>) -> Result<(CpuStorage, Shape)> {
-        let g = Geometry::of(xl, wl, self.spec)?;
-        let out = forward(&g, f32_slice(xs, xl, "input")?, f32_slice(ws, wl, "weight")?, None, bias);
-        Ok((CpuStorage::F32(out), Shape::from((g.b, g.c_out, g.oh, g.ow))))
+        run_forward(self.spec, (xs, xl), (ws, wl), None, bias)
     }
 
     /// (dx, dw): each only where its operand tracks a gradient (an image input needs none).

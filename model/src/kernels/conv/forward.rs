@@ -25,11 +25,22 @@ impl Conv {
         wl: &Layout,
         residual: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
-        let g = Geometry::of(xl, wl, self.spec)?;
-        let (x, w) = (f32_slice(xs, xl, "input")?, f32_slice(ws, wl, "weight")?);
-        let out = forward(&g, x, w, residual.map(|(rs, rl)| f32_slice(rs, rl, "residual")).transpose()?, self.bias.as_deref());
-        Ok((CpuStorage::F32(out), Shape::from((g.b, g.c_out, g.oh, g.ow))))
+        let residual = residual.map(|(rs, rl)| f32_slice(rs, rl, "residual")).transpose()?;
+        run_forward(self.spec, (xs, xl), (ws, wl), residual, self.bias.as_deref())
     }
+}
+
+/// `forward` on custom-op operands: the geometry from their layouts, the output storage and shape.
+pub(super) fn run_forward(
+    spec: ConvSpec,
+    (xs, xl): (&CpuStorage, &Layout),
+    (ws, wl): (&CpuStorage, &Layout),
+    residual: Option<&[f32]>,
+    bias: Option<&[f32]>,
+) -> Result<(CpuStorage, Shape)> {
+    let g = Geometry::of(xl, wl, spec)?;
+    let out = forward(&g, f32_slice(xs, xl, "input")?, f32_slice(ws, wl, "weight")?, residual, bias);
+    Ok((CpuStorage::F32(out), Shape::from((g.b, g.c_out, g.oh, g.ow))))
 }
 
 /// The (b, c_out, oh, ow) output of `g` for input x and weights w ([c_out, k_size], already the

@@ -19,7 +19,7 @@ mod forward;
 mod gemm;
 mod geometry;
 
-use candle_core::{backend::BackendStorage, CpuStorage, DType, Layout, Result, Tensor};
+use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Multiply-add FLOPs (2 per MAC) of every convolution this kernel ran in the process.
@@ -110,11 +110,7 @@ fn count_flops(g: &geometry::Geometry) {
 
 /// The f32 contents of a contiguous operand (`what` names it in the error).
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match s {
-        CpuStorage::F32(v) if l.is_contiguous() => Ok(&v[l.start_offset()..l.start_offset() + l.shape().elem_count()]),
-        CpuStorage::F32(_) => candle_core::bail!("conv2d kernel: contiguous {what} expected"),
-        _ => candle_core::bail!("conv2d kernel: f32 {what} expected, got {:?}", s.dtype()),
-    }
+    super::contiguous_f32(s, l, "conv2d", what)
 }
 
 #[cfg(test)]
