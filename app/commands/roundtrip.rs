@@ -39,7 +39,7 @@ pub fn run(a: Args) -> Result<()> {
     let bars = Bars::default();
     let mut rows = Vec::new();
     for choice in &a.tokenizer {
-        let mut codec = FrameCodec::load(choice, &cfg, a.seed, a.decode_context).with_context(|| format!("--tokenizer {choice:?}"))?;
+        let mut codec = FrameCodec::load(choice, &cfg, a.seed, a.decode_context).context("--tokenizer")?;
         bars.begin("eval", end - start, 0);
         rows.push(roundtrip(&mut codec, &cfg, a.decode_context, start..end, &bars)?);
         bars.finish();
