@@ -3,7 +3,7 @@
 //! rollout pipeline the debugger and the evaluation drive, and training.
 //!
 //! Layers, lowest first; a module names only its own folder or a layer below:
-//! `kernels` → `nn` → `files`, `weights`, `error`, `progress` → `world` → `metrics` → `tokenizer` →
+//! `profile` → `kernels` → `nn` → `files`, `weights`, `error`, `progress` → `world` → `metrics` → `tokenizer` →
 //! `depth` → `vla` → `pipeline` → `eval`, `train` → `parity`.
 
 pub mod depth;
@@ -15,6 +15,7 @@ pub mod metrics;
 pub mod nn;
 pub mod parity;
 pub mod pipeline;
+pub mod profile;
 pub mod progress;
 pub mod tokenizer;
 pub mod train;

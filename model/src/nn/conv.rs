@@ -3,6 +3,7 @@
 //! candle add so its gradient flows); the shapes they do not take stay on candle's conv2d.
 
 use crate::kernels::conv::ConvSpec;
+use crate::profile::{self, Part};
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Conv2dConfig, VarBuilder};
 
@@ -25,6 +26,14 @@ impl Conv2d {
     /// at the bottom and right beyond the layer's own padding, plus `residual`: on the kernel
     /// without forming the upsampled or padded input, else on candle's ops.
     fn run(&self, x: &Tensor, pad_after: usize, upsample: usize, residual: Option<&Tensor>) -> Result<Tensor> {
+        let (_, c_in, kh, kw) = self.inner.weight().dims4()?;
+        let part = Part::of_conv((kh, kw), self.inner.config().stride, upsample);
+        // Multiply-adds per output value: c_in·kh·kw, two FLOPs each.
+        let flops = |y: &Result<Tensor>| y.as_ref().map_or(0, |y| (2 * c_in * kh * kw * y.elem_count()) as u64);
+        profile::timed(part, flops, || self.convolve(x, pad_after, upsample, residual))
+    }
+
+    fn convolve(&self, x: &Tensor, pad_after: usize, upsample: usize, residual: Option<&Tensor>) -> Result<Tensor> {
         let cfg = self.inner.config();
         let (w, bias) = (self.inner.weight(), self.inner.bias());
         if cfg.dilation == 1 && cfg.groups == 1 {

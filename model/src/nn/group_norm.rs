@@ -24,6 +24,10 @@ pub fn group_norm(groups: usize, channels: usize, eps: f64, vb: VarBuilder) -> R
 
 impl GroupNorm {
     fn apply(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
+        crate::profile::timed(crate::profile::Part::GroupNorm, |_| 0, || self.normalize(x, silu))
+    }
+
+    fn normalize(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
         use crate::kernels::norm::{group_norm, group_norm_with_grad};
         if let Some(y) = group_norm(x, self.groups, &self.weight, &self.bias, self.eps, silu)? {
             return Ok(y);

@@ -89,6 +89,10 @@ impl Module for Upsample {
 
 /// Single-head attention of token-major q (B, n, c) over k, v (B or 1, m, c), scale c^-0.5.
 fn single_head_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    crate::profile::timed(crate::profile::Part::Attention, |_| 0, || attend(q, k, v))
+}
+
+fn attend(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let c = q.dim(D::Minus1)?;
     let b = q.dim(0)?;
     let (k, v) =

@@ -1,6 +1,7 @@
 //! Lookup-free quantisation (spec §7.1): a code is the sign bits of the latent channels,
 //! channel 0 the most significant; the codebook row of a code is its bits as ±1.
 
+use crate::profile::{self, Part};
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
@@ -28,6 +29,10 @@ impl Lfq {
 
     /// Codes of a latent (N, bits, h, w), each frame's codes row-major.
     pub fn codes(&self, latent: &Tensor) -> Result<Vec<Vec<u32>>> {
+        profile::timed(Part::Quantizer, |_| 0, || self.signs(latent))
+    }
+
+    fn signs(&self, latent: &Tensor) -> Result<Vec<Vec<u32>>> {
         let (n, c, h, w) = latent.dims4()?;
         if c != self.bits {
             candle_core::bail!("LFQ: latent has {c} channels, expected {}", self.bits);
@@ -40,7 +45,11 @@ impl Lfq {
     }
 
     /// Quantised latents (N, bits, h, w) of ±1 for codes laid out row-major on an h x w grid.
-    pub fn latents(&self, codes: &[Vec<u32>], (h, w): (usize, usize), dtype: DType, device: &Device) -> Result<Tensor> {
+    pub fn latents(&self, codes: &[Vec<u32>], hw: (usize, usize), dtype: DType, device: &Device) -> Result<Tensor> {
+        profile::timed(Part::Quantizer, |_| 0, || self.codebook_rows(codes, hw, dtype, device))
+    }
+
+    fn codebook_rows(&self, codes: &[Vec<u32>], (h, w): (usize, usize), dtype: DType, device: &Device) -> Result<Tensor> {
         let n = codes.len();
         let limit = 1u32 << self.bits;
         let mut flat = Vec::with_capacity(n * h * w);
