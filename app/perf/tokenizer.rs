@@ -1,54 +1,90 @@
 //! `uniworld bench --tokenizer PRESET`: encode and decode time per frame of the MagVIT-v2 at
 //! both resolutions (random weights), each op's convolution FLOPs and achieved GFLOP/s against
-//! the f32 FMA peak measured in the same run, with the project's conv kernel and with candle's;
-//! with `--train`, one training step's forward and backward instead (the trainer's loss).
+//! the f32 FMA peak measured in the same run, with the project's conv kernels (their product on
+//! the register tiles, and on the gemm crate) and with candle's ops, and where the time went by
+//! layer kind (`profile`); with `--train`, one training step's forward and backward instead (the trainer's loss).
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use std::time::Instant;
 use uniworld_model::kernels::{self, conv, Kernels};
+use uniworld_model::profile::{self, Profile};
 use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
 use uniworld_model::train::{seeded_var_builder, tokenizer_loss, TokenizerSample};
 use uniworld_model::weights;
 
-/// Median seconds of `reps` runs of `f` (after one warm-up) and the conv FLOPs of one run.
-fn timed(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, u64)> {
+/// Median seconds of `reps` runs of `f` (after one warm-up), the conv FLOPs of one run and
+/// the layer profile of the median run.
+fn timed(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, u64, Profile)> {
     let before = conv::flops_so_far();
     f()?;
     let flops = conv::flops_so_far() - before;
-    let mut t: Vec<f64> = (0..reps.max(1))
+    let mut runs: Vec<(f64, Profile)> = (0..reps.max(1))
         .map(|_| {
             let s = Instant::now();
-            f().map(|_| s.elapsed().as_secs_f64())
+            let (r, p) = profile::collect(&mut f);
+            r.map(|_| (s.elapsed().as_secs_f64(), p))
         })
         .collect::<Result<_>>()?;
-    t.sort_by(f64::total_cmp);
-    Ok((t[t.len() / 2], flops))
+    runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (t, p) = runs.swap_remove(runs.len() / 2);
+    Ok((t, flops, p))
 }
 
-/// One row of the table: `op` timed with the project's conv and GroupNorm kernels and with
-/// candle's ops, in this run.
-fn row(name: &str, reps: usize, peak: Option<f64>, op: &dyn Fn() -> Result<()>) -> Result<String> {
+/// Where one run's `total` seconds went, by layer kind: calls, time, share, and for the
+/// convolutions their GFLOP/s and ratio to the floor at `peak`; what no layer timed is `rest`.
+fn breakdown(p: &Profile, total: f64, peak: Option<f64>, rest: &str) -> String {
+    let mut parts = p.parts.clone();
+    parts.sort_by_key(|(part, _)| *part);
+    let line = |label: &str, calls: String, s: f64, rate: String| {
+        format!("    {label:<36} {calls:>9} {s:8.3} s {:5.1} %  {rate}\n", 100.0 * s / total)
+    };
+    let mut out: String = parts
+        .iter()
+        .map(|(part, e)| {
+            let rate = if e.flops == 0 {
+                String::new()
+            } else {
+                let gflop = e.flops as f64 / 1e9;
+                let x_floor = peak.map_or(String::new(), |pk| format!(" x{:.2}", e.seconds / (gflop / pk)));
+                format!("{gflop:8.1} GFLOP {:6.1} GFLOP/s{x_floor}", gflop / e.seconds)
+            };
+            line(part.label(), format!("{} calls", e.calls), e.seconds, rate)
+        })
+        .collect();
+    out.push_str(&line(rest, String::new(), (total - p.seconds()).max(0.0), String::new()));
+    out
+}
+
+/// One row of the table: `op` timed in this run with the project's conv and GroupNorm kernels
+/// (the conv's product on its register tiles), with the same kernels but the product on the
+/// gemm crate, and with candle's ops; beneath it, where the first run's time went.
+fn row(name: &str, reps: usize, peak: Option<f64>, rest: &str, op: &dyn Fn() -> Result<()>) -> Result<String> {
     let before = kernels::switch::current();
-    kernels::switch::select(Kernels { conv: true, ..before });
-    let on = timed(reps, op);
-    kernels::switch::select(Kernels { conv: false, ..before });
-    let off = timed(reps, op);
+    let time = |conv: bool, conv_tiles: bool| {
+        kernels::switch::select(Kernels { conv, conv_tiles, ..before });
+        timed(reps, op)
+    };
+    let (tiles, gemm, candle) = (time(true, true), time(true, false), time(false, false));
     kernels::switch::select(before);
-    let ((t_on, flops), (t_off, _)) = (on?, off?);
+    let ((t_tiles, flops, profile), (t_gemm, ..), (t_candle, ..)) = (tiles?, gemm?, candle?);
     let gflop = flops as f64 / 1e9;
     let floor = peak.map(|p| gflop / p);
     let x_floor = |t: f64| floor.map_or("n/a".into(), |f| format!("x{:.2}", t / f));
     Ok(format!(
-        "  {name:<24} | {gflop:8.1} | {} | {:8.2} s {:6.1} GFLOP/s {} | {:8.2} s {} | x{:.2}\n",
+        "  {name:<24} | {gflop:8.1} | {} | {:8.2} s {:6.1} GFLOP/s {} | {:8.2} s {} | {:8.2} s {} | x{:.2} / x{:.2}\n{}",
         floor.map_or("n/a".into(), |f| format!("{f:7.2} s")),
-        t_on,
-        gflop / t_on,
-        x_floor(t_on),
-        t_off,
-        x_floor(t_off),
-        t_off / t_on
+        t_tiles,
+        gflop / t_tiles,
+        x_floor(t_tiles),
+        t_gemm,
+        x_floor(t_gemm),
+        t_candle,
+        x_floor(t_candle),
+        t_gemm / t_tiles,
+        t_candle / t_tiles,
+        breakdown(&profile, t_tiles, peak, rest)
     ))
 }
 
@@ -67,7 +103,7 @@ fn training_row(cfg: &MagvitConfig, reps: usize, peak: Option<f64>) -> Result<St
         tokenizer_loss(&tok, &sample)?.0.backward()?;
         Ok(())
     };
-    row("training step (fwd+bwd)", reps, peak, &step)
+    row("training step (fwd+bwd)", reps, peak, "other (elementwise ops, the whole backward)", &step)
 }
 
 pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
@@ -90,7 +126,7 @@ pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
         t0.elapsed().as_secs_f64(),
         peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
     );
-    let header = "  | conv GFLOP | floor at peak | conv kernel: time, GFLOP/s, x floor | candle conv2d: time, x floor | kernel speed-up\n";
+    let header = "  | conv GFLOP | floor at peak | kernels: time, GFLOP/s, x floor | product on gemm: time, x floor | candle's ops: time, x floor | speed-up vs gemm / candle\n";
     if train {
         out.push_str(&format!("  one sample: 2 context + 2 dynamic frames, loss and gradients{header}"));
         out.push_str(&training_row(&cfg, reps, peak)?);
@@ -114,7 +150,7 @@ pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
     ];
     out.push_str(&format!("  per frame (dynamic: conditioned on 2 context frames){header}"));
     for (name, op) in &ops {
-        out.push_str(&row(name, reps, peak, op)?);
+        out.push_str(&row(name, reps, peak, "other (elementwise, reshapes, copies)", op)?);
     }
     Ok(out)
 }

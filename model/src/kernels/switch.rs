@@ -25,16 +25,34 @@ pub struct Kernels {
     pub vector_gelu: bool,
     /// The tokenizer's im2col-band convolution (`conv`) instead of candle's conv2d.
     pub conv: bool,
+    /// Its product on the conv's own register tiles (else the gemm crate behind the bands).
+    pub conv_tiles: bool,
 }
 
 impl Kernels {
-    pub const ALL: Kernels =
-        Kernels { small_m: true, broadcast: true, widened_gemm: true, amx: true, attention: true, vector_gelu: true, conv: true };
-    pub const NONE: Kernels =
-        Kernels { small_m: false, broadcast: false, widened_gemm: false, amx: false, attention: false, vector_gelu: false, conv: false };
+    pub const ALL: Kernels = Kernels {
+        small_m: true,
+        broadcast: true,
+        widened_gemm: true,
+        amx: true,
+        attention: true,
+        vector_gelu: true,
+        conv: true,
+        conv_tiles: true,
+    };
+    pub const NONE: Kernels = Kernels {
+        small_m: false,
+        broadcast: false,
+        widened_gemm: false,
+        amx: false,
+        attention: false,
+        vector_gelu: false,
+        conv: false,
+        conv_tiles: false,
+    };
 
     fn bits(self) -> u8 {
-        [self.small_m, self.broadcast, self.widened_gemm, self.amx, self.attention, self.vector_gelu, self.conv]
+        [self.small_m, self.broadcast, self.widened_gemm, self.amx, self.attention, self.vector_gelu, self.conv, self.conv_tiles]
             .iter()
             .enumerate()
             .map(|(i, &on)| (on as u8) << i)
@@ -43,7 +61,16 @@ impl Kernels {
 
     fn from_bits(b: u8) -> Kernels {
         let on = |i: u8| b & (1 << i) != 0;
-        Kernels { small_m: on(0), broadcast: on(1), widened_gemm: on(2), amx: on(3), attention: on(4), vector_gelu: on(5), conv: on(6) }
+        Kernels {
+            small_m: on(0),
+            broadcast: on(1),
+            widened_gemm: on(2),
+            amx: on(3),
+            attention: on(4),
+            vector_gelu: on(5),
+            conv: on(6),
+            conv_tiles: on(7),
+        }
     }
 }
 
@@ -53,7 +80,7 @@ impl Default for Kernels {
     }
 }
 
-static CURRENT: AtomicU8 = AtomicU8::new(0b111_1111);
+static CURRENT: AtomicU8 = AtomicU8::new(0b1111_1111);
 
 /// The kernels in use.
 pub fn current() -> Kernels {
@@ -71,10 +98,10 @@ mod tests {
 
     #[test]
     fn every_switch_round_trips_through_the_stored_value() {
-        for b in 0..128u8 {
+        for b in 0..=255u8 {
             assert_eq!(Kernels::from_bits(b).bits(), b);
         }
-        assert_eq!(Kernels::ALL.bits(), 0b111_1111);
+        assert_eq!(Kernels::ALL.bits(), 0b1111_1111);
         assert_eq!(current(), Kernels::ALL, "all kernels on by default");
     }
 }

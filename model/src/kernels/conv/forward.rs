@@ -3,7 +3,9 @@
 
 use super::gemm::{gemm, SharedOut, View};
 use super::geometry::Geometry;
+use super::tiles;
 use super::{count_flops, f32_slice, ConvSpec};
+use crate::kernels::simd::{vector_isas, VectorIsa};
 use candle_core::{CpuStorage, Layout, Result, Shape};
 use rayon::prelude::*;
 
@@ -44,8 +46,26 @@ pub(super) fn run_forward(
 }
 
 /// The (b, c_out, oh, ow) output of `g` for input x and weights w ([c_out, k_size], already the
-/// gemm's left operand), started at residual + bias.
+/// gemm's left operand), started at residual + bias: a stride-1 conv on the widest vector ISA's
+/// register tiles (`tiles`), else (strided, a 1x1 conv, whose im2col is the image itself, no
+/// vector ISA, or switched off) im2col bands over gemm.
 pub(super) fn forward(g: &Geometry, x: &[f32], w: &[f32], residual: Option<&[f32]>, bias: Option<&[f32]>) -> Vec<f32> {
+    let tiles = crate::kernels::switch::current().conv_tiles && g.spec.stride == 1 && !g.is_pointwise();
+    let isa = vector_isas().first().copied().filter(|_| tiles);
+    forward_on(g, isa, x, w, residual, bias)
+}
+
+/// `forward` on `isa`'s tiles (one of `vector_isas()`; stride 1), or the bands over gemm for `None`.
+pub(super) fn forward_on(
+    g: &Geometry,
+    isa: Option<VectorIsa>,
+    x: &[f32],
+    w: &[f32],
+    residual: Option<&[f32]>,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    assert!(isa.is_none_or(|i| vector_isas().contains(&i)), "conv2d kernel: {isa:?} is not this CPU's");
+    assert!(isa.is_none() || g.spec.stride == 1, "conv2d kernel: the tiles take stride 1, not {:?}", g.spec);
     count_flops(g);
     let (k_size, plane) = (g.k_size(), g.plane());
     // The gemm accumulates onto the output: start it at residual + bias.
@@ -58,6 +78,12 @@ pub(super) fn forward(g: &Geometry, x: &[f32], w: &[f32], residual: Option<&[f32
             let v = bias[i % g.c_out];
             p.iter_mut().for_each(|o| *o += v);
         });
+    }
+    if let Some(isa) = isa {
+        let w = tiles::PackedWeights::new(isa, w, g.c_out, k_size);
+        // SAFETY: the ISA is this CPU's and the stride 1 (asserted); `out` is g's output.
+        unsafe { tiles::implicit(g, isa, x, &w, SharedOut(out.as_mut_ptr())) };
+        return out;
     }
     let (rows_per_band, bands) = g.bands();
     let threads = rayon::current_num_threads();

@@ -83,6 +83,29 @@ impl Geometry {
         });
     }
 
+    /// (rows, cols) of the input as the conv reads it: upsampled, then zero-padded by
+    /// `padding` all round and `pad_after` more at the bottom and right.
+    pub fn read_hw(&self) -> (usize, usize) {
+        let ConvSpec { padding: p, pad_after, upsample: up, .. } = self.spec;
+        (self.h * up + 2 * p + pad_after, self.w * up + 2 * p + pad_after)
+    }
+
+    /// One input channel `src` (h, w) written as the conv reads it into `dst` (`read_hw`,
+    /// zeros already): nearest-upsampled and placed inside the padding.
+    pub fn read_plane(&self, src: &[f32], dst: &mut [f32]) {
+        let ConvSpec { padding: p, upsample: up, .. } = self.spec;
+        let wp = self.read_hw().1;
+        for (yy, row) in dst.chunks_exact_mut(wp).skip(p).take(self.h * up).enumerate() {
+            let from = &src[yy / up * self.w..][..self.w];
+            let to = &mut row[p..p + self.w * up];
+            if up == 1 {
+                to.copy_from_slice(from);
+            } else {
+                to.chunks_exact_mut(up).zip(from).for_each(|(t, v)| t.fill(*v));
+            }
+        }
+    }
+
     /// The adjoint of `im2col`: adds every entry of `col` ([k_size, rows·ow]) onto the input
     /// pixel it was read from in `img` (C_in, H, W); padding reads are dropped.
     pub fn col2im(&self, col: &[f32], oy0: usize, rows: usize, img: &mut [f32]) {

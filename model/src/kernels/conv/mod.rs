@@ -11,13 +11,18 @@
 //! single-threaded gemm each (no nested pools), or, when there are too few bands to share out,
 //! one after another on gemm's own threads.
 //!
+//! Stride-1 convolutions (all but Downsample's and the 1x1s) skip the im2col altogether on the
+//! project's own register tiles (`tiles`) where the CPU has AVX-512 or AVX2.
+//!
 //! `geometry`: where each tap reads (im2col and its adjoint col2im); `gemm`: the strided
-//! product; `forward`: inference; `backward`: the training path (`conv2d_with_grad`).
+//! product; `tiles`: the stride-1 path; `forward`: inference; `backward`: the training path
+//! (`conv2d_with_grad`).
 
 mod backward;
 mod forward;
 mod gemm;
 mod geometry;
+mod tiles;
 
 use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -165,6 +170,44 @@ mod tests {
         check(2, 6, 5, (8, 14), 3, ConvSpec { upsample: 2, ..s(1, 1) });
         check(1, 3, 7, (5, 3), 3, ConvSpec { upsample: 2, ..s(1, 1) });
         check(1, 4, 4, (4, 6), 1, ConvSpec { upsample: 2, ..s(1, 0) });
+    }
+
+    /// The register tiles on every ISA here against the im2col bands over gemm, on `forward`'s
+    /// own operands (bias and residual), and bit-identical on one thread and on all.
+    #[test]
+    fn tiles_match_the_gemm_bands_on_every_isa() {
+        use geometry::Geometry;
+        let s = ConvSpec::new;
+        let up = |u| ConvSpec { upsample: u, ..s(1, 1) };
+        let cases = [
+            (1, 3, 8, (7, 9), 3, s(1, 1)),    // odd sizes
+            (2, 5, 13, (16, 28), 3, s(1, 1)), // channels not a multiple of either tile; batch 2
+            (1, 60, 20, (5, 70), 3, s(1, 1)), // two k blocks (540 rows); rows wider than a strip
+            (1, 4, 136, (6, 10), 3, s(1, 1)), // two channel groups
+            (1, 3, 4, (2, 3), 3, s(1, 1)),    // smaller than the kernel
+            (1, 2, 3, (1, 50), 3, s(1, 1)),   // one input row
+            (2, 6, 5, (8, 14), 3, up(2)),     // Upsample
+            (1, 4, 4, (4, 6), 1, ConvSpec { upsample: 2, ..s(1, 0) }),
+            (1, 3, 5, (5, 6), 3, ConvSpec { pad_after: 1, ..s(1, 0) }),
+        ];
+        let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        for (b, c_in, c_out, (h, w), k, spec) in cases {
+            let g = Geometry::new((b, c_in, h, w), (c_out, k, k), spec).unwrap();
+            let rand = |n: usize, seed: u32| {
+                (0..n).map(|i| ((i as u32 ^ seed).wrapping_mul(2654435761) >> 8) as f32 / (1 << 23) as f32 - 1.0).collect::<Vec<f32>>()
+            };
+            let (x, wt) = (rand(g.b * g.image(), 1), rand(c_out * g.k_size(), 2));
+            let (bias, residual) = (rand(c_out, 3), rand(g.b * c_out * g.plane(), 4));
+            let want = forward::forward_on(&g, None, &x, &wt, Some(&residual), Some(&bias));
+            let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+            for &isa in crate::kernels::simd::vector_isas() {
+                let got = forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias));
+                let err = got.iter().zip(&want).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                assert!(err <= 1e-6 * scale * g.k_size() as f32, "{isa:?} {b}x{c_in}x{h}x{w} -> {c_out} k{k} {spec:?}: max error {err}");
+                let one = single.install(|| forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias)));
+                assert!(one.iter().zip(&got).all(|(p, q)| p.to_bits() == q.to_bits()), "{isa:?} {spec:?}: thread count changed the result");
+            }
+        }
     }
 
     #[test]

@@ -1,0 +1,257 @@
+//! Stride-1 convolutions (the ResnetBlocks' 3x3, conv_in/out, Upsample's conv over the nearest
+//! x2 input) on the project's own register tiles, with no im2col: each image is copied once as
+//! the conv reads it (zero-padded, upsampled), and a tile's B operand, tap (c, i, j) of a
+//! strip of consecutive pixels, is then one row of that copy at a fixed offset; the weights are
+//! packed once per call so a tile's broadcasts are one forward stream.
+//!
+//! Why: the im2col bands over gemm wrote and re-packed 9 copies of every input; here there are
+//! none, and the Upsample convs no longer gather through the x2 index per pixel. Measured side
+//! by side on one box (`uniworld bench --tokenizer released`, Intel Xeon AVX-512, 2 threads):
+//! level with gemm on the plain 3x3 convs, x1.16–1.30 on the Upsample convs. Strided convs
+//! (Downsample) stay on the im2col bands over gemm.
+//!
+//! Tiles: AVX-512 8 channels x 48 pixels (24 zmm accumulators), AVX2 6 x 16 (12 ymm); the
+//! pixels are the vector lanes, so a tile adds onto NCHW output rows as they lie.
+
+use super::gemm::SharedOut;
+use super::geometry::Geometry;
+use crate::kernels::simd::VectorIsa;
+use rayon::prelude::*;
+
+/// Rows of k (channels x taps) per block: each block is one pass of adds onto a task's output
+/// tiles, and a task's block of packed weights (128 channels: 256 KiB) stays in L2. Tried on
+/// the released tokenizer's shapes: 64 and 128 lose up to 30 % at 512 input channels.
+const KC: usize = 512;
+/// The widest strip of any ISA's tile (AVX-512: 3 vectors of 16).
+const MAX_NR: usize = 48;
+/// Strips per task of the implicit conv, at most: 384 pixels on AVX-512.
+const STRIPS_PER_TASK: usize = 8;
+/// Tile-row blocks of output channels per task of the implicit conv (128 on AVX-512).
+const CHANNEL_BLOCKS: usize = 16;
+
+/// Pixels per strip (the tile's width) on `isa`.
+fn strip_width(isa: VectorIsa) -> usize {
+    match isa {
+        VectorIsa::Avx512 => 48,
+        VectorIsa::Avx2 => 16,
+    }
+}
+
+/// Output channels per tile on `isa`.
+fn tile_rows(isa: VectorIsa) -> usize {
+    match isa {
+        VectorIsa::Avx512 => 8,
+        VectorIsa::Avx2 => 6,
+    }
+}
+
+/// The weights [c_out, k_size] laid out as the tiles read them: per KC-row block of k, per
+/// block of MR output channels, kc rows of MR values, so a tile's broadcasts are one forward
+/// stream rather than MR rows k_size floats apart. Channels past c_out up to a whole block
+/// are zeros.
+pub(super) struct PackedWeights {
+    data: Vec<f32>,
+    /// c_out rounded up to a whole number of MR blocks.
+    c_pad: usize,
+}
+
+impl PackedWeights {
+    pub fn new(isa: VectorIsa, w: &[f32], c_out: usize, k_size: usize) -> Self {
+        let mr = tile_rows(isa);
+        let c_pad = c_out.div_ceil(mr) * mr;
+        let mut data = vec![0f32; c_pad * k_size];
+        // Block (k0, channel block cb) starts at k0·c_pad + cb·MR·kc: the blocks before k0 are
+        // all KC rows of c_pad.
+        data.par_chunks_mut(KC * c_pad).enumerate().for_each(|(kb, blocks)| {
+            let k0 = kb * KC;
+            let kc = KC.min(k_size - k0);
+            for (cb, block) in blocks.chunks_mut(mr * kc).enumerate() {
+                // Each weight row read forward, written every MR floats.
+                for r in 0..mr.min(c_out - cb * mr) {
+                    let row = &w[(cb * mr + r) * k_size + k0..][..kc];
+                    block[r..].iter_mut().step_by(mr).zip(row).for_each(|(d, v)| *d = *v);
+                }
+            }
+        });
+        PackedWeights { data, c_pad }
+    }
+
+    /// The k block starting at row k0 (a multiple of KC).
+    fn block(&self, k0: usize) -> *const f32 {
+        self.data[k0 * self.c_pad..].as_ptr()
+    }
+}
+
+/// One strip's product for one k block: `out` += w[:, k0..k0 + kc] · B, where row k of B is
+/// the NR floats at `b + offsets[k]`. The strip's lanes are `lanes` consecutive pixels of a
+/// grid `wp` pixels wide from column `x`, of which columns below `ow` are output pixels (at
+/// `out` + row · ow + column; rows of channel co `plane` apart) and the rest never stored.
+struct Strip {
+    /// The k block of the packed weights (`PackedWeights::block`).
+    a: *const f32,
+    kc: usize,
+    c_out: usize,
+    b: *const f32,
+    offsets: *const usize,
+    out: *mut f32,
+    x: usize,
+    ow: usize,
+    wp: usize,
+    lanes: usize,
+    plane: usize,
+}
+
+/// out (b, c_out, oh, ow) += a stride-1 conv of `g` over x, with no im2col at all: each image
+/// is read once into its zero-padded (and upsampled) copy, `wp` wide. Output pixel (y, x)
+/// taken as q = y·wp + x on that width, tap (c, i, j) of the strip of pixels q.. is the row of
+/// NR floats at (c, i, j) + q of the copy, so strips run on across output rows; the wp − ow
+/// columns in between are computed and never stored. Strips share out over the threads.
+/// `out` already holds residual + bias.
+///
+/// # Safety
+/// `isa` must be this CPU's, `g.spec.stride` 1; `out` must hold g's output, written by no one else.
+pub(super) unsafe fn implicit(g: &Geometry, isa: VectorIsa, x: &[f32], w: &PackedWeights, out: SharedOut) {
+    debug_assert_eq!(g.spec.stride, 1);
+    let (hp, wp) = g.read_hw();
+    let read_len = g.c_in * hp * wp;
+    // A tile's loads reach past the last pixel by up to NR - 1 floats (lanes never stored).
+    let mut read = vec![0f32; g.b * read_len + MAX_NR];
+    read[..g.b * read_len].par_chunks_mut(hp * wp).enumerate().for_each(|(p, plane)| {
+        let (bi, c) = (p / g.c_in, p % g.c_in);
+        g.read_plane(&x[bi * g.image() + c * g.h * g.w..][..g.h * g.w], plane)
+    });
+    let per_channel = g.kh * g.kw;
+    let offsets: Vec<usize> = (0..g.k_size()).map(|t| (t / per_channel) * hp * wp + (t % per_channel / g.kw) * wp + t % g.kw).collect();
+    let (nr, mc) = (strip_width(isa), CHANNEL_BLOCKS * tile_rows(isa));
+    // Tasks: per image, chunks of up to STRIPS_PER_TASK strips of the grid's pixels up to the
+    // last output pixel, times groups of up to mc output channels (so a task's output and
+    // weight block stay in L2), at least 4 per thread where the conv is small.
+    let pixels = (g.oh - 1) * wp + g.ow;
+    let (strips, groups) = (pixels.div_ceil(nr), g.c_out.div_ceil(mc));
+    let want = (4 * rayon::current_num_threads()).div_ceil(g.b * groups);
+    let per_task = STRIPS_PER_TASK.min(strips.div_ceil(want)).max(1);
+    let chunks = strips.div_ceil(per_task);
+    let (read_at, offsets_at) = (read.as_ptr() as usize, offsets.as_ptr() as usize);
+    // SAFETY: each task adds onto its own output pixels and channels of image bi; every tap
+    // row read lies inside `read` (the last strip's full-width loads inside its slack).
+    let task = |t: usize| unsafe {
+        let o = out;
+        let (bi, chunk, group) = (t / (chunks * groups), t / groups % chunks, t % groups);
+        let (first, co0) = (chunk * per_task * nr, group * mc);
+        let last = pixels.min(first + per_task * nr);
+        // Per k block, every channel block of the group runs over a strip while its tap rows
+        // are in cache.
+        for k0 in (0..g.k_size()).step_by(KC) {
+            let kc = KC.min(g.k_size() - k0);
+            for q in (first..last).step_by(nr) {
+                let strip = Strip {
+                    a: w.block(k0).add(co0 * kc),
+                    kc,
+                    c_out: mc.min(g.c_out - co0),
+                    b: (read_at as *const f32).add(bi * read_len + q),
+                    offsets: (offsets_at as *const usize).add(k0),
+                    out: o.0.add((bi * g.c_out + co0) * g.plane() + q / wp * g.ow),
+                    x: q % wp,
+                    ow: g.ow,
+                    wp,
+                    lanes: nr.min(last - q),
+                    plane: g.plane(),
+                };
+                multiply(isa, &strip);
+            }
+        }
+    };
+    (0..g.b * chunks * groups).into_par_iter().for_each(task);
+}
+
+/// # Safety
+/// `isa` must be this CPU's; `s`'s pointers must cover what it names.
+unsafe fn multiply(isa: VectorIsa, s: &Strip) {
+    #[cfg(target_arch = "x86_64")]
+    match isa {
+        VectorIsa::Avx512 => x86::strip_avx512(s),
+        VectorIsa::Avx2 => x86::strip_avx2(s),
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (isa, s);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{Strip, MAX_NR};
+    use crate::kernels::simd::isa::{Avx2, Avx512, Isa};
+
+    /// A strip on AVX-512: 8 channels x 48 pixels, or 16 / 32 pixels for a narrower tail.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn strip_avx512(s: &Strip) {
+        match s.lanes.div_ceil(Avx512::LANES) {
+            1 => strip::<Avx512, 8, 1>(s),
+            2 => strip::<Avx512, 8, 2>(s),
+            _ => strip::<Avx512, 8, 3>(s),
+        }
+    }
+
+    /// A strip on AVX2: 6 channels x 16 pixels, or 8 for a narrower tail.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn strip_avx2(s: &Strip) {
+        match s.lanes.div_ceil(Avx2::LANES) {
+            1 => strip::<Avx2, 6, 1>(s),
+            _ => strip::<Avx2, 6, 2>(s),
+        }
+    }
+
+    /// Every MR-channel block of `s.out` += its weights · the strip, MR x VECS vectors of
+    /// accumulators held in registers over the block's kc rows. A last block short of MR
+    /// channels has zero weights in its missing rows (computed, not stored); lanes past `s.lanes` or on
+    /// columns past `s.ow` are computed from whatever lies there and never stored.
+    #[inline(always)]
+    unsafe fn strip<I: Isa, const MR: usize, const VECS: usize>(s: &Strip) {
+        let nr = VECS * I::LANES;
+        for co in (0..s.c_out).step_by(MR) {
+            let rows = MR.min(s.c_out - co);
+            let a = s.a.add(co * s.kc);
+            let mut acc = [[I::zero(); VECS]; MR];
+            for k in 0..s.kc {
+                let b = s.b.add(*s.offsets.add(k));
+                let mut bv = [I::zero(); VECS];
+                for v in 0..VECS {
+                    bv[v] = I::load(b.add(v * I::LANES));
+                }
+                for r in 0..MR {
+                    let av = I::splat(*a.add(k * MR + r));
+                    for v in 0..VECS {
+                        acc[r][v] = I::fmadd(av, bv[v], acc[r][v]);
+                    }
+                }
+            }
+            let c = s.out.add(co * s.plane);
+            if rows == MR && s.lanes == nr && s.x + nr <= s.ow {
+                for r in 0..MR {
+                    for v in 0..VECS {
+                        let p = c.add(r * s.plane + s.x + v * I::LANES);
+                        I::store(p, I::add(I::load(p), acc[r][v]));
+                    }
+                }
+            } else {
+                let mut tile = [[0f32; MAX_NR]; MR];
+                for r in 0..MR {
+                    for v in 0..VECS {
+                        I::store(tile[r].as_mut_ptr().add(v * I::LANES), acc[r][v]);
+                    }
+                }
+                for (r, lanes) in tile.iter().enumerate().take(rows) {
+                    let (mut row, mut x) = (c.add(r * s.plane), s.x);
+                    for t in &lanes[..s.lanes.min(nr)] {
+                        if x < s.ow {
+                            *row.add(x) += t;
+                        }
+                        x += 1;
+                        if x == s.wp {
+                            (row, x) = (row.add(s.ow), 0);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
