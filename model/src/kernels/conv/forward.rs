@@ -68,6 +68,20 @@ pub(super) fn forward_on(
     assert!(isa.is_none() || g.spec.stride == 1, "conv2d kernel: the tiles take stride 1, not {:?}", g.spec);
     count_flops(g);
     let (k_size, plane) = (g.k_size(), g.plane());
+    if let Some(isa) = isa {
+        let len = g.b * g.c_out * plane;
+        let w = tiles::PackedWeights::new(isa, w, g.c_out, k_size);
+        let mut out = Vec::with_capacity(len);
+        let start = tiles::Start { bias: bias.map(|b| &b[..g.c_out]), residual: residual.map(|r| &r[..len]) };
+        // SAFETY: the ISA is this CPU's and the stride 1 (asserted); `out` has room for g's
+        // output, and `implicit` writes every value of it (its first k block stores
+        // residual + bias + product everywhere) before anything reads it.
+        unsafe {
+            tiles::implicit(g, isa, x, &w, start, SharedOut(out.as_mut_ptr()));
+            out.set_len(len);
+        }
+        return out;
+    }
     // The gemm accumulates onto the output: start it at residual + bias.
     let mut out = match residual {
         Some(r) => r[..g.b * g.c_out * plane].to_vec(),
@@ -78,12 +92,6 @@ pub(super) fn forward_on(
             let v = bias[i % g.c_out];
             p.iter_mut().for_each(|o| *o += v);
         });
-    }
-    if let Some(isa) = isa {
-        let w = tiles::PackedWeights::new(isa, w, g.c_out, k_size);
-        // SAFETY: the ISA is this CPU's and the stride 1 (asserted); `out` is g's output.
-        unsafe { tiles::implicit(g, isa, x, &w, SharedOut(out.as_mut_ptr())) };
-        return out;
     }
     let (rows_per_band, bands) = g.bands();
     let threads = rayon::current_num_threads();

@@ -82,7 +82,14 @@ impl PackedWeights {
     }
 }
 
-/// One strip's product for one k block: `out` += w[:, k0..k0 + kc] · B, where row k of B is
+/// What an output starts from: bias (c_out) and residual (the output's shape), either absent.
+pub(super) struct Start<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub residual: Option<&'a [f32]>,
+}
+
+/// One strip's product for one k block: `out` += w[:, k0..k0 + kc] · B (on the first block,
+/// `first`: `out` = bias + residual + that, `out` not read), where row k of B is
 /// the NR floats at `b + offsets[k]`. The strip's lanes are `lanes` consecutive pixels of a
 /// grid `wp` pixels wide from column `x`, of which columns below `ow` are output pixels (at
 /// `out` + row · ow + column; rows of channel co `plane` apart) and the rest never stored.
@@ -94,6 +101,11 @@ struct Strip {
     b: *const f32,
     offsets: *const usize,
     out: *mut f32,
+    first: bool,
+    /// The bias at the strip's first channel, or null.
+    bias: *const f32,
+    /// The residual where `out` points, laid out as the output, or null.
+    residual: *const f32,
     x: usize,
     ow: usize,
     wp: usize,
@@ -105,12 +117,14 @@ struct Strip {
 /// is read once into its zero-padded (and upsampled) copy, `wp` wide. Output pixel (y, x)
 /// taken as q = y·wp + x on that width, tap (c, i, j) of the strip of pixels q.. is the row of
 /// NR floats at (c, i, j) + q of the copy, so strips run on across output rows; the wp − ow
-/// columns in between are computed and never stored. Strips share out over the threads.
-/// `out` already holds residual + bias.
+/// columns in between are computed and never stored. Strips share out over the threads. The
+/// first k block writes every output value as `start` + its product (the output is not read
+/// before), the others add on.
 ///
 /// # Safety
-/// `isa` must be this CPU's, `g.spec.stride` 1; `out` must hold g's output, written by no one else.
-pub(super) unsafe fn implicit(g: &Geometry, isa: VectorIsa, x: &[f32], w: &PackedWeights, out: SharedOut) {
+/// `isa` must be this CPU's, `g.spec.stride` 1; `out` must have room for g's output, written
+/// by no one else.
+pub(super) unsafe fn implicit(g: &Geometry, isa: VectorIsa, x: &[f32], w: &PackedWeights, start: Start, out: SharedOut) {
     debug_assert_eq!(g.spec.stride, 1);
     let (hp, wp) = g.read_hw();
     let read_len = g.c_in * hp * wp;
@@ -132,6 +146,7 @@ pub(super) unsafe fn implicit(g: &Geometry, isa: VectorIsa, x: &[f32], w: &Packe
     let per_task = STRIPS_PER_TASK.min(strips.div_ceil(want)).max(1);
     let chunks = strips.div_ceil(per_task);
     let (read_at, offsets_at) = (read.as_ptr() as usize, offsets.as_ptr() as usize);
+    let (bias_at, residual_at) = (start.bias.map_or(0, |b| b.as_ptr() as usize), start.residual.map_or(0, |r| r.as_ptr() as usize));
     // SAFETY: each task adds onto its own output pixels and channels of image bi; every tap
     // row read lies inside `read` (the last strip's full-width loads inside its slack).
     let task = |t: usize| unsafe {
@@ -144,13 +159,17 @@ pub(super) unsafe fn implicit(g: &Geometry, isa: VectorIsa, x: &[f32], w: &Packe
         for k0 in (0..g.k_size()).step_by(KC) {
             let kc = KC.min(g.k_size() - k0);
             for q in (first..last).step_by(nr) {
+                let at = (bi * g.c_out + co0) * g.plane() + q / wp * g.ow;
                 let strip = Strip {
                     a: w.block(k0).add(co0 * kc),
                     kc,
                     c_out: mc.min(g.c_out - co0),
                     b: (read_at as *const f32).add(bi * read_len + q),
                     offsets: (offsets_at as *const usize).add(k0),
-                    out: o.0.add((bi * g.c_out + co0) * g.plane() + q / wp * g.ow),
+                    out: o.0.add(at),
+                    first: k0 == 0,
+                    bias: if bias_at == 0 { std::ptr::null() } else { (bias_at as *const f32).add(co0) },
+                    residual: if residual_at == 0 { std::ptr::null() } else { (residual_at as *const f32).add(at) },
                     x: q % wp,
                     ow: g.ow,
                     wp,
@@ -225,11 +244,33 @@ mod x86 {
                 }
             }
             let c = s.out.add(co * s.plane);
+            // What the products add onto at offset `at` from `c`, channel co + r.
+            let base = |r: usize, at: usize| -> f32 {
+                if !s.first {
+                    return *c.add(at);
+                }
+                let bias = if s.bias.is_null() { 0.0 } else { *s.bias.add(co + r) };
+                if s.residual.is_null() {
+                    bias
+                } else {
+                    bias + *s.residual.add(co * s.plane + at)
+                }
+            };
             if rows == MR && s.lanes == nr && s.x + nr <= s.ow {
                 for r in 0..MR {
                     for v in 0..VECS {
-                        let p = c.add(r * s.plane + s.x + v * I::LANES);
-                        I::store(p, I::add(I::load(p), acc[r][v]));
+                        let at = r * s.plane + s.x + v * I::LANES;
+                        let onto = if !s.first {
+                            I::load(c.add(at))
+                        } else {
+                            let bias = I::splat(if s.bias.is_null() { 0.0 } else { *s.bias.add(co + r) });
+                            if s.residual.is_null() {
+                                bias
+                            } else {
+                                I::add(bias, I::load(s.residual.add(co * s.plane + at)))
+                            }
+                        };
+                        I::store(c.add(at), I::add(onto, acc[r][v]));
                     }
                 }
             } else {
@@ -243,7 +284,8 @@ mod x86 {
                     let (mut row, mut x) = (c.add(r * s.plane), s.x);
                     for t in &lanes[..s.lanes.min(nr)] {
                         if x < s.ow {
-                            *row.add(x) += t;
+                            let at = row.offset_from(c) as usize + x;
+                            *c.add(at) = base(r, at) + t;
                         }
                         x += 1;
                         if x == s.wp {
