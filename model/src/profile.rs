@@ -105,20 +105,23 @@ thread_local! {
     static ACTIVE: RefCell<Option<Profile>> = const { RefCell::new(None) };
 }
 
-/// `f()`, its wall time added to `part` (with `flops`) if a [`collect`] runs on this thread.
-pub fn timed<T>(part: Part, flops: impl FnOnce(&T) -> u64, f: impl FnOnce() -> T) -> T {
+/// `f()`, its wall time added to `part` (with `flops` of its result) if a [`collect`] runs on
+/// this thread; a result whose `flops` is `None` (the layer did not run here after all) is not
+/// counted.
+pub fn timed<T>(part: Part, flops: impl FnOnce(&T) -> Option<u64>, f: impl FnOnce() -> T) -> T {
     if !ACTIVE.with(|a| a.borrow().is_some()) {
         return f();
     }
     let start = Instant::now();
     let out = f();
     let seconds = start.elapsed().as_secs_f64();
-    let flops = flops(&out);
-    ACTIVE.with(|a| {
-        if let Some(p) = a.borrow_mut().as_mut() {
-            p.add(part, seconds, flops)
-        }
-    });
+    if let Some(flops) = flops(&out) {
+        ACTIVE.with(|a| {
+            if let Some(p) = a.borrow_mut().as_mut() {
+                p.add(part, seconds, flops)
+            }
+        });
+    }
     out
 }
 
@@ -137,12 +140,12 @@ mod tests {
 
     #[test]
     fn layers_are_counted_only_inside_collect_and_only_on_its_thread() {
-        timed(Part::GroupNorm, |_| 0, || ());
+        timed(Part::GroupNorm, |_| Some(0), || ());
         let ((), p) = collect(|| {
-            timed(Part::Conv3x3, |_| 10, || std::thread::sleep(std::time::Duration::from_millis(5)));
-            timed(Part::Conv3x3, |_| 5, || ());
-            timed(Part::GroupNorm, |_| 0, || ());
-            std::thread::spawn(|| timed(Part::Attention, |_| 0, || ())).join().unwrap();
+            timed(Part::Conv3x3, |_| Some(10), || std::thread::sleep(std::time::Duration::from_millis(5)));
+            timed(Part::Conv3x3, |_| Some(5), || ());
+            timed(Part::GroupNorm, |_| Some(0), || ());
+            std::thread::spawn(|| timed(Part::Attention, |_| Some(0), || ())).join().unwrap();
         });
         let kinds: Vec<Part> = p.parts.iter().map(|(k, _)| *k).collect();
         assert_eq!(kinds, [Part::Conv3x3, Part::GroupNorm]);
@@ -150,6 +153,8 @@ mod tests {
         assert_eq!((conv.calls, conv.flops), (2, 15));
         assert!(conv.seconds >= 0.005, "{conv:?}");
         assert!(p.seconds() >= conv.seconds);
+        // A layer that reports no result is not counted.
+        assert!(collect(|| timed(Part::Conv3x3, |_| None, || ())).1.parts.is_empty());
         // Outside collect again: nothing is recorded.
         assert_eq!(collect(|| ()).1, Profile::default());
     }
@@ -157,10 +162,10 @@ mod tests {
     #[test]
     fn an_inner_collect_takes_its_own_layers_and_the_outer_goes_on() {
         let ((), outer) = collect(|| {
-            timed(Part::Conv1x1, |_| 1, || ());
-            let ((), inner) = collect(|| timed(Part::Quantizer, |_| 0, || ()));
+            timed(Part::Conv1x1, |_| Some(1), || ());
+            let ((), inner) = collect(|| timed(Part::Quantizer, |_| Some(0), || ()));
             assert_eq!(inner.parts.len(), 1);
-            timed(Part::Conv1x1, |_| 1, || ());
+            timed(Part::Conv1x1, |_| Some(1), || ());
         });
         assert_eq!(outer.parts.len(), 1);
         assert_eq!(outer.parts[0].1.calls, 2);

@@ -92,14 +92,66 @@ fn normalize(g: &Groups, x: &[f32], gamma: &[f32], beta: &[f32], eps: f64, silu:
         let stats = statistics(xs, eps);
         let c0 = (bg % g.groups) * g.channels;
         for (ci, (oc, xc)) in o.chunks_mut(g.plane).zip(xs.chunks(g.plane)).enumerate() {
-            let (a, b) = affine(stats, gamma[c0 + ci], beta[c0 + ci]);
-            oc.iter_mut().zip(xc).for_each(|(y, &v)| *y = v * a + b);
-            if silu {
-                crate::kernels::simd::silu_in_place(oc);
-            }
+            apply(xc, affine(stats, gamma[c0 + ci], beta[c0 + ci]), silu, oc);
         }
     });
     out
+}
+
+/// One channel's values `xc` as GroupNorm (a, b) and then SiLU (when `silu`) leave them, into `out`.
+fn apply(xc: &[f32], (a, b): (f32, f32), silu: bool, out: &mut [f32]) {
+    out.iter_mut().zip(xc).for_each(|(y, &v)| *y = v * a + b);
+    if silu {
+        crate::kernels::simd::silu_in_place(out);
+    }
+}
+
+/// GroupNorm (+ SiLU) of an NCHW input as per-(image, channel) affine maps, for a consumer that
+/// reads every value once anyway (the conv's input copy) to apply while it reads: the same
+/// statistics and arithmetic as `group_norm`, so the values are bit for bit its output's.
+pub struct ChannelAffine {
+    /// (a, b) per image and channel, image-major: GroupNorm(x) = x·a + b.
+    maps: Vec<(f32, f32)>,
+    silu: bool,
+}
+
+impl ChannelAffine {
+    /// The maps of x (B, C, …) contiguous, or `None` where `group_norm` would not apply.
+    pub fn of(x: &Tensor, groups: usize, gamma: &Tensor, beta: &Tensor, eps: f64, silu: bool) -> Result<Option<Self>> {
+        if !applies(x, groups, gamma, beta)? || [x, gamma, beta].iter().any(|t| t.track_op()) || !x.is_contiguous() {
+            return Ok(None);
+        }
+        let (gamma, beta) = (gamma.to_vec1::<f32>()?, beta.to_vec1::<f32>()?);
+        let (storage, layout) = x.storage_and_layout();
+        let candle_core::Storage::Cpu(cpu) = &*storage else { return Ok(None) };
+        let xs = f32_slice(cpu, layout, "input")?;
+        let g = Groups::of(layout, groups);
+        let maps = xs
+            .par_chunks(g.len())
+            .enumerate()
+            .flat_map_iter(|(bg, block)| {
+                let stats = statistics(block, eps);
+                let c0 = (bg % g.groups) * g.channels;
+                (c0..c0 + g.channels).map(move |c| (stats, c))
+            })
+            .map(|(stats, c)| affine(stats, gamma[c], beta[c]))
+            .collect();
+        Ok(Some(ChannelAffine { maps, silu }))
+    }
+
+    /// Channel `c` of image `image` (its values `xc`) normalised into `out`.
+    pub fn apply(&self, image: usize, c: usize, channels: usize, xc: &[f32], out: &mut [f32]) {
+        apply(xc, self.maps[image * channels + c], self.silu, out)
+    }
+
+    /// Maps held: images x channels.
+    pub fn len(&self) -> usize {
+        self.maps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.maps.is_empty()
+    }
 }
 
 /// GroupNorm (+ SiLU) of `x` as `group_norm`, differentiable in x, γ and β: the training path

@@ -3,6 +3,7 @@
 //! candle add so its gradient flows); the shapes they do not take stay on candle's conv2d.
 
 use crate::kernels::conv::ConvSpec;
+use crate::nn::GroupNorm;
 use crate::profile::{self, Part};
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Conv2dConfig, VarBuilder};
@@ -29,7 +30,7 @@ impl Conv2d {
         let (_, c_in, kh, kw) = self.inner.weight().dims4()?;
         let part = Part::of_conv((kh, kw), self.inner.config().stride, upsample);
         // Multiply-adds per output value: c_in·kh·kw, two FLOPs each.
-        let flops = |y: &Result<Tensor>| y.as_ref().map_or(0, |y| (2 * c_in * kh * kw * y.elem_count()) as u64);
+        let flops = |y: &Result<Tensor>| Some(y.as_ref().map_or(0, |y| (2 * c_in * kh * kw * y.elem_count()) as u64));
         profile::timed(part, flops, || self.convolve(x, pad_after, upsample, residual))
     }
 
@@ -60,6 +61,31 @@ impl Conv2d {
             Some(r) => y + r,
             None => Ok(y),
         }
+    }
+
+    /// conv(silu(norm(x))) (+ `residual`): the ResnetBlock's `GN -> swish -> conv`, on the
+    /// kernels without forming the normalised tensor (the same values bit for bit), else as the
+    /// two layers one after the other.
+    pub fn forward_after_norm(&self, x: &Tensor, norm: &GroupNorm, residual: Option<&Tensor>) -> Result<Tensor> {
+        let cfg = self.inner.config();
+        if cfg.dilation == 1 && cfg.groups == 1 {
+            let (_, c_in, kh, kw) = self.inner.weight().dims4()?;
+            let part = Part::of_conv((kh, kw), cfg.stride, 1);
+            // Not counted where the fused kernel did not apply (the fallback below counts its layers).
+            let flops = |y: &Result<Option<Tensor>>| match y {
+                Ok(None) => None,
+                Ok(Some(y)) => Some((2 * c_in * kh * kw * y.elem_count()) as u64),
+                Err(_) => Some(0),
+            };
+            let spec = ConvSpec::new(cfg.stride, cfg.padding);
+            let fused = profile::timed(part, flops, || {
+                crate::kernels::conv::conv2d_after_group_norm(x, &norm.params(true), self.inner.weight(), self.inner.bias(), residual, spec)
+            })?;
+            if let Some(y) = fused {
+                return Ok(y);
+            }
+        }
+        self.run(&norm.forward_silu(x)?, 0, 1, residual)
     }
 
     /// conv(x) + `residual` (a skip connection), the sum formed as the output accumulates.

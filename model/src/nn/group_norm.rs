@@ -24,7 +24,7 @@ pub fn group_norm(groups: usize, channels: usize, eps: f64, vb: VarBuilder) -> R
 
 impl GroupNorm {
     fn apply(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
-        crate::profile::timed(crate::profile::Part::GroupNorm, |_| 0, || self.normalize(x, silu))
+        crate::profile::timed(crate::profile::Part::GroupNorm, |_| Some(0), || self.normalize(x, silu))
     }
 
     fn normalize(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
@@ -41,6 +41,11 @@ impl GroupNorm {
         } else {
             Ok(y)
         }
+    }
+
+    /// Its parameters, for a conv that normalises its own input (`Conv2d::forward_after_norm`).
+    pub(crate) fn params(&self, silu: bool) -> crate::kernels::conv::GroupNormParams<'_> {
+        crate::kernels::conv::GroupNormParams { groups: self.groups, gamma: &self.weight, beta: &self.bias, eps: self.eps, silu }
     }
 
     /// silu(GroupNorm(x)): the ResnetBlock's and the heads' `GN -> swish`.

@@ -42,12 +42,12 @@ impl ResnetBlock {
 
 impl Module for ResnetBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
+        let h = self.conv1.forward_after_norm(x, &self.norm1, None)?;
         let skip = match &self.nin_shortcut {
             Some(s) => s.forward(x)?,
             None => x.clone(),
         };
-        self.conv2.forward_plus(&self.norm2.forward_silu(&h)?, &skip)
+        self.conv2.forward_after_norm(&h, &self.norm2, Some(&skip))
     }
 }
 
@@ -89,7 +89,7 @@ impl Module for Upsample {
 
 /// Single-head attention of token-major q (B, n, c) over k, v (B or 1, m, c), scale c^-0.5.
 fn single_head_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-    crate::profile::timed(crate::profile::Part::Attention, |_| 0, || attend(q, k, v))
+    crate::profile::timed(crate::profile::Part::Attention, |_| Some(0), || attend(q, k, v))
 }
 
 fn attend(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {

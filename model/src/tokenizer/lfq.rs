@@ -29,7 +29,7 @@ impl Lfq {
 
     /// Codes of a latent (N, bits, h, w), each frame's codes row-major.
     pub fn codes(&self, latent: &Tensor) -> Result<Vec<Vec<u32>>> {
-        profile::timed(Part::Quantizer, |_| 0, || self.signs(latent))
+        profile::timed(Part::Quantizer, |_| Some(0), || self.signs(latent))
     }
 
     fn signs(&self, latent: &Tensor) -> Result<Vec<Vec<u32>>> {
@@ -46,7 +46,7 @@ impl Lfq {
 
     /// Quantised latents (N, bits, h, w) of ±1 for codes laid out row-major on an h x w grid.
     pub fn latents(&self, codes: &[Vec<u32>], hw: (usize, usize), dtype: DType, device: &Device) -> Result<Tensor> {
-        profile::timed(Part::Quantizer, |_| 0, || self.codebook_rows(codes, hw, dtype, device))
+        profile::timed(Part::Quantizer, |_| Some(0), || self.codebook_rows(codes, hw, dtype, device))
     }
 
     fn codebook_rows(&self, codes: &[Vec<u32>], (h, w): (usize, usize), dtype: DType, device: &Device) -> Result<Tensor> {

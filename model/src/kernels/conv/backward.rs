@@ -23,7 +23,7 @@ pub(super) struct TrainableConv {
 
 impl TrainableConv {
     fn forward(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bias: Option<&[f32]>) -> Result<(CpuStorage, Shape)> {
-        run_forward(self.spec, (xs, xl), (ws, wl), None, bias)
+        run_forward(self.spec, (xs, xl), (ws, wl), None, bias, None)
     }
 
     /// (dx, dw): each only where its operand tracks a gradient (an image input needs none).

@@ -5,14 +5,17 @@ use super::gemm::{gemm, SharedOut, View};
 use super::geometry::Geometry;
 use super::tiles;
 use super::{count_flops, f32_slice, ConvSpec};
+use crate::kernels::norm::ChannelAffine;
 use crate::kernels::simd::{vector_isas, VectorIsa};
 use candle_core::{CpuStorage, Layout, Result, Shape};
 use rayon::prelude::*;
 
-/// conv(x, w) as `spec` reads it, plus an optional bias (C_out) and residual (the output).
+/// conv(x, w) as `spec` reads it, plus an optional bias (C_out) and residual (the output), of
+/// x as it is or as `prologue` (GroupNorm + SiLU) leaves it.
 pub(super) struct Conv {
     pub spec: ConvSpec,
     pub bias: Option<Vec<f32>>,
+    pub prologue: Option<ChannelAffine>,
 }
 
 optional_third_operand!(Conv, "im2col-band-conv2d", "im2col-band-conv2d-residual");
@@ -28,7 +31,7 @@ impl Conv {
         residual: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
         let residual = residual.map(|(rs, rl)| f32_slice(rs, rl, "residual")).transpose()?;
-        run_forward(self.spec, (xs, xl), (ws, wl), residual, self.bias.as_deref())
+        run_forward(self.spec, (xs, xl), (ws, wl), residual, self.bias.as_deref(), self.prologue.as_ref())
     }
 }
 
@@ -39,20 +42,32 @@ pub(super) fn run_forward(
     (ws, wl): (&CpuStorage, &Layout),
     residual: Option<&[f32]>,
     bias: Option<&[f32]>,
+    prologue: Option<&ChannelAffine>,
 ) -> Result<(CpuStorage, Shape)> {
     let g = Geometry::of(xl, wl, spec)?;
-    let out = forward(&g, f32_slice(xs, xl, "input")?, f32_slice(ws, wl, "weight")?, residual, bias);
+    if prologue.is_some_and(|p| p.len() != g.b * g.c_in) {
+        candle_core::bail!("conv2d kernel: {} GroupNorm maps for {} x {} channels", prologue.map_or(0, |p| p.len()), g.b, g.c_in);
+    }
+    let out = forward(&g, f32_slice(xs, xl, "input")?, f32_slice(ws, wl, "weight")?, residual, bias, prologue);
     Ok((CpuStorage::F32(out), Shape::from((g.b, g.c_out, g.oh, g.ow))))
 }
 
 /// The (b, c_out, oh, ow) output of `g` for input x and weights w ([c_out, k_size], already the
 /// gemm's left operand), started at residual + bias: a stride-1 conv on the widest vector ISA's
 /// register tiles (`tiles`), else (strided, a 1x1 conv, whose im2col is the image itself, no
-/// vector ISA, or switched off) im2col bands over gemm.
-pub(super) fn forward(g: &Geometry, x: &[f32], w: &[f32], residual: Option<&[f32]>, bias: Option<&[f32]>) -> Vec<f32> {
+/// vector ISA, or switched off) im2col bands over gemm. With `prologue`, of x as it leaves
+/// (one map per image and input channel): applied in the tiles' input copy, else up front.
+pub(super) fn forward(
+    g: &Geometry,
+    x: &[f32],
+    w: &[f32],
+    residual: Option<&[f32]>,
+    bias: Option<&[f32]>,
+    prologue: Option<&ChannelAffine>,
+) -> Vec<f32> {
     let tiles = crate::kernels::switch::current().conv_tiles && g.spec.stride == 1 && !g.is_pointwise();
     let isa = vector_isas().first().copied().filter(|_| tiles);
-    forward_on(g, isa, x, w, residual, bias)
+    forward_on(g, isa, x, w, residual, bias, prologue)
 }
 
 /// `forward` on `isa`'s tiles (one of `vector_isas()`; stride 1), or the bands over gemm for `None`.
@@ -63,6 +78,7 @@ pub(super) fn forward_on(
     w: &[f32],
     residual: Option<&[f32]>,
     bias: Option<&[f32]>,
+    prologue: Option<&ChannelAffine>,
 ) -> Vec<f32> {
     assert!(isa.is_none_or(|i| vector_isas().contains(&i)), "conv2d kernel: {isa:?} is not this CPU's");
     assert!(isa.is_none() || g.spec.stride == 1, "conv2d kernel: the tiles take stride 1, not {:?}", g.spec);
@@ -77,11 +93,25 @@ pub(super) fn forward_on(
         // output, and `implicit` writes every value of it (its first k block stores
         // residual + bias + product everywhere) before anything reads it.
         unsafe {
-            tiles::implicit(g, isa, x, &w, start, SharedOut(out.as_mut_ptr()));
+            tiles::implicit(g, isa, x, prologue, &w, start, SharedOut(out.as_mut_ptr()));
             out.set_len(len);
         }
         return out;
     }
+    let normalized: Vec<f32>;
+    let x = match prologue {
+        None => x,
+        Some(p) => {
+            let mut n = vec![0f32; x.len()];
+            let plane = g.h * g.w;
+            n.par_chunks_mut(plane)
+                .zip(x.par_chunks(plane))
+                .enumerate()
+                .for_each(|(i, (o, xc))| p.apply(i / g.c_in, i % g.c_in, g.c_in, xc, o));
+            normalized = n;
+            &normalized
+        }
+    };
     // The gemm accumulates onto the output: start it at residual + bias.
     let mut out = match residual {
         Some(r) => r[..g.b * g.c_out * plane].to_vec(),

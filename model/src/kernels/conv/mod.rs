@@ -24,6 +24,7 @@ mod gemm;
 mod geometry;
 mod tiles;
 
+use crate::kernels::norm::ChannelAffine;
 use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -79,17 +80,64 @@ fn output_hw(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> R
 /// gemm accumulates); `None` where this kernel does not apply (switched off, not CPU/f32,
 /// gradients tracked, or shapes it does not take).
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>, spec: ConvSpec) -> Result<Option<Tensor>> {
-    let tracked = [Some(x), Some(w), bias, residual].into_iter().flatten().any(|t| t.track_op());
-    let Some((oh, ow)) = output_hw(x, w, bias, spec)?.filter(|_| !tracked) else { return Ok(None) };
-    if residual.is_some_and(|r| !f32_cpu(r) || r.dims() != [x.dim(0).unwrap_or(0), w.dim(0).unwrap_or(0), oh, ow]) {
+    if !inference_applies(x, w, bias, residual, spec)? {
         return Ok(None);
     }
+    run(x, w, bias, residual, spec, None).map(Some)
+}
+
+/// Whether the inference op takes these operands: `output_hw`'s checks, no gradients tracked,
+/// and a residual (if any) of the output's shape.
+fn inference_applies(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>, spec: ConvSpec) -> Result<bool> {
+    let tracked = [Some(x), Some(w), bias, residual].into_iter().flatten().any(|t| t.track_op());
+    let Some((oh, ow)) = output_hw(x, w, bias, spec)?.filter(|_| !tracked) else { return Ok(false) };
+    Ok(residual.is_none_or(|r| f32_cpu(r) && r.dims() == [x.dim(0).unwrap_or(0), w.dim(0).unwrap_or(0), oh, ow]))
+}
+
+/// The inference op on operands `conv2d` or `conv2d_after_group_norm` has checked.
+fn run(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
+    spec: ConvSpec,
+    prologue: Option<ChannelAffine>,
+) -> Result<Tensor> {
     let (x, w) = (x.contiguous()?, w.contiguous()?);
-    let op = forward::Conv { spec, bias: bias.map(|b| b.to_vec1()).transpose()? };
-    Ok(Some(match residual {
-        Some(r) => x.apply_op3_no_bwd(&w, &r.contiguous()?, &op)?,
-        None => x.apply_op2_no_bwd(&w, &op)?,
-    }))
+    let op = forward::Conv { spec, bias: bias.map(|b| b.to_vec1()).transpose()?, prologue };
+    match residual {
+        Some(r) => x.apply_op3_no_bwd(&w, &r.contiguous()?, &op),
+        None => x.apply_op2_no_bwd(&w, &op),
+    }
+}
+
+/// GroupNorm's parameters, for a conv that applies them to its input (`conv2d_after_group_norm`).
+pub struct GroupNormParams<'a> {
+    pub groups: usize,
+    pub gamma: &'a Tensor,
+    pub beta: &'a Tensor,
+    pub eps: f64,
+    pub silu: bool,
+}
+
+/// `conv2d` of GroupNorm(x) (then SiLU where `norm.silu`) without forming the normalised
+/// tensor: the statistics are one read of x and the affine + SiLU are applied as the conv reads
+/// its input (the ResnetBlock's `GN -> swish -> conv`); bit for bit `conv2d` of
+/// `kernels::norm::group_norm`'s output. `None` where either kernel does not apply.
+pub fn conv2d_after_group_norm(
+    x: &Tensor,
+    norm: &GroupNormParams,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
+    spec: ConvSpec,
+) -> Result<Option<Tensor>> {
+    if !inference_applies(x, w, bias, residual, spec)? {
+        return Ok(None);
+    }
+    let x = x.contiguous()?;
+    let Some(prologue) = ChannelAffine::of(&x, norm.groups, norm.gamma, norm.beta, norm.eps, norm.silu)? else { return Ok(None) };
+    run(&x, w, bias, residual, spec, Some(prologue)).map(Some)
 }
 
 /// `x` (B, C_in, H, W) convolved with `w` (C_out, C_in, KH, KW) as `spec` reads it, with a
@@ -198,16 +246,54 @@ mod tests {
             };
             let (x, wt) = (rand(g.b * g.image(), 1), rand(c_out * g.k_size(), 2));
             let (bias, residual) = (rand(c_out, 3), rand(g.b * c_out * g.plane(), 4));
-            let want = forward::forward_on(&g, None, &x, &wt, Some(&residual), Some(&bias));
+            let want = forward::forward_on(&g, None, &x, &wt, Some(&residual), Some(&bias), None);
             let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
             for &isa in crate::kernels::simd::vector_isas() {
-                let got = forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias));
+                let got = forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias), None);
                 let err = got.iter().zip(&want).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
                 assert!(err <= 1e-6 * scale * g.k_size() as f32, "{isa:?} {b}x{c_in}x{h}x{w} -> {c_out} k{k} {spec:?}: max error {err}");
-                let one = single.install(|| forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias)));
+                let one = single.install(|| forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias), None));
                 assert!(one.iter().zip(&got).all(|(p, q)| p.to_bits() == q.to_bits()), "{isa:?} {spec:?}: thread count changed the result");
             }
         }
+    }
+
+    /// The conv of GroupNorm + SiLU applied as it reads, bit for bit the conv of the normalised
+    /// tensor: through the public op (the tiles at stride 1, the bands at stride 2) and on the
+    /// gemm bands directly (normalised up front), with bias and residual.
+    #[test]
+    fn conv_after_group_norm_is_conv_of_group_norm_bit_for_bit() {
+        let dev = Device::Cpu;
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+        for (b, c_in, c_out, (h, w), groups, spec) in
+            [(2, 8, 12, (9, 30), 4, ConvSpec::new(1, 1)), (1, 6, 5, (7, 5), 3, ConvSpec::new(2, 0))]
+        {
+            let x = (Tensor::randn(0.5f32, 2.0, (b, c_in, h, w), &dev).unwrap() * 3.0).unwrap();
+            let wt = Tensor::randn(0f32, 0.3, (c_out, c_in, 3, 3), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 1.0, c_out, &dev).unwrap();
+            let (gamma, beta) = (Tensor::randn(1f32, 0.2, c_in, &dev).unwrap(), Tensor::randn(0f32, 0.2, c_in, &dev).unwrap());
+            let norm = GroupNormParams { groups, gamma: &gamma, beta: &beta, eps: 1e-6, silu: true };
+            let normalised = crate::kernels::norm::group_norm(&x, groups, &gamma, &beta, 1e-6, true).unwrap().unwrap();
+            let (oh, ow) = spec.out_hw((h, w), (3, 3)).unwrap();
+            let skip = Tensor::randn(0f32, 1.0, (b, c_out, oh, ow), &dev).unwrap();
+            let want = bits(flat(&conv2d(&normalised, &wt, Some(&bias), Some(&skip), spec).unwrap().unwrap()));
+            let got = bits(flat(&conv2d_after_group_norm(&x, &norm, &wt, Some(&bias), Some(&skip), spec).unwrap().unwrap()));
+            assert!(got == want, "{spec:?}: differs from conv2d of group_norm");
+            let g = geometry::Geometry::new((b, c_in, h, w), (c_out, 3, 3), spec).unwrap();
+            let maps = ChannelAffine::of(&x, groups, &gamma, &beta, 1e-6, true).unwrap().unwrap();
+            let (wv, bv, sv) = (flat(&wt), flat(&bias), flat(&skip));
+            let bands = |x: &[f32], p: Option<&ChannelAffine>| bits(forward::forward_on(&g, None, x, &wv, Some(&sv), Some(&bv), p));
+            assert!(
+                bands(&flat(&x), Some(&maps)) == bands(&flat(&normalised), None),
+                "{spec:?}: the bands' up-front normalisation differs"
+            );
+        }
+        let tracked = candle_core::Var::randn(0f32, 1.0, (1, 4, 5, 5), &dev).unwrap();
+        let (g1, b0) = (Tensor::ones(4, DType::F32, &dev).unwrap(), Tensor::zeros(4, DType::F32, &dev).unwrap());
+        let norm = GroupNormParams { groups: 2, gamma: &g1, beta: &b0, eps: 1e-6, silu: true };
+        let w = Tensor::randn(0f32, 1.0, (3, 4, 3, 3), &dev).unwrap();
+        assert!(conv2d_after_group_norm(tracked.as_tensor(), &norm, &w, None, None, ConvSpec::new(1, 1)).unwrap().is_none());
     }
 
     #[test]

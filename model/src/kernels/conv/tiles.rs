@@ -15,6 +15,7 @@
 
 use super::gemm::SharedOut;
 use super::geometry::Geometry;
+use crate::kernels::norm::ChannelAffine;
 use crate::kernels::simd::VectorIsa;
 use rayon::prelude::*;
 
@@ -124,15 +125,32 @@ struct Strip {
 /// # Safety
 /// `isa` must be this CPU's, `g.spec.stride` 1; `out` must have room for g's output, written
 /// by no one else.
-pub(super) unsafe fn implicit(g: &Geometry, isa: VectorIsa, x: &[f32], w: &PackedWeights, start: Start, out: SharedOut) {
+pub(super) unsafe fn implicit(
+    g: &Geometry,
+    isa: VectorIsa,
+    x: &[f32],
+    prologue: Option<&ChannelAffine>,
+    w: &PackedWeights,
+    start: Start,
+    out: SharedOut,
+) {
     debug_assert_eq!(g.spec.stride, 1);
     let (hp, wp) = g.read_hw();
     let read_len = g.c_in * hp * wp;
     // A tile's loads reach past the last pixel by up to NR - 1 floats (lanes never stored).
     let mut read = vec![0f32; g.b * read_len + MAX_NR];
-    read[..g.b * read_len].par_chunks_mut(hp * wp).enumerate().for_each(|(p, plane)| {
+    read[..g.b * read_len].par_chunks_mut(hp * wp).enumerate().for_each_init(Vec::new, |normalized, (p, plane)| {
         let (bi, c) = (p / g.c_in, p % g.c_in);
-        g.read_plane(&x[bi * g.image() + c * g.h * g.w..][..g.h * g.w], plane)
+        let src = &x[bi * g.image() + c * g.h * g.w..][..g.h * g.w];
+        match prologue {
+            None => g.read_plane(src, plane),
+            Some(norm) => {
+                // The whole channel at once, as GroupNorm's own kernel normalises it.
+                normalized.resize(src.len(), 0.0);
+                norm.apply(bi, c, g.c_in, src, normalized);
+                g.read_plane(normalized, plane)
+            }
+        }
     });
     let per_channel = g.kh * g.kw;
     let offsets: Vec<usize> = (0..g.k_size()).map(|t| (t / per_channel) * hp * wp + (t % per_channel / g.kw) * wp + t % g.kw).collect();
