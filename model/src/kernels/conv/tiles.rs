@@ -2,13 +2,14 @@
 //! x2 input) on the project's own register tiles, with no im2col: each image is copied once as
 //! the conv reads it (zero-padded, upsampled), and a tile's B operand, tap (c, i, j) of a
 //! strip of consecutive pixels, is then one row of that copy at a fixed offset; the weights are
-//! packed once per call so a tile's broadcasts are one forward stream.
+//! packed once per call so a tile's broadcasts are one forward stream. A ResnetBlock's
+//! GroupNorm + SiLU is applied in that copy (`prologue`), so its output is never written.
 //!
 //! Why: the im2col bands over gemm wrote and re-packed 9 copies of every input; here there are
 //! none, and the Upsample convs no longer gather through the x2 index per pixel. Measured side
-//! by side on one box (`uniworld bench --tokenizer released`, Intel Xeon AVX-512, 2 threads):
-//! level with gemm on the plain 3x3 convs, x1.16–1.30 on the Upsample convs. Strided convs
-//! (Downsample) stay on the im2col bands over gemm.
+//! by side (`uniworld bench --tokenizer released --reps 3`, Intel Xeon AVX-512, 2 threads):
+//! x1.14–1.29 faster per frame than the bands over gemm. Strided convs (Downsample) stay on the
+//! im2col bands over gemm.
 //!
 //! Tiles: AVX-512 8 channels x 48 pixels (24 zmm accumulators), AVX2 6 x 16 (12 ymm); the
 //! pixels are the vector lanes, so a tile adds onto NCHW output rows as they lie.
