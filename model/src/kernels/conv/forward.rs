@@ -48,38 +48,34 @@ pub(super) fn run_forward(
     if prologue.is_some_and(|p| p.len() != g.b * g.c_in) {
         candle_core::bail!("conv2d kernel: {} GroupNorm maps for {} x {} channels", prologue.map_or(0, |p| p.len()), g.b, g.c_in);
     }
-    let out = forward(&g, f32_slice(xs, xl, "input")?, f32_slice(ws, wl, "weight")?, residual, bias, prologue);
+    let out = forward(&g, Operands { x: f32_slice(xs, xl, "input")?, w: f32_slice(ws, wl, "weight")?, residual, bias, prologue });
     Ok((CpuStorage::F32(out), Shape::from((g.b, g.c_out, g.oh, g.ow))))
 }
 
-/// The (b, c_out, oh, ow) output of `g` for input x and weights w ([c_out, k_size], already the
-/// gemm's left operand), started at residual + bias: a stride-1 conv on the widest vector ISA's
-/// register tiles (`tiles`), else (strided, a 1x1 conv, whose im2col is the image itself, no
-/// vector ISA, or switched off) im2col bands over gemm. With `prologue`, of x as it leaves
-/// (one map per image and input channel): applied in the tiles' input copy, else up front.
-pub(super) fn forward(
-    g: &Geometry,
-    x: &[f32],
-    w: &[f32],
-    residual: Option<&[f32]>,
-    bias: Option<&[f32]>,
-    prologue: Option<&ChannelAffine>,
-) -> Vec<f32> {
+/// What a forward pass reads: the input x, as `prologue` (GroupNorm + SiLU, one map per image
+/// and input channel) leaves it where given; the weights w ([c_out, k_size], already the gemm's
+/// left operand); and what the output starts from, residual + bias.
+#[derive(Clone, Copy)]
+pub(super) struct Operands<'a> {
+    pub x: &'a [f32],
+    pub w: &'a [f32],
+    pub residual: Option<&'a [f32]>,
+    pub bias: Option<&'a [f32]>,
+    pub prologue: Option<&'a ChannelAffine>,
+}
+
+/// The (b, c_out, oh, ow) output of `g` for `ops`: a stride-1 conv on the widest vector ISA's
+/// register tiles (`tiles`; the prologue applied in their input copy), else (strided, a 1x1
+/// conv, whose im2col is the image itself, no vector ISA, or switched off) im2col bands over
+/// gemm (the prologue applied up front).
+pub(super) fn forward(g: &Geometry, ops: Operands) -> Vec<f32> {
     let tiles = crate::kernels::switch::current().conv_tiles && g.spec.stride == 1 && !g.is_pointwise();
     let isa = vector_isas().first().copied().filter(|_| tiles);
-    forward_on(g, isa, x, w, residual, bias, prologue)
+    forward_on(g, isa, ops)
 }
 
 /// `forward` on `isa`'s tiles (one of `vector_isas()`; stride 1), or the bands over gemm for `None`.
-pub(super) fn forward_on(
-    g: &Geometry,
-    isa: Option<VectorIsa>,
-    x: &[f32],
-    w: &[f32],
-    residual: Option<&[f32]>,
-    bias: Option<&[f32]>,
-    prologue: Option<&ChannelAffine>,
-) -> Vec<f32> {
+pub(super) fn forward_on(g: &Geometry, isa: Option<VectorIsa>, Operands { x, w, residual, bias, prologue }: Operands) -> Vec<f32> {
     assert!(isa.is_none_or(|i| vector_isas().contains(&i)), "conv2d kernel: {isa:?} is not this CPU's");
     assert!(isa.is_none() || g.spec.stride == 1, "conv2d kernel: the tiles take stride 1, not {:?}", g.spec);
     count_flops(g);

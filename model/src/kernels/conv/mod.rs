@@ -246,13 +246,14 @@ mod tests {
             };
             let (x, wt) = (rand(g.b * g.image(), 1), rand(c_out * g.k_size(), 2));
             let (bias, residual) = (rand(c_out, 3), rand(g.b * c_out * g.plane(), 4));
-            let want = forward::forward_on(&g, None, &x, &wt, Some(&residual), Some(&bias), None);
+            let ops = forward::Operands { x: &x, w: &wt, residual: Some(&residual), bias: Some(&bias), prologue: None };
+            let want = forward::forward_on(&g, None, ops);
             let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
             for &isa in crate::kernels::simd::vector_isas() {
-                let got = forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias), None);
+                let got = forward::forward_on(&g, Some(isa), ops);
                 let err = got.iter().zip(&want).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
                 assert!(err <= 1e-6 * scale * g.k_size() as f32, "{isa:?} {b}x{c_in}x{h}x{w} -> {c_out} k{k} {spec:?}: max error {err}");
-                let one = single.install(|| forward::forward_on(&g, Some(isa), &x, &wt, Some(&residual), Some(&bias), None));
+                let one = single.install(|| forward::forward_on(&g, Some(isa), ops));
                 assert!(one.iter().zip(&got).all(|(p, q)| p.to_bits() == q.to_bits()), "{isa:?} {spec:?}: thread count changed the result");
             }
         }
@@ -283,7 +284,9 @@ mod tests {
             let g = geometry::Geometry::new((b, c_in, h, w), (c_out, 3, 3), spec).unwrap();
             let maps = ChannelAffine::of(&x, groups, &gamma, &beta, 1e-6, true).unwrap().unwrap();
             let (wv, bv, sv) = (flat(&wt), flat(&bias), flat(&skip));
-            let bands = |x: &[f32], p: Option<&ChannelAffine>| bits(forward::forward_on(&g, None, x, &wv, Some(&sv), Some(&bv), p));
+            let bands = |x: &[f32], p: Option<&ChannelAffine>| {
+                bits(forward::forward_on(&g, None, forward::Operands { x, w: &wv, residual: Some(&sv), bias: Some(&bv), prologue: p }))
+            };
             assert!(
                 bands(&flat(&x), Some(&maps)) == bands(&flat(&normalised), None),
                 "{spec:?}: the bands' up-front normalisation differs"
