@@ -27,11 +27,16 @@ impl Conv2d {
     /// at the bottom and right beyond the layer's own padding, plus `residual`: on the kernel
     /// without forming the upsampled or padded input, else on candle's ops.
     fn run(&self, x: &Tensor, pad_after: usize, upsample: usize, residual: Option<&Tensor>) -> Result<Tensor> {
-        let (_, c_in, kh, kw) = self.inner.weight().dims4()?;
-        let part = Part::of_conv((kh, kw), self.inner.config().stride, upsample);
-        // Multiply-adds per output value: c_in·kh·kw, two FLOPs each.
-        let flops = |y: &Result<Tensor>| Some(y.as_ref().map_or(0, |y| (2 * c_in * kh * kw * y.elem_count()) as u64));
+        let (part, flops_per_value) = self.profiled_as(upsample)?;
+        let flops = |y: &Result<Tensor>| Some(y.as_ref().map_or(0, |y| flops_per_value * y.elem_count() as u64));
         profile::timed(part, flops, || self.convolve(x, pad_after, upsample, residual))
+    }
+
+    /// The profile's kind for this conv over an input upsampled `upsample` times, and its FLOPs
+    /// per output value (c_in·kh·kw multiply-adds, two FLOPs each).
+    fn profiled_as(&self, upsample: usize) -> Result<(Part, u64)> {
+        let (_, c_in, kh, kw) = self.inner.weight().dims4()?;
+        Ok((Part::of_conv((kh, kw), self.inner.config().stride, upsample), (2 * c_in * kh * kw) as u64))
     }
 
     fn convolve(&self, x: &Tensor, pad_after: usize, upsample: usize, residual: Option<&Tensor>) -> Result<Tensor> {
@@ -69,12 +74,11 @@ impl Conv2d {
     pub fn forward_after_norm(&self, x: &Tensor, norm: &GroupNorm, residual: Option<&Tensor>) -> Result<Tensor> {
         let cfg = self.inner.config();
         if cfg.dilation == 1 && cfg.groups == 1 {
-            let (_, c_in, kh, kw) = self.inner.weight().dims4()?;
-            let part = Part::of_conv((kh, kw), cfg.stride, 1);
+            let (part, flops_per_value) = self.profiled_as(1)?;
             // Not counted where the fused kernel did not apply (the fallback below counts its layers).
             let flops = |y: &Result<Option<Tensor>>| match y {
                 Ok(None) => None,
-                Ok(Some(y)) => Some((2 * c_in * kh * kw * y.elem_count()) as u64),
+                Ok(Some(y)) => Some(flops_per_value * y.elem_count() as u64),
                 Err(_) => Some(0),
             };
             let spec = ConvSpec::new(cfg.stride, cfg.padding);

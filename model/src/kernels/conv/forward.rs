@@ -1,5 +1,6 @@
-//! The forward pass: per band of output rows, the im2col into a reused buffer, then one gemm
-//! that writes straight into the NCHW output (bias and residual pre-filled).
+//! The forward pass: stride-1 convs on the register tiles (`tiles`), the others per band of
+//! output rows, the im2col into a reused buffer, then one gemm that writes straight into the
+//! NCHW output (bias and residual pre-filled).
 
 use super::gemm::{gemm, SharedOut, View};
 use super::geometry::Geometry;
