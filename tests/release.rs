@@ -130,4 +130,21 @@ fn bench_pipeline_times_every_phase_of_a_rollout_with_peak_rss() {
     let parts: f64 = ["tokenise history", "prefill", "steps", "decode frames"].iter().map(|p| secs(p)).sum();
     assert!(parts > 0.0 && secs("total") >= parts - 1e-6, "{text}");
     assert!(text.contains("8 steps") && text.contains("peak RSS"), "{text}");
+    // Where the box has an FMA peak to measure, every phase stands beside its floor; the
+    // convolutions cannot beat their FLOPs at the peak, and the total's floor is the phases'.
+    if text.contains("floor: conv and backbone FLOPs") {
+        let floor = |phase: &str| -> (f64, f64) {
+            let line = text.lines().find(|l| l.trim_start().starts_with(phase)).unwrap();
+            let rest = line.split("floor").nth(1).unwrap_or_else(|| panic!("no floor on the {phase} line in\n{text}"));
+            let mut it = rest.split_whitespace();
+            let f: f64 = it.next().unwrap().parse().unwrap();
+            let x: f64 = it.nth(1).unwrap().trim_start_matches('x').parse().unwrap();
+            (f, x)
+        };
+        let phases = ["tokenise history", "depth (paper)", "prefill", "steps", "decode frames"];
+        let sum: f64 = phases.iter().map(|p| floor(p).0).sum();
+        assert!(phases.iter().all(|p| floor(p).0 > 0.0), "{text}");
+        assert!((floor("total").0 - sum).abs() <= 0.01 * phases.len() as f64, "{text}");
+        assert!(floor("tokenise history").1 >= 1.0 && floor("decode frames").1 >= 1.0, "{text}");
+    }
 }

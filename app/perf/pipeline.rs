@@ -1,13 +1,17 @@
 //! `uniworld bench --pipeline`: one whole rollout at a preset's size with random weights, by
 //! phase — history tokenisation, depth (paper mode), prefill, the steps, decoding the predicted
 //! frames — with the total and peak RSS, beside upstream PyTorch's figures for the same work
-//! (../shared/reference/performance-anchors.md, quiet sitting, same kind of box).
+//! (../shared/reference/performance-anchors.md, quiet sitting, same kind of box), and, in f32,
+//! each phase's floor measured in the same run: its convolution and backbone FLOPs at the box's
+//! FMA peak, and for the memory-bound steps the weights' bytes at its read bandwidth.
 
+use super::floor::{read_bandwidth_gbs, WeightCount};
 use super::rollout::{peak_rss_mib, rayon_threads, reset_peak_rss};
 use anyhow::Result;
 use candle_core::DType;
 use std::time::Instant;
 use uniworld_model::depth::DepthMode;
+use uniworld_model::kernels::conv;
 use uniworld_model::pipeline::codec::{DecodeContext, FrameCodec, TokenizerChoice};
 use uniworld_model::pipeline::load;
 use uniworld_model::pipeline::prepare::prepare;
@@ -25,9 +29,66 @@ fn tokenizer_for(cfg: &Config) -> TokenizerChoice {
     TokenizerChoice::Random(if cfg.name == "uniworld_vla" { "released".into() } else { "small".into() })
 }
 
+/// The least time each phase can take on this box: conv FLOPs (counted by the kernels as they
+/// ran) and the backbone's FLOPs at the FMA peak, every pass at least the read of the weights
+/// it streams and of its KV cache. A lower bound: the tokenizer's attention and elementwise
+/// work, and the steps' growing cache, are left out.
+struct Floor {
+    peak_gflops: f64,
+    bandwidth_gbs: f64,
+    weights: WeightCount,
+}
+
+impl Floor {
+    fn measure(cfg: &Config, dtype: DType) -> Result<Option<Self>> {
+        let threads = rayon_threads();
+        let Some(peak_gflops) = uniworld_model::kernels::simd::fma_peak_gflops(threads).filter(|_| dtype == DType::F32) else {
+            return Ok(None);
+        };
+        Ok(Some(Floor { peak_gflops, bandwidth_gbs: read_bandwidth_gbs(threads), weights: WeightCount::of(cfg)? }))
+    }
+
+    fn compute(&self, flops: f64) -> f64 {
+        flops / (self.peak_gflops * 1e9)
+    }
+
+    fn prefill(&self, cfg: &Config, tokens: usize) -> f64 {
+        self.compute(self.weights.prefill_flops(cfg, tokens)).max(self.read(cfg, 0, tokens))
+    }
+
+    /// Seconds to read the streamed weights (+ `extra` parameters) and a KV cache of `kv`.
+    fn read(&self, cfg: &Config, extra: usize, kv: usize) -> f64 {
+        let cache = 2 * cfg.phi.num_hidden_layers * kv * cfg.phi.hidden_size;
+        (((self.weights.streamed + extra) * 4 + cache * 4) as f64) / (self.bandwidth_gbs * 1e9)
+    }
+
+    /// `steps` frame-action steps after a prefix of `prefix` tokens: an action pass of 3 tokens
+    /// each, and a 30-token frame pass with code logits after every step but the last.
+    fn steps(&self, cfg: &Config, prefix: usize, steps: usize) -> f64 {
+        (0..steps)
+            .map(|i| {
+                let kv = prefix + 33 * i;
+                let action = self.compute(self.weights.pass_flops(cfg, 3, kv, false)).max(self.read(cfg, 0, kv));
+                let frame =
+                    self.compute(self.weights.pass_flops(cfg, 30, kv + 3, true)).max(self.read(cfg, self.weights.code_head, kv + 3));
+                action + if i + 1 < steps { frame } else { 0.0 }
+            })
+            .sum()
+    }
+}
+
+/// One phase's measured seconds and, where measured, its floor.
+struct Phase {
+    name: &'static str,
+    seconds: f64,
+    floor: Option<f64>,
+}
+
 pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let scene = uniworld_model::world::generate(0);
-    let mut phases: Vec<(&str, f64)> = Vec::new();
+    let floor = Floor::measure(cfg, dtype)?;
+    let conv_floor = |flops: u64| floor.as_ref().map(|f| f.compute(flops as f64));
+    let mut phases: Vec<Phase> = Vec::new();
     reset_peak_rss();
     let t = Instant::now();
     let (model, _) = load::load(cfg, None, 0, dtype)?;
@@ -35,37 +96,44 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let build = t.elapsed().as_secs_f64();
     // The depth encoder's convolutions run in f32 only (candle's CPU conv has no bf16 matmul here).
     let depth = if model.depth_encoder.is_some() && dtype == DType::F32 { DepthMode::Paper } else { DepthMode::Off };
-    let t = Instant::now();
+    let (t, flops) = (Instant::now(), conv::flops_so_far());
     let prepared = prepare(&scene, &model.config, &mut codec, depth)?;
-    phases.push(("tokenise history", t.elapsed().as_secs_f64()));
+    phases.push(Phase { name: "tokenise history", seconds: t.elapsed().as_secs_f64(), floor: conv_floor(conv::flops_so_far() - flops) });
     // Depth and prefill: the runner's start does both; time depth alone on the side first.
+    let mut depth_s = 0.0;
     if depth == DepthMode::Paper {
-        let t = Instant::now();
+        let (t, flops) = (Instant::now(), conv::flops_so_far());
         let embeds = model.prefix_embeddings(&prepared.sequence, &prepared.ids, &prepared.ego)?;
         let maps = prepared.context_depth.as_ref().expect("paper mode prepares depth maps");
         let _ = model.fuse_context_depth(&embeds, &prepared.sequence, &model.context_depth_tokens(maps)?)?;
-        phases.push(("depth (paper)", t.elapsed().as_secs_f64()));
+        depth_s = t.elapsed().as_secs_f64();
+        phases.push(Phase { name: "depth (paper)", seconds: depth_s, floor: conv_floor(conv::flops_so_far() - flops) });
     }
     let t = Instant::now();
     let mut runner = Runner::start(&model, &prepared, depth, RolloutOptions::default())?;
     let prefill = t.elapsed().as_secs_f64();
     // The runner's start fused depth again: count it once, under depth.
-    let depth_s = phases.iter().find(|p| p.0 == "depth (paper)").map_or(0.0, |p| p.1);
-    phases.push(("prefill", (prefill - depth_s).max(0.0)));
-    let (mut steps, mut decode) = (0.0, 0.0);
+    let prefix = prepared.sequence.prefix_len();
+    phases.push(Phase {
+        name: "prefill",
+        seconds: (prefill - depth_s).max(0.0),
+        floor: floor.as_ref().map(|f| f.prefill(&model.config, prefix)),
+    });
+    let (mut steps, mut decode, mut decode_flops) = (0.0, 0.0, 0);
     let mut n = 0;
     while !runner.is_done() {
         let t = Instant::now();
         let step = runner.step()?;
         steps += t.elapsed().as_secs_f64();
-        let t = Instant::now();
+        let (t, flops) = (Instant::now(), conv::flops_so_far());
         codec.decode(&scene, step.out.frame_tenths, &step.codes, &model.config)?;
         decode += t.elapsed().as_secs_f64();
+        decode_flops += conv::flops_so_far() - flops;
         n += 1;
     }
-    phases.push(("steps", steps));
-    phases.push(("decode frames", decode));
-    let total: f64 = phases.iter().map(|p| p.1).sum();
+    phases.push(Phase { name: "steps", seconds: steps, floor: floor.as_ref().map(|f| f.steps(&model.config, prefix, n)) });
+    phases.push(Phase { name: "decode frames", seconds: decode, floor: conv_floor(decode_flops) });
+    let total: f64 = phases.iter().map(|p| p.seconds).sum();
     let (tokenizer, _) = codec.describe();
     let mut out = format!(
         "pipeline: preset {} ({:?}), tokenizer {tokenizer}, depth {}, {n} steps, {} threads; model + tokenizer built in {build:.1} s (not counted)\n",
@@ -74,11 +142,24 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         depth.name(),
         rayon_threads()
     );
+    if let Some(f) = &floor {
+        out.push_str(&format!(
+            "  floor: conv and backbone FLOPs at the f32 FMA peak {:.1} GFLOP/s, weight and KV reads at {:.1} GB/s (both measured now); a lower bound\n",
+            f.peak_gflops, f.bandwidth_gbs
+        ));
+    }
     let real_size = cfg.name == "uniworld_vla" && dtype == DType::F32;
-    for (name, s) in &phases {
-        let upstream = UPSTREAM.iter().find(|u| u.0 == *name).filter(|_| real_size);
-        let vs = upstream.map(|u| format!("   upstream {:.1} s, x{:.2} its time", u.1, s / u.1)).unwrap_or_default();
-        out.push_str(&format!("  {name:<18} {s:>9.2} s  {:>5.1} %{vs}\n", 100.0 * s / total.max(1e-9)));
+    let vs_floor = |s: f64, floor: Option<f64>| floor.map(|f| format!("   floor {f:7.2} s, x{:.2}", s / f.max(1e-9))).unwrap_or_default();
+    for p in &phases {
+        let upstream = UPSTREAM.iter().find(|u| u.0 == p.name).filter(|_| real_size);
+        let vs = upstream.map(|u| format!("   upstream {:.1} s, x{:.2} its time", u.1, p.seconds / u.1)).unwrap_or_default();
+        out.push_str(&format!(
+            "  {:<18} {:>9.2} s  {:>5.1} %{}{vs}\n",
+            p.name,
+            p.seconds,
+            100.0 * p.seconds / total.max(1e-9),
+            vs_floor(p.seconds, p.floor)
+        ));
     }
     let upstream_total: f64 = UPSTREAM.iter().map(|u| u.1).sum();
     let vs = if real_size {
@@ -86,7 +167,13 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     } else {
         String::new()
     };
-    out.push_str(&format!("  {:<18} {total:>9.2} s{vs}\n  peak RSS {:.2} GiB\n", "total", peak_rss_mib() / 1024.0));
+    let total_floor = phases.iter().map(|p| p.floor).sum::<Option<f64>>();
+    out.push_str(&format!(
+        "  {:<18} {total:>9.2} s         {}{vs}\n  peak RSS {:.2} GiB\n",
+        "total",
+        vs_floor(total, total_floor),
+        peak_rss_mib() / 1024.0
+    ));
     out.push_str("  recording: measured by `uniworld bench --recording` (recorder thread beside the model)\n");
     Ok(out)
 }

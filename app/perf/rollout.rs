@@ -2,6 +2,7 @@
 //! synthetic scene per dtype, with the references it is divided by measured in the same run:
 //! no KV cache (full recompute), the memory-read floor and the matmul compute floor.
 
+use super::floor::{read_bandwidth_gbs, WeightCount};
 use anyhow::Result;
 use candle_core::DType;
 use std::time::Instant;
@@ -82,8 +83,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
         // least the prefix's: the shortest cache a timed pass attends over.
         let cache = (2 * cfg.phi.num_hidden_layers * prefix * cfg.phi.hidden_size * 4) as f64 / (bandwidth * 1e9);
         let (read, frame_read) = (bytes(weights.streamed) + cache, bytes(weights.streamed + weights.code_head) + cache);
-        let (h, layers) = (cfg.phi.hidden_size as f64, cfg.phi.num_hidden_layers as f64);
-        let frame_flops = 2.0 * 30.0 * (weights.linear + weights.code_head) as f64 + 4.0 * 30.0 * kv as f64 * h * layers;
+        let frame_flops = weights.pass_flops(cfg, 30, kv, true);
         // The best 30-row rate over the layer's three shapes (fc1's alone ran ~25 % under
         // fc2's on a Zen 3, which made the floor one a frame pass could beat).
         let rate_30 =
@@ -367,65 +367,6 @@ fn frame_pass_linears(
         full / codes
     ));
     Ok(out)
-}
-
-/// Parameters by role: `streamed` are read in full by every pass (all but the token embedding,
-/// of which a pass gathers only its rows, and the lm_head); `code_head` are the lm_head's
-/// generation-range rows, which a frame pass also reads for its code logits (an action pass
-/// reads no logits); `linear` multiply every prefill token.
-struct WeightCount {
-    streamed: usize,
-    code_head: usize,
-    linear: usize,
-}
-
-impl WeightCount {
-    fn of(cfg: &Config) -> Result<Self> {
-        let mut no_depth = cfg.clone();
-        no_depth.depth = None;
-        let shapes = uniworld_model::vla::checkpoint::expected_tensors(&no_depth);
-        let count = |keep: &dyn Fn(&str, &[usize]) -> bool| {
-            shapes.iter().filter(|(k, s)| keep(k, s)).map(|(_, s)| s.iter().product::<usize>()).sum::<usize>()
-        };
-        let range = cfg.tokens().generation_range();
-        Ok(Self {
-            streamed: count(&|k, _| !k.contains("embed_tokens") && !k.contains("lm_head")),
-            code_head: (range.end - range.start) as usize * (cfg.phi.hidden_size + 1),
-            linear: count(&|k, s| k.starts_with("showo.model.layers.") && k.ends_with(".weight") && s.len() == 2),
-        })
-    }
-
-    /// 2 FLOPs per multiply-add: every layer's linear weights on every token, plus QK^T and PV
-    /// over the full square (the mask does not skip work).
-    fn prefill_flops(&self, cfg: &Config, tokens: usize) -> f64 {
-        let (t, h, l) = (tokens as f64, cfg.phi.hidden_size as f64, cfg.phi.num_hidden_layers as f64);
-        2.0 * t * self.linear as f64 + l * 4.0 * t * t * h
-    }
-}
-
-/// Best of 3 multi-threaded sums over a 512 MiB buffer, in GB/s.
-fn read_bandwidth_gbs(threads: usize) -> f64 {
-    let buf = vec![1.0f32; 128 << 20];
-    let chunk = buf.len().div_ceil(threads.max(1));
-    (0..3)
-        .map(|_| {
-            let t = Instant::now();
-            let total: f32 = std::thread::scope(|s| {
-                // 16 independent lanes, so the loop vectorises and the read, not the add chain, is timed.
-                let sum = |c: &[f32]| -> f32 {
-                    let mut lanes = [0f32; 16];
-                    for block in c.chunks_exact(16) {
-                        lanes.iter_mut().zip(block).for_each(|(l, &x)| *l += x);
-                    }
-                    lanes.iter().sum::<f32>() + c.chunks_exact(16).remainder().iter().sum::<f32>()
-                };
-                let parts: Vec<_> = buf.chunks(chunk).map(|c| s.spawn(move || sum(c))).collect();
-                parts.into_iter().map(|p| p.join().expect("sum thread")).sum()
-            });
-            std::hint::black_box(total);
-            (buf.len() * 4) as f64 / t.elapsed().as_secs_f64() / 1e9
-        })
-        .fold(0.0, f64::max)
 }
 
 /// (in, out) of a decoder layer's linear shapes: q, k, v and dense; fc1; fc2.
