@@ -53,6 +53,11 @@ pub mod isa {
         unsafe fn splat(v: f32) -> Self::V;
         unsafe fn load(p: *const f32) -> Self::V;
         unsafe fn store(p: *mut f32, v: Self::V);
+        /// Lanes `from..to` of the vector at `p`, the others 0; only those lanes' floats are
+        /// read, so `p` itself may lie outside the allocation (form it with wrapping arithmetic).
+        unsafe fn load_lanes(p: *const f32, from: usize, to: usize) -> Self::V;
+        /// Stores lanes `from..to` of `v` at `p` + lane, and nothing else (`p` as in `load_lanes`).
+        unsafe fn store_lanes(p: *mut f32, v: Self::V, from: usize, to: usize);
         unsafe fn load_i32(p: *const i32) -> Self::I;
         /// a·b + c
         unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
@@ -185,6 +190,22 @@ pub mod isa {
         }
     }
 
+    /// The mask of lanes `from..to` of 16.
+    #[inline(always)]
+    fn lane_mask16(from: usize, to: usize) -> __mmask16 {
+        debug_assert!(from <= to && to <= 16);
+        (((1u32 << to) - 1) & !((1u32 << from) - 1)) as __mmask16
+    }
+
+    /// The mask of lanes `from..to` of 8: all bits set in those lanes.
+    #[inline(always)]
+    unsafe fn lane_mask8(from: usize, to: usize) -> __m256i {
+        debug_assert!(from <= to && to <= 8);
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let at_or_after = _mm256_cmpgt_epi32(lane, _mm256_set1_epi32(from as i32 - 1));
+        _mm256_and_si256(at_or_after, _mm256_cmpgt_epi32(_mm256_set1_epi32(to as i32), lane))
+    }
+
     /// AVX-512F: 16 lanes, 32 zmm registers.
     pub struct Avx512;
     impl Avx512 {
@@ -199,6 +220,14 @@ pub mod isa {
         #[inline(always)]
         unsafe fn store(p: *mut f32, v: __m512) {
             _mm512_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn load_lanes(p: *const f32, from: usize, to: usize) -> __m512 {
+            _mm512_maskz_loadu_ps(lane_mask16(from, to), p)
+        }
+        #[inline(always)]
+        unsafe fn store_lanes(p: *mut f32, v: __m512, from: usize, to: usize) {
+            _mm512_mask_storeu_ps(p, lane_mask16(from, to), v)
         }
         #[inline(always)]
         unsafe fn load_i32(p: *const i32) -> __m512i {
@@ -289,6 +318,14 @@ pub mod isa {
         #[inline(always)]
         unsafe fn store(p: *mut f32, v: __m256) {
             _mm256_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn load_lanes(p: *const f32, from: usize, to: usize) -> __m256 {
+            _mm256_maskload_ps(p, lane_mask8(from, to))
+        }
+        #[inline(always)]
+        unsafe fn store_lanes(p: *mut f32, v: __m256, from: usize, to: usize) {
+            _mm256_maskstore_ps(p, lane_mask8(from, to), v)
         }
         #[inline(always)]
         unsafe fn load_i32(p: *const i32) -> __m256i {
@@ -448,6 +485,54 @@ mod isa_tests {
                 got[..chunk.len()].to_vec()
             })
             .collect()
+    }
+
+    /// For every lane range of one vector: what `load_lanes` reads and what `store_lanes`
+    /// writes through a vector address `from` floats before the first lane touched, inside a
+    /// buffer guarded by sentinels on both sides (a masked-out lane read or written shows).
+    unsafe fn lane_ranges<I: Isa>() -> Result<(), String> {
+        let n = I::LANES;
+        for from in 0..=n {
+            for to in from..=n {
+                let src: Vec<f32> = (0..to - from).map(|i| 1.0 + i as f32).collect();
+                let loaded = I::load_lanes(src.as_ptr().wrapping_sub(from), from, to);
+                let mut got = [f32::NAN; 16];
+                I::store(got.as_mut_ptr(), loaded);
+                let want: Vec<f32> = (0..n).map(|l| if (from..to).contains(&l) { src[l - from] } else { 0.0 }).collect();
+                if got[..n] != want[..] {
+                    return Err(format!("load_lanes({from}, {to}) read {:?}, want {want:?}", &got[..n]));
+                }
+                let mut dst = vec![-7.0f32; to - from + 2];
+                I::store_lanes(dst.as_mut_ptr().add(1).wrapping_sub(from), I::splat(3.0), from, to);
+                let want: Vec<f32> = (0..dst.len()).map(|i| if i == 0 || i == dst.len() - 1 { -7.0 } else { 3.0 }).collect();
+                if dst != want {
+                    return Err(format!("store_lanes({from}, {to}) wrote {dst:?}"));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn lane_ranges_avx512() -> Result<(), String> {
+        lane_ranges::<Avx512>()
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn lane_ranges_avx2() -> Result<(), String> {
+        lane_ranges::<Avx2>()
+    }
+
+    #[test]
+    fn masked_lanes_read_and_write_only_their_range_on_every_isa() {
+        for &isa in super::vector_isas() {
+            // SAFETY: each variant runs only where its ISA is present.
+            let r = match isa {
+                super::VectorIsa::Avx512 => unsafe { lane_ranges_avx512() },
+                super::VectorIsa::Avx2 => unsafe { lane_ranges_avx2() },
+            };
+            assert_eq!(r, Ok(()), "{isa:?}");
+        }
     }
 
     #[target_feature(enable = "avx512f")]

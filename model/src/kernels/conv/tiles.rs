@@ -263,53 +263,56 @@ mod x86 {
                 }
             }
             let c = s.out.add(co * s.plane);
-            // What the products add onto at offset `at` from `c`, channel co + r.
-            let base = |r: usize, at: usize| -> f32 {
-                if !s.first {
-                    return *c.add(at);
-                }
-                let bias = if s.bias.is_null() { 0.0 } else { *s.bias.add(co + r) };
-                if s.residual.is_null() {
-                    bias
+            // Adds `sum` (lane l: channel co + r, offset `at` + l − from from `c`) onto what
+            // it lands on, in the lanes from..to only, or in all of them when `whole`.
+            let add_onto = |r: usize, sum: I::V, at: usize, from: usize, to: usize, whole: bool| {
+                let p = c.add(at).wrapping_sub(from);
+                let load = |q: *const f32| if whole { I::load(q) } else { I::load_lanes(q, from, to) };
+                let onto = if !s.first {
+                    load(p)
                 } else {
-                    bias + *s.residual.add(co * s.plane + at)
+                    let bias = I::splat(if s.bias.is_null() { 0.0 } else { *s.bias.add(co + r) });
+                    if s.residual.is_null() {
+                        bias
+                    } else {
+                        I::add(bias, load(s.residual.add(co * s.plane + at).wrapping_sub(from)))
+                    }
+                };
+                if whole {
+                    I::store(p, I::add(onto, sum))
+                } else {
+                    I::store_lanes(p, I::add(onto, sum), from, to)
                 }
             };
             if rows == MR && s.lanes == nr && s.x + nr <= s.ow {
                 for r in 0..MR {
                     for v in 0..VECS {
-                        let at = r * s.plane + s.x + v * I::LANES;
-                        let onto = if !s.first {
-                            I::load(c.add(at))
-                        } else {
-                            let bias = I::splat(if s.bias.is_null() { 0.0 } else { *s.bias.add(co + r) });
-                            if s.residual.is_null() {
-                                bias
-                            } else {
-                                I::add(bias, I::load(s.residual.add(co * s.plane + at)))
-                            }
-                        };
-                        I::store(c.add(at), I::add(onto, acc[r][v]));
+                        add_onto(r, acc[r][v], r * s.plane + s.x + v * I::LANES, 0, I::LANES, true);
                     }
                 }
-            } else {
-                let mut tile = [[0f32; MAX_NR]; MR];
-                for r in 0..MR {
-                    for v in 0..VECS {
-                        I::store(tile[r].as_mut_ptr().add(v * I::LANES), acc[r][v]);
-                    }
+                continue;
+            }
+            // A strip that runs past the row's output columns (or the grid), or a last channel
+            // block short of MR: the accumulators parked, then each vector's lanes stored run by
+            // run along the grid rows (`wp` wide), masked to the output columns (below `ow`).
+            let mut tile = [[0f32; MAX_NR]; MR];
+            for r in 0..MR {
+                for v in 0..VECS {
+                    I::store(tile[r].as_mut_ptr().add(v * I::LANES), acc[r][v]);
                 }
-                for (r, lanes) in tile.iter().enumerate().take(rows) {
-                    let (mut row, mut x) = (c.add(r * s.plane), s.x);
-                    for t in &lanes[..s.lanes.min(nr)] {
-                        if x < s.ow {
-                            let at = row.offset_from(c) as usize + x;
-                            *c.add(at) = base(r, at) + t;
+            }
+            for (r, parked) in tile.iter().enumerate().take(rows) {
+                for v in 0..VECS {
+                    let sum = I::load(parked.as_ptr().add(v * I::LANES));
+                    let lanes = s.lanes.min(nr).saturating_sub(v * I::LANES).min(I::LANES);
+                    let (mut row, mut x, mut l) = ((s.x + v * I::LANES) / s.wp, (s.x + v * I::LANES) % s.wp, 0);
+                    while l < lanes {
+                        let run = (s.wp - x).min(lanes - l);
+                        let stored = s.ow.saturating_sub(x).min(run);
+                        if stored > 0 {
+                            add_onto(r, sum, r * s.plane + row * s.ow + x, l, l + stored, false);
                         }
-                        x += 1;
-                        if x == s.wp {
-                            (row, x) = (row.add(s.ow), 0);
-                        }
+                        (row, x, l) = (row + 1, 0, l + run);
                     }
                 }
             }
