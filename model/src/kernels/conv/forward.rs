@@ -1,6 +1,6 @@
-//! The forward pass: stride-1 convs on the register tiles (`tiles`), the others per band of
-//! output rows, the im2col into a reused buffer, then one gemm that writes straight into the
-//! NCHW output (bias and residual pre-filled).
+//! The forward pass: convs of 3x3 (or any non-pointwise) kernels on the register tiles
+//! (`tiles`), 1x1s and the rest per band of output rows, the im2col into a reused buffer, then
+//! one gemm that writes straight into the NCHW output (bias and residual pre-filled).
 
 use super::gemm::{gemm, SharedOut, View};
 use super::geometry::Geometry;
@@ -65,20 +65,26 @@ pub(super) struct Operands<'a> {
     pub prologue: Option<&'a ChannelAffine>,
 }
 
-/// The (b, c_out, oh, ow) output of `g` for `ops`: a stride-1 conv on the widest vector ISA's
-/// register tiles (`tiles`; the prologue applied in their input copy), else (strided, a 1x1
-/// conv, whose im2col is the image itself, no vector ISA, or switched off) im2col bands over
-/// gemm (the prologue applied up front).
+/// The fewest output pixels per image the tiles take: below it a conv has few strips to share
+/// out, most of them crossing rows, and its weights (packed per call) outweigh its pixels.
+/// Measured with GroupNorm + residual, 512 channels (Intel Xeon AVX-512, 2 threads; tiles vs
+/// gemm bands, GFLOP/s): 4x7 62 vs 148, 8x14 145 vs 240, 16x28 205 vs 245, 32x56 245 vs 215-245,
+/// 64x112 (256 channels) 255 vs 215; the Downsamples to 56, 112 and 224 wide x1.2-1.4.
+const TILES_MIN_PIXELS: usize = 1024;
+
+/// The (b, c_out, oh, ow) output of `g` for `ops`: on the widest vector ISA's register tiles
+/// (`tiles`; the prologue applied in their input copy), else (a 1x1 conv, whose im2col is the
+/// image itself, an output under `TILES_MIN_PIXELS`, no vector ISA, or switched off) im2col
+/// bands over gemm (the prologue applied up front).
 pub(super) fn forward(g: &Geometry, ops: Operands) -> Vec<f32> {
-    let tiles = crate::kernels::switch::current().conv_tiles && g.spec.stride == 1 && !g.is_pointwise();
+    let tiles = crate::kernels::switch::current().conv_tiles && !g.is_pointwise() && g.oh * g.ow >= TILES_MIN_PIXELS;
     let isa = vector_isas().first().copied().filter(|_| tiles);
     forward_on(g, isa, ops)
 }
 
-/// `forward` on `isa`'s tiles (one of `vector_isas()`; stride 1), or the bands over gemm for `None`.
+/// `forward` on `isa`'s tiles (one of `vector_isas()`), or the bands over gemm for `None`.
 pub(super) fn forward_on(g: &Geometry, isa: Option<VectorIsa>, Operands { x, w, residual, bias, prologue }: Operands) -> Vec<f32> {
     assert!(isa.is_none_or(|i| vector_isas().contains(&i)), "conv2d kernel: {isa:?} is not this CPU's");
-    assert!(isa.is_none() || g.spec.stride == 1, "conv2d kernel: the tiles take stride 1, not {:?}", g.spec);
     count_flops(g);
     let (k_size, plane) = (g.k_size(), g.plane());
     if let Some(isa) = isa {
@@ -86,7 +92,7 @@ pub(super) fn forward_on(g: &Geometry, isa: Option<VectorIsa>, Operands { x, w, 
         let w = tiles::PackedWeights::new(isa, w, g.c_out, k_size);
         let mut out = Vec::with_capacity(len);
         let start = tiles::Start { bias: bias.map(|b| &b[..g.c_out]), residual: residual.map(|r| &r[..len]) };
-        // SAFETY: the ISA is this CPU's and the stride 1 (asserted); `out` has room for g's
+        // SAFETY: the ISA is this CPU's (asserted); `out` has room for g's
         // output, and `implicit` writes every value of it (its first k block stores
         // residual + bias + product everywhere) before anything reads it.
         unsafe {

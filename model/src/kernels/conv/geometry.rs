@@ -90,6 +90,46 @@ impl Geometry {
         (self.h * up + 2 * p + pad_after, self.w * up + 2 * p + pad_after)
     }
 
+    /// The (h, w) of each phase plane the tiles read: the padded, upsampled input (`read_hw`)
+    /// split by the stride s into s·s planes, phase (a, b) holding its pixels (y·s + a, x·s + b)
+    /// at (y, x); at stride 1 the one plane is that input.
+    pub fn phase_hw(&self) -> (usize, usize) {
+        let ((hp, wp), s) = (self.read_hw(), self.spec.stride);
+        (hp.div_ceil(s), wp.div_ceil(s))
+    }
+
+    /// One input channel `src` (h, w) written as its stride·stride phase planes (`phase_hw`,
+    /// one after the other, zeros already), so that every tap of a run of consecutive output
+    /// pixels reads consecutive floats of one plane.
+    pub fn read_phases(&self, src: &[f32], dst: &mut [f32]) {
+        let s = self.spec.stride;
+        if s == 1 {
+            return self.read_plane(src, dst);
+        }
+        let ConvSpec { padding: p, upsample: up, .. } = self.spec;
+        let (hq, wq) = self.phase_hw();
+        for yy in p..p + self.h * up {
+            let from = &src[(yy - p) / up * self.w..][..self.w];
+            for b in 0..s {
+                let row = &mut dst[((yy % s) * s + b) * hq * wq + yy / s * wq..][..wq];
+                // Padded column xx = xq·s + b reads input column (xx − p) / up where p <= xx < p + w·up.
+                let xq0 = p.saturating_sub(b).div_ceil(s);
+                let xq1 = (p + self.w * up).saturating_sub(b).div_ceil(s).min(wq);
+                if xq0 >= xq1 {
+                    continue;
+                }
+                if up == 1 {
+                    let inputs = from[xq0 * s + b - p..].iter().step_by(s);
+                    row[xq0..xq1].iter_mut().zip(inputs).for_each(|(d, v)| *d = *v);
+                } else {
+                    for (xq, d) in row.iter_mut().enumerate().take(xq1).skip(xq0) {
+                        *d = from[(xq * s + b - p) / up];
+                    }
+                }
+            }
+        }
+    }
+
     /// One input channel `src` (h, w) written as the conv reads it into `dst` (`read_hw`,
     /// zeros already): nearest-upsampled and placed inside the padding.
     pub fn read_plane(&self, src: &[f32], dst: &mut [f32]) {

@@ -11,7 +11,7 @@
 //! single-threaded gemm each (no nested pools), or, when there are too few bands to share out,
 //! one after another on gemm's own threads.
 //!
-//! Stride-1 convolutions (all but Downsample's and the 1x1s) skip the im2col altogether on the
+//! Convolutions but the 1x1s skip the im2col altogether on the
 //! project's own register tiles (`tiles`) where the CPU has AVX-512 or AVX2.
 //!
 //! `geometry`: where each tap reads (im2col and its adjoint col2im); `gemm`: the strided
@@ -237,6 +237,11 @@ mod tests {
             (2, 6, 5, (8, 14), 3, up(2)),     // Upsample
             (1, 4, 4, (4, 6), 1, ConvSpec { upsample: 2, ..s(1, 0) }),
             (1, 3, 5, (5, 6), 3, ConvSpec { pad_after: 1, ..s(1, 0) }),
+            (1, 5, 9, (16, 28), 3, ConvSpec { pad_after: 1, ..s(2, 0) }), // Downsample
+            (2, 60, 13, (9, 11), 3, ConvSpec { pad_after: 1, ..s(2, 0) }), // odd sizes, two k blocks
+            (1, 3, 4, (7, 100), 3, s(2, 1)),                              // stride 2 inside padding; rows wider than a strip
+            (1, 2, 3, (10, 13), 3, s(3, 1)),                              // stride 3
+            (1, 2, 5, (3, 3), 3, s(2, 0)),                                // one output pixel
         ];
         let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
         for (b, c_in, c_out, (h, w), k, spec) in cases {
@@ -260,16 +265,19 @@ mod tests {
     }
 
     /// The conv of GroupNorm + SiLU applied as it reads, bit for bit the conv of the normalised
-    /// tensor: through the public op (the tiles at stride 1, the bands at stride 2) and on the
-    /// gemm bands directly (normalised up front), with bias and residual.
+    /// tensor: through the public op (the tiles at stride 1 and 2, the bands on an output under
+    /// the tiles' size) and on the gemm bands directly (normalised up front), with bias and
+    /// residual.
     #[test]
     fn conv_after_group_norm_is_conv_of_group_norm_bit_for_bit() {
         let dev = Device::Cpu;
         let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
-        for (b, c_in, c_out, (h, w), groups, spec) in
-            [(2, 8, 12, (9, 30), 4, ConvSpec::new(1, 1)), (1, 6, 5, (7, 5), 3, ConvSpec::new(2, 0))]
-        {
+        for (b, c_in, c_out, (h, w), groups, spec) in [
+            (2, 8, 12, (33, 40), 4, ConvSpec::new(1, 1)),
+            (1, 6, 5, (7, 5), 3, ConvSpec::new(2, 0)),
+            (1, 4, 6, (65, 101), 2, ConvSpec::new(2, 0)),
+        ] {
             let x = (Tensor::randn(0.5f32, 2.0, (b, c_in, h, w), &dev).unwrap() * 3.0).unwrap();
             let wt = Tensor::randn(0f32, 0.3, (c_out, c_in, 3, 3), &dev).unwrap();
             let bias = Tensor::randn(0f32, 1.0, c_out, &dev).unwrap();

@@ -1,15 +1,17 @@
-//! Stride-1 convolutions (the ResnetBlocks' 3x3, conv_in/out, Upsample's conv over the nearest
-//! x2 input) on the project's own register tiles, with no im2col: each image is copied once as
-//! the conv reads it (zero-padded, upsampled), and a tile's B operand, tap (c, i, j) of a
-//! strip of consecutive pixels, is then one row of that copy at a fixed offset; the weights are
+//! The tokenizer's 3x3 convolutions (the ResnetBlocks', conv_in/out, Upsample's over the nearest
+//! x2 input, Downsample's at stride 2) on the project's own register tiles, with no im2col: each
+//! image is copied once as the conv reads it (zero-padded, upsampled, and at stride s split
+//! into s·s phase planes, so that a strided tap still reads consecutive floats), and a tile's B
+//! operand, tap (c, i, j) of a strip of consecutive pixels, is then one row of that copy at a
+//! fixed offset; the weights are
 //! packed once per call so a tile's broadcasts are one forward stream. A ResnetBlock's
 //! GroupNorm + SiLU is applied in that copy (`prologue`), so its output is never written.
 //!
 //! Why: the im2col bands over gemm wrote and re-packed 9 copies of every input; here there are
 //! none, and the Upsample convs no longer gather through the x2 index per pixel. Measured side
 //! by side (`uniworld bench --tokenizer released --reps 3`, Intel Xeon AVX-512, 2 threads):
-//! x1.14–1.29 faster per frame than the bands over gemm. Strided convs (Downsample) stay on the
-//! im2col bands over gemm.
+//! x1.14–1.29 faster per frame than the bands over gemm (before the strided convs joined them).
+//! The 1x1 convs stay on gemm (their im2col is the image itself; the tiles ran them slower).
 //!
 //! Tiles: AVX-512 8 channels x 48 pixels (24 zmm accumulators), AVX2 6 x 16 (12 ymm); the
 //! pixels are the vector lanes, so a tile adds onto NCHW output rows as they lie.
@@ -115,16 +117,17 @@ struct Strip {
     plane: usize,
 }
 
-/// out (b, c_out, oh, ow) += a stride-1 conv of `g` over x, with no im2col at all: each image
-/// is read once into its zero-padded (and upsampled) copy, `wp` wide. Output pixel (y, x)
-/// taken as q = y·wp + x on that width, tap (c, i, j) of the strip of pixels q.. is the row of
-/// NR floats at (c, i, j) + q of the copy, so strips run on across output rows; the wp − ow
+/// out (b, c_out, oh, ow) += the conv `g` over x, with no im2col at all: each image is read
+/// once into its zero-padded (and upsampled) copy, as phase planes `wp` wide at stride > 1
+/// (`Geometry::phase_hw`). Output pixel (y, x) taken as q = y·wp + x on that width, tap (c, i, j)
+/// of the strip of pixels q.. is the row of NR floats at (c, i, j) + q of the copy, so strips
+/// run on across output rows; the wp − ow
 /// columns in between are computed and never stored. Strips share out over the threads. The
 /// first k block writes every output value as `start` + its product (the output is not read
 /// before), the others add on.
 ///
 /// # Safety
-/// `isa` must be this CPU's, `g.spec.stride` 1; `out` must have room for g's output, written
+/// `isa` must be this CPU's; `out` must have room for g's output, written
 /// by no one else.
 pub(super) unsafe fn implicit(
     g: &Geometry,
@@ -135,26 +138,33 @@ pub(super) unsafe fn implicit(
     start: Start,
     out: SharedOut,
 ) {
-    debug_assert_eq!(g.spec.stride, 1);
-    let (hp, wp) = g.read_hw();
-    let read_len = g.c_in * hp * wp;
+    // Each channel as its stride² phase planes (one at stride 1), `wp` wide: output pixel
+    // (y, x) reads tap (i, j) at (y + i / s, x + j / s) of phase (i % s, j % s).
+    let ((hp, wp), s) = (g.phase_hw(), g.spec.stride);
+    let channel_len = s * s * hp * wp;
+    let read_len = g.c_in * channel_len;
     // A tile's loads reach past the last pixel by up to NR - 1 floats (lanes never stored).
     let mut read = vec![0f32; g.b * read_len + MAX_NR];
-    read[..g.b * read_len].par_chunks_mut(hp * wp).enumerate().for_each_init(Vec::new, |normalized, (p, plane)| {
+    read[..g.b * read_len].par_chunks_mut(channel_len).enumerate().for_each_init(Vec::new, |normalized, (p, phases)| {
         let (bi, c) = (p / g.c_in, p % g.c_in);
         let src = &x[bi * g.image() + c * g.h * g.w..][..g.h * g.w];
         match prologue {
-            None => g.read_plane(src, plane),
+            None => g.read_phases(src, phases),
             Some(norm) => {
                 // The whole channel at once, as GroupNorm's own kernel normalises it.
                 normalized.resize(src.len(), 0.0);
                 norm.apply(bi, c, g.c_in, src, normalized);
-                g.read_plane(normalized, plane)
+                g.read_phases(normalized, phases)
             }
         }
     });
     let per_channel = g.kh * g.kw;
-    let offsets: Vec<usize> = (0..g.k_size()).map(|t| (t / per_channel) * hp * wp + (t % per_channel / g.kw) * wp + t % g.kw).collect();
+    let offsets: Vec<usize> = (0..g.k_size())
+        .map(|t| {
+            let (c, i, j) = (t / per_channel, t % per_channel / g.kw, t % g.kw);
+            c * channel_len + ((i % s) * s + j % s) * hp * wp + (i / s) * wp + j / s
+        })
+        .collect();
     let (nr, mc) = (strip_width(isa), CHANNEL_BLOCKS * tile_rows(isa));
     // Tasks: per image, chunks of up to STRIPS_PER_TASK strips of the grid's pixels up to the
     // last output pixel, times groups of up to mc output channels (so a task's output and
