@@ -114,6 +114,37 @@ pub struct ModelArgs {
     /// discarded, as released), off.
     #[arg(long, value_enum, default_value = "auto")]
     pub depth: DepthArg,
+    #[command(flatten)]
+    pub convs: ConvArgs,
+}
+
+/// The precision of the MagVIT-v2 tokenizer's convolutions.
+#[derive(clap::Args, Clone, Default)]
+pub struct ConvArgs {
+    /// Tokenizer convolutions: f32, or bf16 operands on the AMX tile unit (Intel Sapphire Rapids
+    /// and later; f32 sums, x2.5-3 faster per conv there, codes near a sign change can flip);
+    /// refused where the CPU has no AMX-BF16. The recording's `tokenizer_convs` says which ran.
+    #[arg(long, value_enum, default_value = "f32")]
+    pub tokenizer_convs: ConvPrecision,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug, Default, clap::ValueEnum)]
+pub enum ConvPrecision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl ConvArgs {
+    /// Selects the precision for this process (`kernels::conv::set_bf16`).
+    pub fn apply(&self) -> Result<()> {
+        let bf16 = self.tokenizer_convs == ConvPrecision::Bf16;
+        if bf16 && !uniworld_model::kernels::amx::available() {
+            bail!("--tokenizer-convs bf16: this CPU has no AMX-BF16 tile unit (or the kernel did not grant it); use f32");
+        }
+        uniworld_model::kernels::conv::set_bf16(bf16);
+        Ok(())
+    }
 }
 
 impl ModelArgs {

@@ -3,6 +3,9 @@
 //! patch:FILE` decodes a recording with it (and a file of something else is refused with the
 //! file named), and the shipped decoder beats copying the context frame on held-out scenes.
 
+mod common;
+
+use common::property;
 use std::process::Command;
 use uniworld_model::pipeline::codec::TokenizerChoice;
 use uniworld_model::train::TrainConfig;
@@ -21,23 +24,6 @@ fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
             out.to_path_buf(),
         )
     }
-}
-
-/// The text of a recording property.
-fn property(rrd: &std::path::Path, name: &str) -> String {
-    let file = std::io::BufReader::new(std::fs::File::open(rrd).unwrap());
-    let mut out = String::new();
-    for msg in re_log_encoding::DecoderApp::decode_lazy(file) {
-        if let re_log_types::LogMsg::ArrowMsg(store, arrow) = msg.expect("decodable message") {
-            let chunk = re_chunk::Chunk::from_arrow_msg(&arrow).expect("chunk");
-            if store.is_recording() && chunk.entity_path().to_string() == format!("/__properties/{name}") {
-                for texts in chunk.iter_component::<rerun::components::Text>("TextDocument:text".into()) {
-                    out.extend(texts.iter().map(|t| t.as_str().to_string()));
-                }
-            }
-        }
-    }
-    out
 }
 
 fn mean(xs: &[f64]) -> f64 {

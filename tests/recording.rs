@@ -155,8 +155,18 @@ fn demo_recording_reads_back_with_entities_steps_and_properties() {
     assert_eq!(sizes("/prediction/codes"), [(7 * 24, 4 * 24)], "4x7 code grid, 24 px cells");
     assert_eq!(sizes("/prediction/frame/uncertainty"), [(7, 4)], "one uncertainty cell per code");
     assert_eq!(e["/prediction/frame/uncertainty"].steps.len(), 8);
-    for p in ["checkpoint", "checkpoint_sha256", "config", "seed", "scheme", "depth_mode", "uniworld_version", "rerun_version", "tokenizer"]
-    {
+    for p in [
+        "checkpoint",
+        "checkpoint_sha256",
+        "config",
+        "seed",
+        "scheme",
+        "depth_mode",
+        "uniworld_version",
+        "rerun_version",
+        "tokenizer",
+        "tokenizer_convs",
+    ] {
         assert!(e.contains_key(&format!("/__properties/{p}")), "missing property {p}");
     }
     assert!(

@@ -1,6 +1,8 @@
 //! The MagVIT-v2 tokenizer and the depth path inside sessions: depth modes do what they claim,
 //! tokenizer files load by preset and bad ones fail with the key named, bad depth is refused.
 
+mod common;
+
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use std::process::Command;
@@ -127,6 +129,36 @@ fn tokenizer_files_load_by_preset_and_missing_tensors_are_named() {
     assert!(!o.status.success());
     assert!(err.contains("bad.safetensors") && err.contains("missing  dynamic_vq_model.decoder.cross_att_blocks.1.kv_pos_emb"), "{err}");
     assert!(!out2.exists() && !dir.path().join("bad.rrd.partial").exists());
+}
+
+/// `--tokenizer-convs bf16` runs the MagVIT-v2's convolutions with bf16 operands on AMX where
+/// the CPU has it, and the recording says so (f32 by default); where it has not, it is refused
+/// with the reason and no file is left.
+#[test]
+fn bf16_tokenizer_convs_run_on_amx_and_the_recording_says_so_or_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = |out: &std::path::Path, convs: &str| {
+        Command::new(env!("CARGO_BIN_EXE_uniworld"))
+            .args(["demo", "--tokenizer", "random", "--decode-context", "causal", "--tokenizer-convs", convs, "--out"])
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let f32_out = dir.path().join("f32.rrd");
+    let o = demo(&f32_out, "f32");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(common::property(&f32_out, "tokenizer_convs"), "f32");
+    let bf16_out = dir.path().join("bf16.rrd");
+    let o = demo(&bf16_out, "bf16");
+    let has_amx = std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| s.contains(" amx_bf16") && s.contains(" amx_tile"));
+    if has_amx {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(common::property(&bf16_out, "tokenizer_convs").starts_with("bf16"));
+    } else {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("--tokenizer-convs bf16") && err.contains("AMX"), "{err}");
+        assert!(!bf16_out.exists());
+    }
 }
 
 /// The released-size tokenizer (207.8 M parameters) encodes and decodes one frame at each

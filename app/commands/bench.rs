@@ -2,7 +2,7 @@
 //! the KV cache, beside floors measured in the same run; or the matmul kernels, the tokenizer,
 //! the recorder's overhead.
 
-use crate::cli::{at_least_one, preset, DTypeArg};
+use crate::cli::{at_least_one, preset, ConvArgs, DTypeArg};
 use crate::perf::{pipeline, rollout, tokenizer};
 use anyhow::Result;
 
@@ -33,6 +33,9 @@ pub struct Args {
     /// with peak RSS, beside upstream's figures at real size; random weights, per --dtype.
     #[arg(long)]
     pub pipeline: bool,
+    /// With --pipeline: the tokenizer's convolution precision.
+    #[command(flatten)]
+    pub convs: ConvArgs,
     /// Measure the recorder's overhead (rollout with vs without recording) and bytes per step.
     #[arg(long)]
     pub recording: bool,
@@ -51,6 +54,7 @@ pub fn run(a: Args) -> Result<()> {
     at_least_one("reps", a.reps)?;
     at_least_one("steps", a.steps)?;
     let report = if a.pipeline {
+        a.convs.apply()?;
         let mut out = String::new();
         for &d in &dtypes {
             out.push_str(&pipeline::run(&preset(&a.preset)?, d)?);

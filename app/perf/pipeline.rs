@@ -136,16 +136,19 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let total: f64 = phases.iter().map(|p| p.seconds).sum();
     let (tokenizer, _) = codec.describe();
     let mut out = format!(
-        "pipeline: preset {} ({:?}), tokenizer {tokenizer}, depth {}, {n} steps, {} threads; model + tokenizer built in {build:.1} s (not counted)\n",
+        "pipeline: preset {} ({:?}), tokenizer {tokenizer} ({} convs), depth {}, {n} steps, {} threads; model + tokenizer built in {build:.1} s (not counted)\n",
         cfg.name,
         dtype,
+        if conv::bf16_runs() { "bf16 on AMX" } else { "f32" },
         depth.name(),
         rayon_threads()
     );
     if let Some(f) = &floor {
         out.push_str(&format!(
-            "  floor: conv and backbone FLOPs at the f32 FMA peak {:.1} GFLOP/s, weight and KV reads at {:.1} GB/s (both measured now); a lower bound\n",
-            f.peak_gflops, f.bandwidth_gbs
+            "  floor: conv and backbone FLOPs at the f32 FMA peak {:.1} GFLOP/s, weight and KV reads at {:.1} GB/s (both measured now); a lower bound{}\n",
+            f.peak_gflops,
+            f.bandwidth_gbs,
+            if conv::bf16_runs() { " for f32 convs (the bf16 ones on AMX are not bound by it)" } else { "" }
         ));
     }
     let real_size = cfg.name == "uniworld_vla" && dtype == DType::F32;

@@ -69,11 +69,21 @@ fn row(name: &str, reps: usize, peak: Option<f64>, rest: &str, op: &dyn Fn() -> 
     let (tiles, gemm, candle) = (time(true, true), time(true, false), time(false, false));
     kernels::switch::select(before);
     let ((t_tiles, flops, profile), (t_gemm, ..), (t_candle, ..)) = (tiles?, gemm?, candle?);
+    // Where the CPU has AMX: the same kernels with bf16 operands on the tile unit.
+    let bf16 = if kernels::amx::available() {
+        conv::set_bf16(true);
+        let t = timed(reps, op);
+        conv::set_bf16(false);
+        let t = t?.0;
+        format!(" | {t:8.2} s x{:.2}", t_tiles / t)
+    } else {
+        " | n/a (no AMX)".into()
+    };
     let gflop = flops as f64 / 1e9;
     let floor = peak.map(|p| gflop / p);
     let x_floor = |t: f64| floor.map_or("n/a".into(), |f| format!("x{:.2}", t / f));
     Ok(format!(
-        "  {name:<24} | {gflop:8.1} | {} | {:8.2} s {:6.1} GFLOP/s {} | {:8.2} s {} | {:8.2} s {} | x{:.2} / x{:.2}\n{}",
+        "  {name:<24} | {gflop:8.1} | {} | {:8.2} s {:6.1} GFLOP/s {} | {:8.2} s {} | {:8.2} s {} | x{:.2} / x{:.2}{bf16}\n{}",
         floor.map_or("n/a".into(), |f| format!("{f:7.2} s")),
         t_tiles,
         gflop / t_tiles,
@@ -126,7 +136,7 @@ pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
         t0.elapsed().as_secs_f64(),
         peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
     );
-    let header = "  | conv GFLOP | floor at peak | kernels: time, GFLOP/s, x floor | product on gemm: time, x floor | candle's ops: time, x floor | speed-up vs gemm / candle\n";
+    let header = "  | conv GFLOP | floor at peak | kernels: time, GFLOP/s, x floor | product on gemm: time, x floor | candle's ops: time, x floor | speed-up vs gemm / candle | bf16 convs on AMX: time, speed-up vs kernels\n";
     if train {
         out.push_str(&format!("  one sample: 2 context + 2 dynamic frames, loss and gradients{header}"));
         out.push_str(&training_row(&cfg, reps, peak)?);
@@ -152,5 +162,45 @@ pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
     for (name, op) in &ops {
         out.push_str(&row(name, reps, peak, "other (elementwise, reshapes, copies)", op)?);
     }
+    if kernels::amx::available() {
+        out.push_str(&bf16_agreement(&tok, &ctx1, &dynamic, &enc, &dec.cond_features)?);
+    }
     Ok(out)
+}
+
+/// How far bf16 convolutions move the results from f32's (random weights): codes equal, and
+/// the decoded frames' PSNR against the f32 decode (pixels in [-1, 1]).
+fn bf16_agreement(
+    tok: &CompressiveMagvit,
+    ctx1: &Tensor,
+    dynamic: &Tensor,
+    enc: &uniworld_model::tokenizer::magvit::ContextEncoding,
+    dec_cond: &[Tensor],
+) -> Result<String> {
+    let run = |bf16: bool| -> Result<(Vec<u32>, Vec<u32>, Tensor, Tensor)> {
+        conv::set_bf16(bf16);
+        let c = tok.encode_context(ctx1)?.codes.concat();
+        let d = tok.encode_dynamic(dynamic, &enc.cond_features)?.codes.concat();
+        let image = tok.decode_context(&enc.codes[..1])?.image;
+        let dyn_codes = tok.encode_dynamic(dynamic, &enc.cond_features)?.codes;
+        let dyn_image = tok.decode_dynamic(&dyn_codes, dec_cond)?;
+        Ok((c, d, image, dyn_image))
+    };
+    let (f32_run, bf16_run) = (run(false), run(true));
+    conv::set_bf16(false);
+    let ((c32, d32, i32, j32), (c16, d16, i16, j16)) = (f32_run?, bf16_run?);
+    let same = |a: &[u32], b: &[u32]| a.iter().zip(b).filter(|(x, y)| x == y).count();
+    let psnr = |a: &Tensor, b: &Tensor| -> Result<f64> {
+        let mse = (a - b)?.sqr()?.mean_all()?.to_scalar::<f32>()? as f64;
+        Ok(10.0 * (4.0 / mse.max(1e-20)).log10())
+    };
+    Ok(format!(
+        "  bf16 convs vs f32 (random weights): context codes equal {} of {}, dynamic {} of {}; decoded frame PSNR vs the f32 decode: context {:.1} dB, dynamic {:.1} dB (dynamic from each run's own codes)\n",
+        same(&c32, &c16),
+        c32.len(),
+        same(&d32, &d16),
+        d32.len(),
+        psnr(&i32, &i16)?,
+        psnr(&j32, &j16)?
+    ))
 }

@@ -31,6 +31,7 @@ pub fn single_branch(model: &ModelArgs) -> Result<Vec<BranchSpec>> {
 /// `--seed`) to `out`, and says what it wrote.
 pub fn run_session(args: &SessionArgs, out: PathBuf, scene: Option<PathBuf>, pace: Pace, branches: Vec<BranchSpec>) -> Result<()> {
     let model = &args.model;
+    model.convs.apply()?;
     let (scene, source) = scene_or_synthetic(&scene, model.seed)?;
     let progress = matches!(pace, Pace::Run);
     let config = model.config()?;

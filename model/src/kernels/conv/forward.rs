@@ -2,6 +2,7 @@
 //! (`tiles`), 1x1s and the rest per band of output rows, the im2col into a reused buffer, then
 //! one gemm that writes straight into the NCHW output (bias and residual pre-filled).
 
+use super::amx_tiles;
 use super::gemm::{gemm, SharedOut, View};
 use super::geometry::Geometry;
 use super::tiles;
@@ -77,6 +78,9 @@ const TILES_MIN_PIXELS: usize = 1024;
 /// image itself, an output under `TILES_MIN_PIXELS`, no vector ISA, or switched off) im2col
 /// bands over gemm (the prologue applied up front).
 pub(super) fn forward(g: &Geometry, ops: Operands) -> Vec<f32> {
+    if super::bf16_convs() && crate::kernels::amx::available() && amx_tiles::takes(g) && g.oh * g.ow >= TILES_MIN_PIXELS {
+        return forward_bf16(g, ops);
+    }
     let tiles = crate::kernels::switch::current().conv_tiles && !g.is_pointwise() && g.oh * g.ow >= TILES_MIN_PIXELS;
     let isa = vector_isas().first().copied().filter(|_| tiles);
     forward_on(g, isa, ops)
@@ -164,6 +168,25 @@ pub(super) fn forward_on(g: &Geometry, isa: Option<VectorIsa>, Operands { x, w, 
         for &bd in &bands {
             band(bd, &mut col, threads);
         }
+    }
+    out
+}
+
+/// `forward` with bf16 operands on the AMX tile unit (`amx_tiles`).
+///
+/// Needs `amx::available()` and `amx_tiles::takes(g)` (asserted).
+pub(super) fn forward_bf16(g: &Geometry, Operands { x, w, residual, bias, prologue }: Operands) -> Vec<f32> {
+    assert!(crate::kernels::amx::available() && amx_tiles::takes(g), "conv2d kernel: the AMX tiles do not take {g:?}");
+    count_flops(g);
+    let len = g.b * g.c_out * g.plane();
+    let a = amx_tiles::pack_weights(g, &w[..g.c_out * g.k_size()]);
+    let mut out = Vec::with_capacity(len);
+    // SAFETY: AMX is available and takes g (asserted); `out` has room for g's output, and
+    // `implicit` stores every value of it (all channel blocks, every output pixel) before
+    // anything reads it.
+    unsafe {
+        amx_tiles::implicit(g, x, prologue, &a, bias.map(|b| &b[..g.c_out]), residual.map(|r| &r[..len]), SharedOut(out.as_mut_ptr()));
+        out.set_len(len);
     }
     out
 }

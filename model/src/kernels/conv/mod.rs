@@ -18,6 +18,7 @@
 //! product; `tiles`: the stride-1 path; `forward`: inference; `backward`: the training path
 //! (`conv2d_with_grad`).
 
+mod amx_tiles;
 mod backward;
 mod forward;
 mod gemm;
@@ -26,7 +27,7 @@ mod tiles;
 
 use crate::kernels::norm::ChannelAffine;
 use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 /// Multiply-add FLOPs (2 per MAC) of every convolution this kernel ran in the process.
 static FLOPS: AtomicU64 = AtomicU64::new(0);
@@ -34,6 +35,26 @@ static FLOPS: AtomicU64 = AtomicU64::new(0);
 /// FLOPs of the convolutions run by this kernel so far (benchmarks take differences).
 pub fn flops_so_far() -> u64 {
     FLOPS.load(Ordering::Relaxed)
+}
+
+/// Whether inference convolutions run with bf16 operands on the AMX tile unit where the CPU
+/// has it (`amx_tiles`); off unless chosen, since the rounding moves values (and codes near a
+/// sign change). Process-wide like `kernels::switch`: a rollout never mixes precisions.
+static BF16: AtomicBool = AtomicBool::new(false);
+
+/// Chooses bf16 convolutions on AMX (where the CPU has it) from here on.
+pub fn set_bf16(on: bool) {
+    BF16.store(on, Ordering::Relaxed);
+}
+
+/// Whether `set_bf16` chose bf16 convolutions.
+pub fn bf16_convs() -> bool {
+    BF16.load(Ordering::Relaxed)
+}
+
+/// Whether bf16 convolutions would run here: chosen, and the CPU has AMX-BF16.
+pub fn bf16_runs() -> bool {
+    bf16_convs() && crate::kernels::amx::available()
 }
 
 /// How the input is read: `stride`, zero `padding` on every side plus `pad_after` more at the
@@ -218,6 +239,68 @@ mod tests {
         check(2, 6, 5, (8, 14), 3, ConvSpec { upsample: 2, ..s(1, 1) });
         check(1, 3, 7, (5, 3), 3, ConvSpec { upsample: 2, ..s(1, 1) });
         check(1, 4, 4, (4, 6), 1, ConvSpec { upsample: 2, ..s(1, 0) });
+    }
+
+    /// The bf16 AMX conv against the f32 im2col bands run on the same operands rounded to bf16
+    /// (after the GroupNorm + SiLU where one is applied): the products of bf16 pairs are exact,
+    /// so only the summation order differs. Odd sizes, stride 1 and 2, Upsample, two channel
+    /// groups and several k steps, bias and residual; bit-identical on one thread and on all.
+    /// Runs where the CPU has AMX-BF16 (elsewhere there is nothing to check).
+    #[test]
+    fn bf16_tiles_match_the_f32_conv_of_bf16_rounded_operands() {
+        use geometry::Geometry;
+        if !crate::kernels::amx::available() {
+            return;
+        }
+        let round = |v: &[f32]| v.iter().map(|x| f32::from_bits(amx_tiles::bf16_bits_for_tests(*x) << 16)).collect::<Vec<f32>>();
+        let s = ConvSpec::new;
+        let cases = [
+            (1, 32, 32, (7, 9), s(1, 1), false),
+            (2, 64, 64, (16, 28), s(1, 1), true), // two k steps, two channel groups, GroupNorm
+            (1, 32, 32, (5, 70), s(1, 1), false), // rows wider than a pixel block pair
+            (1, 64, 32, (9, 11), ConvSpec { pad_after: 1, ..s(2, 0) }, true), // Downsample
+            (1, 32, 64, (6, 10), ConvSpec { upsample: 2, ..s(1, 1) }, false), // Upsample
+        ];
+        let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let dev = Device::Cpu;
+        for (b, c_in, c_out, (h, w), spec, norm) in cases {
+            let g = Geometry::new((b, c_in, h, w), (c_out, 3, 3), spec).unwrap();
+            let rand = |n: usize, seed: u32| {
+                (0..n).map(|i| ((i as u32 ^ seed).wrapping_mul(2654435761) >> 8) as f32 / (1 << 23) as f32 - 1.0).collect::<Vec<f32>>()
+            };
+            let (x, wt) = (rand(g.b * g.image(), 1), rand(c_out * g.k_size(), 2));
+            let (bias, residual) = (rand(c_out, 3), rand(g.b * c_out * g.plane(), 4));
+            let maps = norm.then(|| {
+                let t = Tensor::from_vec(x.clone(), (b, c_in, h, w), &dev).unwrap();
+                let (gamma, beta) = (Tensor::ones(c_in, DType::F32, &dev).unwrap(), Tensor::zeros(c_in, DType::F32, &dev).unwrap());
+                ChannelAffine::of(&t, 8, &gamma, &beta, 1e-6, true).unwrap().unwrap()
+            });
+            // The reference: x as the prologue leaves it, then both operands rounded to bf16.
+            let mut normalized = x.clone();
+            if let Some(m) = &maps {
+                for (i, (o, xc)) in normalized.chunks_mut(h * w).zip(x.chunks(h * w)).enumerate() {
+                    m.apply(i / c_in, i % c_in, c_in, xc, o);
+                }
+            }
+            let (xr, wr) = (round(&normalized), round(&wt));
+            let reference = forward::Operands { x: &xr, w: &wr, residual: Some(&residual), bias: Some(&bias), prologue: None };
+            let want = forward::forward_on(&g, None, reference);
+            let ops = forward::Operands { x: &x, w: &wt, residual: Some(&residual), bias: Some(&bias), prologue: maps.as_ref() };
+            let got = forward::forward_bf16(&g, ops);
+            // Nothing stored past the output: the kernel on a buffer with sentinels behind it.
+            let len = got.len();
+            let mut guarded = vec![f32::NAN; len + 64];
+            let a = amx_tiles::pack_weights(&g, &wt);
+            // SAFETY: AMX is here and takes g; `guarded` has room for the output.
+            unsafe { amx_tiles::implicit(&g, &x, maps.as_ref(), &a, Some(&bias), Some(&residual), gemm::SharedOut(guarded.as_mut_ptr())) };
+            assert!(guarded[len..].iter().all(|v| v.is_nan()), "{spec:?}: stored past the output");
+            assert!(guarded[..len].iter().zip(&got).all(|(p, q)| p.to_bits() == q.to_bits()), "{spec:?}: differs from forward_bf16");
+            let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+            let err = got.iter().zip(&want).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(err <= 1e-6 * scale * g.k_size() as f32, "{b}x{c_in}x{h}x{w} -> {c_out} {spec:?} norm {norm}: max error {err}");
+            let one = single.install(|| forward::forward_bf16(&g, ops));
+            assert!(one.iter().zip(&got).all(|(p, q)| p.to_bits() == q.to_bits()), "{spec:?}: thread count changed the result");
+        }
     }
 
     /// The register tiles on every ISA here against the im2col bands over gemm, on `forward`'s
