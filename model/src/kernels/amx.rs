@@ -132,17 +132,27 @@ struct TileConfig {
     rows: [u8; 16],
 }
 
-/// Rows n0..n1 (multiples of 16) of W against every 16-row block of x, into y's columns.
+/// Configures this thread's eight tiles as 16 rows of 64 bytes (16 f32 or 32 bf16 a row), the
+/// shape every kernel here uses; `tilerelease` when done.
+///
+/// # Safety
+/// `available()` must hold.
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: usize, n1: usize, out: OutPtr, epi: &Epilogue) {
-    use std::arch::asm;
+pub(crate) unsafe fn configure_tiles() {
     let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
     for t in 0..8 {
         cfg.colsb[t] = 64;
         cfg.rows[t] = T as u8;
     }
-    asm!("ldtilecfg [{0}]", in(reg) &cfg as *const TileConfig, options(nostack, readonly));
+    std::arch::asm!("ldtilecfg [{0}]", in(reg) &cfg as *const TileConfig, options(nostack, readonly));
+}
+
+/// Rows n0..n1 (multiples of 16) of W against every 16-row block of x, into y's columns.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn rows(packed: &[bf16], m: usize, k: usize, w: &[bf16], n: usize, n0: usize, n1: usize, out: OutPtr, epi: &Epilogue) {
+    use std::arch::asm;
+    configure_tiles();
     let (mblocks, ksteps) = (m.div_ceil(T), k / KT);
     let w_stride = k * 2; // bytes between rows of W
     let mut c = [[0f32; T * T]; 4];

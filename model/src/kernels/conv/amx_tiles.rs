@@ -15,6 +15,7 @@
 
 use super::gemm::SharedOut;
 use super::geometry::Geometry;
+use super::tiles::copy_channel;
 use crate::kernels::norm::ChannelAffine;
 use rayon::prelude::*;
 
@@ -83,16 +84,8 @@ pub(super) unsafe fn implicit(
         |(normalized, lo, hi), (p, words)| {
             let (bi, cp) = (p / pairs, p % pairs);
             for (plane, c) in [(&mut *lo, 2 * cp), (&mut *hi, 2 * cp + 1)] {
-                let src = &x[bi * g.image() + c * g.h * g.w..][..g.h * g.w];
                 plane.fill(0.0);
-                match prologue {
-                    None => g.read_phases(src, plane),
-                    Some(norm) => {
-                        normalized.resize(src.len(), 0.0);
-                        norm.apply(bi, c, g.c_in, src, normalized);
-                        g.read_phases(normalized, plane)
-                    }
-                }
+                copy_channel(g, x, prologue, (bi, c), normalized, plane);
             }
             words.iter_mut().zip(lo.iter().zip(hi.iter())).for_each(|(w, (l, h))| *w = bf16_bits(*l) | (bf16_bits(*h) << 16));
         },
@@ -142,16 +135,6 @@ struct Job<'a> {
     out: usize,
 }
 
-/// Tile configuration (palette 1): every tile 16 rows of 64 bytes.
-#[repr(C, align(64))]
-struct TileConfig {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
-}
-
 impl Job<'_> {
     /// Pixel block pairs `blocks` of image `bi`, every 32-channel group.
     #[cfg(target_arch = "x86_64")]
@@ -159,12 +142,7 @@ impl Job<'_> {
     unsafe fn run(&self, bi: usize, blocks: std::ops::Range<usize>, groups: usize) {
         use std::arch::asm;
         let g = &self.g;
-        let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
-        for t in 0..8 {
-            cfg.colsb[t] = 64;
-            cfg.rows[t] = T as u8;
-        }
-        asm!("ldtilecfg [{0}]", in(reg) &cfg as *const TileConfig, options(nostack, readonly));
+        crate::kernels::amx::configure_tiles();
         let k = g.k_size();
         let (a_stride, b_stride) = (k * 2, self.channel_len * 4);
         let image = (self.read as *const u32).add(bi * (g.c_in / 2) * self.channel_len);

@@ -145,19 +145,10 @@ pub(super) unsafe fn implicit(
     let read_len = g.c_in * channel_len;
     // A tile's loads reach past the last pixel by up to NR - 1 floats (lanes never stored).
     let mut read = vec![0f32; g.b * read_len + MAX_NR];
-    read[..g.b * read_len].par_chunks_mut(channel_len).enumerate().for_each_init(Vec::new, |normalized, (p, phases)| {
-        let (bi, c) = (p / g.c_in, p % g.c_in);
-        let src = &x[bi * g.image() + c * g.h * g.w..][..g.h * g.w];
-        match prologue {
-            None => g.read_phases(src, phases),
-            Some(norm) => {
-                // The whole channel at once, as GroupNorm's own kernel normalises it.
-                normalized.resize(src.len(), 0.0);
-                norm.apply(bi, c, g.c_in, src, normalized);
-                g.read_phases(normalized, phases)
-            }
-        }
-    });
+    read[..g.b * read_len]
+        .par_chunks_mut(channel_len)
+        .enumerate()
+        .for_each_init(Vec::new, |normalized, (p, phases)| copy_channel(g, x, prologue, (p / g.c_in, p % g.c_in), normalized, phases));
     let per_channel = g.kh * g.kw;
     let offsets: Vec<usize> = (0..g.k_size())
         .map(|t| {
@@ -210,6 +201,29 @@ pub(super) unsafe fn implicit(
         }
     };
     (0..g.b * chunks * groups).into_par_iter().for_each(task);
+}
+
+/// Channel c of image bi of x as the conv reads it (`Geometry::read_phases`, into `dst`, zeros
+/// already), through the prologue (GroupNorm + SiLU) where there is one, `normalized` its
+/// scratch.
+pub(super) fn copy_channel(
+    g: &Geometry,
+    x: &[f32],
+    prologue: Option<&ChannelAffine>,
+    (bi, c): (usize, usize),
+    normalized: &mut Vec<f32>,
+    dst: &mut [f32],
+) {
+    let src = &x[bi * g.image() + c * g.h * g.w..][..g.h * g.w];
+    match prologue {
+        None => g.read_phases(src, dst),
+        Some(norm) => {
+            // The whole channel at once, as GroupNorm's own kernel normalises it.
+            normalized.resize(src.len(), 0.0);
+            norm.apply(bi, c, g.c_in, src, normalized);
+            g.read_phases(normalized, dst)
+        }
+    }
 }
 
 /// # Safety
