@@ -122,7 +122,7 @@ pub struct ModelArgs {
 #[derive(clap::Args, Clone, Default)]
 pub struct ConvArgs {
     /// Tokenizer convolutions: f32, or bf16 operands on the AMX tile unit (Intel Sapphire Rapids
-    /// and later; f32 sums, x2.5-3 faster per conv there, codes near a sign change can flip);
+    /// and later; f32 sums, x2-2.3 faster per frame there, codes near a sign change can flip);
     /// refused where the CPU has no AMX-BF16. The recording's `tokenizer_convs` says which ran.
     #[arg(long, value_enum, default_value = "f32")]
     pub tokenizer_convs: ConvPrecision,
