@@ -76,12 +76,14 @@ const TILES_MIN_PIXELS: usize = 1024;
 /// The (b, c_out, oh, ow) output of `g` for `ops`: on the widest vector ISA's register tiles
 /// (`tiles`; the prologue applied in their input copy), else (a 1x1 conv, whose im2col is the
 /// image itself, an output under `TILES_MIN_PIXELS`, no vector ISA, or switched off) im2col
-/// bands over gemm (the prologue applied up front).
+/// bands over gemm (the prologue applied up front); where bf16 convs were chosen and run here,
+/// the AMX tiles take what they can (`forward_bf16`).
 pub(super) fn forward(g: &Geometry, ops: Operands) -> Vec<f32> {
-    if super::bf16_convs() && crate::kernels::amx::available() && amx_tiles::takes(g) && g.oh * g.ow >= TILES_MIN_PIXELS {
+    let big = g.oh * g.ow >= TILES_MIN_PIXELS;
+    if big && super::bf16_runs() && amx_tiles::takes(g) {
         return forward_bf16(g, ops);
     }
-    let tiles = crate::kernels::switch::current().conv_tiles && !g.is_pointwise() && g.oh * g.ow >= TILES_MIN_PIXELS;
+    let tiles = big && crate::kernels::switch::current().conv_tiles && !g.is_pointwise();
     let isa = vector_isas().first().copied().filter(|_| tiles);
     forward_on(g, isa, ops)
 }
