@@ -180,11 +180,10 @@ fn bf16_agreement(
     let run = |bf16: bool| -> Result<(Vec<u32>, Vec<u32>, Tensor, Tensor)> {
         conv::set_bf16(bf16);
         let c = tok.encode_context(ctx1)?.codes.concat();
-        let d = tok.encode_dynamic(dynamic, &enc.cond_features)?.codes.concat();
-        let image = tok.decode_context(&enc.codes[..1])?.image;
         let dyn_codes = tok.encode_dynamic(dynamic, &enc.cond_features)?.codes;
+        let image = tok.decode_context(&enc.codes[..1])?.image;
         let dyn_image = tok.decode_dynamic(&dyn_codes, dec_cond)?;
-        Ok((c, d, image, dyn_image))
+        Ok((c, dyn_codes.concat(), image, dyn_image))
     };
     let (f32_run, bf16_run) = (run(false), run(true));
     conv::set_bf16(false);
