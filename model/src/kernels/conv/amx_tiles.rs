@@ -15,7 +15,7 @@
 
 use super::gemm::SharedOut;
 use super::geometry::Geometry;
-use super::tiles::copy_channel;
+use super::tiles::{copy_channel, output_runs};
 use crate::kernels::norm::ChannelAffine;
 use rayon::prelude::*;
 
@@ -90,13 +90,7 @@ pub(super) unsafe fn implicit(
             words.iter_mut().zip(lo.iter().zip(hi.iter())).for_each(|(w, (l, h))| *w = bf16_bits(*l) | (bf16_bits(*h) << 16));
         },
     );
-    let per_channel = g.kh * g.kw;
-    let offsets: Vec<usize> = (0..per_channel)
-        .map(|t| {
-            let (i, j) = (t / g.kw, t % g.kw);
-            ((i % s) * s + j % s) * hp * wp + (i / s) * wp + j / s
-        })
-        .collect();
+    let offsets: Vec<usize> = (0..g.kh * g.kw).map(|t| g.tap_offset(t / g.kw, t % g.kw)).collect();
     let pixels = (g.oh - 1) * wp + g.ow;
     let block_pairs = pixels.div_ceil(2 * T);
     let chunks = block_pairs.div_ceil(BLOCKS_PER_TASK);
@@ -208,7 +202,7 @@ impl Job<'_> {
         let bias = Avx512::splat(self.bias.map_or(0.0, |b| b[co]));
         let sum = Avx512::load(sums.as_ptr());
         let lanes = (self.pixels - q).min(T);
-        let (mut row, mut x, mut l) = (q / self.wp, q % self.wp, 0);
+        let (row, x) = (q / self.wp, q % self.wp);
         if lanes == T && x + T <= g.ow {
             // All 16 lanes on one output row: plain vectors.
             let at = row * g.ow + x;
@@ -218,18 +212,12 @@ impl Job<'_> {
             };
             return Avx512::store(channel.add(at), Avx512::add(onto, sum));
         }
-        while l < lanes {
-            let run = (self.wp - x).min(lanes - l);
-            let stored = g.ow.saturating_sub(x).min(run);
-            if stored > 0 {
-                let at = row * g.ow + x;
-                let onto = match residual {
-                    Some(r) => Avx512::add(bias, Avx512::load_lanes(r.add(at).wrapping_sub(l), l, l + stored)),
-                    None => bias,
-                };
-                Avx512::store_lanes(channel.add(at).wrapping_sub(l), Avx512::add(onto, sum), l, l + stored);
-            }
-            (row, x, l) = (row + 1, 0, l + run);
+        for (at, from, to) in output_runs(q, lanes, self.wp, g.ow) {
+            let onto = match residual {
+                Some(r) => Avx512::add(bias, Avx512::load_lanes(r.add(at).wrapping_sub(from), from, to)),
+                None => bias,
+            };
+            Avx512::store_lanes(channel.add(at).wrapping_sub(from), Avx512::add(onto, sum), from, to);
         }
     }
 }

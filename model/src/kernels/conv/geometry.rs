@@ -98,6 +98,13 @@ impl Geometry {
         (hp.div_ceil(s), wp.div_ceil(s))
     }
 
+    /// Where tap (i, j) of output pixel 0 reads in a channel's phase planes (`read_phases`), in
+    /// floats from the channel's start: phase (i % s, j % s), row i / s, column j / s.
+    pub fn tap_offset(&self, i: usize, j: usize) -> usize {
+        let ((hq, wq), s) = (self.phase_hw(), self.spec.stride);
+        ((i % s) * s + j % s) * hq * wq + (i / s) * wq + j / s
+    }
+
     /// One input channel `src` (h, w) written as its stride·stride phase planes (`phase_hw`,
     /// one after the other, zeros already), so that every tap of a run of consecutive output
     /// pixels reads consecutive floats of one plane.

@@ -153,7 +153,7 @@ pub(super) unsafe fn implicit(
     let offsets: Vec<usize> = (0..g.k_size())
         .map(|t| {
             let (c, i, j) = (t / per_channel, t % per_channel / g.kw, t % g.kw);
-            c * channel_len + ((i % s) * s + j % s) * hp * wp + (i / s) * wp + j / s
+            c * channel_len + g.tap_offset(i, j)
         })
         .collect();
     let (nr, mc) = (strip_width(isa), CHANNEL_BLOCKS * tile_rows(isa));
@@ -226,6 +226,25 @@ pub(super) fn copy_channel(
     }
 }
 
+/// The runs of `lanes` consecutive grid pixels from grid column `x0` (a grid `wp` wide, rows
+/// running on) that land on output pixels (columns below `ow`): per grid row, the output
+/// offset of its first such pixel from the output row of column 0, and its lanes from..to.
+pub(super) fn output_runs(x0: usize, lanes: usize, wp: usize, ow: usize) -> impl Iterator<Item = (usize, usize, usize)> {
+    let (mut row, mut x, mut l) = (x0 / wp, x0 % wp, 0);
+    std::iter::from_fn(move || loop {
+        if l >= lanes {
+            return None;
+        }
+        let run = (wp - x).min(lanes - l);
+        let stored = ow.saturating_sub(x).min(run);
+        let out = (row * ow + x, l, l + stored);
+        (row, x, l) = (row + 1, 0, l + run);
+        if stored > 0 {
+            return Some(out);
+        }
+    })
+}
+
 /// # Safety
 /// `isa` must be this CPU's; `s`'s pointers must cover what it names.
 unsafe fn multiply(isa: VectorIsa, s: &Strip) {
@@ -240,7 +259,7 @@ unsafe fn multiply(isa: VectorIsa, s: &Strip) {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Strip, MAX_NR};
+    use super::{output_runs, Strip, MAX_NR};
     use crate::kernels::simd::isa::{Avx2, Avx512, Isa};
 
     /// A strip on AVX-512: 8 channels x 48 pixels, or 16 / 32 pixels for a narrower tail.
@@ -329,14 +348,8 @@ mod x86 {
                 for v in 0..VECS {
                     let sum = I::load(parked.as_ptr().add(v * I::LANES));
                     let lanes = s.lanes.min(nr).saturating_sub(v * I::LANES).min(I::LANES);
-                    let (mut row, mut x, mut l) = ((s.x + v * I::LANES) / s.wp, (s.x + v * I::LANES) % s.wp, 0);
-                    while l < lanes {
-                        let run = (s.wp - x).min(lanes - l);
-                        let stored = s.ow.saturating_sub(x).min(run);
-                        if stored > 0 {
-                            add_onto(r, sum, r * s.plane + row * s.ow + x, l, l + stored, false);
-                        }
-                        (row, x, l) = (row + 1, 0, l + run);
+                    for (at, from, to) in output_runs(s.x + v * I::LANES, lanes, s.wp, s.ow) {
+                        add_onto(r, sum, r * s.plane + at, from, to, false);
                     }
                 }
             }
