@@ -74,6 +74,55 @@ fn sharded_eval_merges_into_the_unsharded_table() {
     }
     let o = uniworld().args(["eval", "merge", &p("s0.json"), &p("s0.json")]).output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("appears in two shards"));
+    // The table says which precision the tokenizer's convolutions ran in, and shards that ran
+    // different ones do not merge; a shard from before the field was recorded ran f32.
+    let shard: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("s1.json")).unwrap()).unwrap();
+    assert_eq!(shard["tokenizer_convs"], "f32");
+    assert!(all.contains("Tokenizer convolutions: f32."), "{all}");
+    let mut other = shard.clone();
+    other["tokenizer_convs"] = "bf16 operands on AMX, f32 sums".into();
+    std::fs::write(p("s1_bf16.json"), other.to_string()).unwrap();
+    let o = uniworld().args(["eval", "merge", &p("s0.json"), &p("s1_bf16.json")]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("ran the tokenizer's convolutions in `bf16 operands on AMX"), "{err}");
+    let mut old = shard;
+    old.as_object_mut().unwrap().remove("tokenizer_convs");
+    std::fs::write(p("s1_old.json"), old.to_string()).unwrap();
+    stdout_of(&["eval", "merge", &p("s0.json"), &p("s1_old.json"), "--markdown", &p("merged_old.md")]);
+    assert_eq!(all, std::fs::read_to_string(p("merged_old.md")).unwrap());
+}
+
+/// `--tokenizer-convs` on eval and roundtrip as on demo: bf16 runs where the CPU has AMX-BF16
+/// and the outputs say so; where it has not, it is refused with the reason before any work and
+/// no output is written.
+#[test]
+fn eval_and_roundtrip_take_the_tokenizer_convs_choice_and_say_which_ran() {
+    let dir = tempfile::tempdir().unwrap();
+    let has_amx = std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| s.contains(" amx_bf16") && s.contains(" amx_tile"));
+    let runs: [&[&str]; 2] = [
+        &["roundtrip", "--seeds", "1000..1001", "--tokenizer", "patch"],
+        &["eval", "--seeds", "1000..1001", "--checkpoint", "random", "--tokenizer", "placeholder"],
+    ];
+    for args in runs {
+        let json = dir.path().join(format!("{}.json", args[0]));
+        let o = uniworld().args(args).args(["--tokenizer-convs", "bf16", "--json"]).arg(&json).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        if has_amx {
+            assert!(o.status.success(), "{args:?}: {err}");
+            let text = std::fs::read_to_string(&json).unwrap();
+            assert!(text.contains("\"tokenizer_convs\":") && text.contains("bf16 operands on AMX"), "{text}");
+        } else {
+            assert!(!o.status.success() && err.contains("--tokenizer-convs bf16") && err.contains("AMX"), "{args:?}: {err}");
+            assert!(!json.exists());
+        }
+    }
+    // The default, f32, is named in roundtrip's rows and header.
+    let json = dir.path().join("f32.json");
+    let o = uniworld().args(runs[0]).arg("--json").arg(&json).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("tokenizer convolutions: f32"));
+    let rows: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+    assert!(rows.as_array().unwrap().iter().all(|r| r["tokenizer_convs"] == "f32"), "{rows}");
 }
 
 #[test]

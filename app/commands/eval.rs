@@ -1,6 +1,6 @@
 //! `uniworld eval`: the ablation table over a scene set, and `eval merge` of sharded runs.
 
-use crate::cli::{preset, seed_range, CheckpointArg};
+use crate::cli::{preset, seed_range, CheckpointArg, ConvArgs};
 use crate::output::{check_file, print, write_atomically};
 use crate::progress::Bars;
 use anyhow::{bail, Context, Result};
@@ -50,6 +50,8 @@ pub struct Args {
     pub json: Option<PathBuf>,
     #[arg(long)]
     pub markdown: Option<PathBuf>,
+    #[command(flatten)]
+    pub convs: ConvArgs,
 }
 
 fn write_eval(r: &EvalResults, json: &Option<PathBuf>, markdown: &Option<PathBuf>) -> Result<()> {
@@ -73,6 +75,7 @@ fn check_outputs(json: &Option<PathBuf>, markdown: &Option<PathBuf>) -> Result<(
 pub fn run(a: Args) -> Result<()> {
     check_outputs(&a.json, &a.markdown)?;
     let config = preset(&a.preset)?;
+    a.convs.apply()?;
     let (shard_i, shard_n) = match &a.shard {
         Some(s) => parse_shard(s)?,
         None => (0, 1),

@@ -2,7 +2,7 @@
 //! training labels them, decoded as a rollout decodes them), PSNR and SSIM per horizon, beside
 //! a copy of frame t: how well any model's frames could look with that tokenizer.
 
-use crate::cli::{preset, seed_range};
+use crate::cli::{preset, seed_range, ConvArgs};
 use crate::output::{print, write_atomically};
 use crate::progress::Bars;
 use anyhow::{Context, Result};
@@ -28,14 +28,17 @@ pub struct Args {
     pub seed: u64,
     #[arg(long)]
     pub markdown: Option<PathBuf>,
-    /// The rows as JSON (method, horizons_s, psnr, ssim, scenes).
+    /// The rows as JSON (method, horizons_s, psnr, ssim, scenes, tokenizer_convs).
     #[arg(long)]
     pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub convs: ConvArgs,
 }
 
 pub fn run(a: Args) -> Result<()> {
     let cfg = preset(&a.preset)?;
     let (start, end) = seed_range(&a.seeds, "seeds")?;
+    a.convs.apply()?;
     let bars = Bars::default();
     let mut rows = Vec::new();
     for choice in &a.tokenizer {
@@ -47,7 +50,12 @@ pub fn run(a: Args) -> Result<()> {
     bars.begin("eval", end - start, 0);
     rows.push(copy_current(start..end, &bars)?);
     bars.finish();
-    let table = format!("decode context: {}\n\n{}", a.decode_context.describe(), markdown(&rows));
+    let table = format!(
+        "decode context: {}; tokenizer convolutions: {}\n\n{}",
+        a.decode_context.describe(),
+        uniworld_model::kernels::conv::precision(),
+        markdown(&rows)
+    );
     print(&table)?;
     if let Some(p) = &a.markdown {
         write_atomically(p, table.as_bytes())?;

@@ -136,10 +136,10 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let total: f64 = phases.iter().map(|p| p.seconds).sum();
     let (tokenizer, _) = codec.describe();
     let mut out = format!(
-        "pipeline: preset {} ({:?}), tokenizer {tokenizer} ({} convs), depth {}, {n} steps, {} threads; model + tokenizer built in {build:.1} s (not counted)\n",
+        "pipeline: preset {} ({:?}), tokenizer {tokenizer} (convs: {}), depth {}, {n} steps, {} threads; model + tokenizer built in {build:.1} s (not counted)\n",
         cfg.name,
         dtype,
-        if conv::bf16_runs() { "bf16 on AMX" } else { "f32" },
+        conv::precision(),
         depth.name(),
         rayon_threads()
     );

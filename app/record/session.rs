@@ -158,10 +158,7 @@ impl Branch {
                 ("seed".into(), spec.seed.to_string()),
                 ("frame_decoding".into(), decoding),
                 ("tokenizer".into(), tokenizer),
-                (
-                    "tokenizer_convs".into(),
-                    if uniworld_model::kernels::conv::bf16_runs() { "bf16 operands on AMX, f32 sums" } else { "f32" }.into(),
-                ),
+                ("tokenizer_convs".into(), uniworld_model::kernels::conv::precision().into()),
                 ("scene".into(), spec.scene_source.clone()),
                 ("scene_format_version".into(), spec.scene.meta.format_version.to_string()),
                 (

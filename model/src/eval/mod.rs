@@ -227,5 +227,6 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
         );
         progress.advance(1);
     }
-    Ok(EvalResults { shard: shard.into(), extractor: fd.name(), methods, cached_references })
+    let tokenizer_convs = crate::kernels::conv::precision().into();
+    Ok(EvalResults { shard: shard.into(), extractor: fd.name(), methods, cached_references, tokenizer_convs })
 }

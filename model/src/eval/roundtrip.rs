@@ -21,6 +21,8 @@ pub struct RoundTrip {
     pub psnr: Vec<f64>,
     pub ssim: Vec<f64>,
     pub scenes: usize,
+    /// The precision the tokenizer's convolutions ran in (`kernels::conv::precision`).
+    pub tokenizer_convs: String,
 }
 
 /// The horizons, in tenths of a second after t: every half second to 4 s.
@@ -54,7 +56,14 @@ fn score(
         progress.advance(1);
     }
     let mean = |v: Vec<f64>| v.into_iter().map(|x| x / n.max(1) as f64).collect();
-    Ok(RoundTrip { method, horizons_s: HORIZONS.iter().map(|&t| t as f64 / 10.0).collect(), psnr: mean(p), ssim: mean(s), scenes: n })
+    Ok(RoundTrip {
+        method,
+        horizons_s: HORIZONS.iter().map(|&t| t as f64 / 10.0).collect(),
+        psnr: mean(p),
+        ssim: mean(s),
+        scenes: n,
+        tokenizer_convs: crate::kernels::conv::precision().into(),
+    })
 }
 
 /// `codec`'s round trip of the true future frames of the synthetic scenes `seeds`, each frame

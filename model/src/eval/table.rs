@@ -38,17 +38,35 @@ pub struct EvalResults {
     /// (NAVSIM's metric cache) rather than uniworld's PDM-Closed.
     #[serde(default)]
     pub cached_references: usize,
+    /// The precision the tokenizer's convolutions ran in (`kernels::conv::precision`); shards
+    /// written before it was recorded ran f32.
+    #[serde(default = "f32_convs")]
+    pub tokenizer_convs: String,
+}
+
+fn f32_convs() -> String {
+    "f32".into()
 }
 
 /// Joins shards: methods by name, scenes appended (a scene evaluated twice is an error).
 pub fn merge(parts: Vec<EvalResults>) -> Result<EvalResults> {
-    let mut out = EvalResults { shard: "merged".into(), extractor: String::new(), methods: Vec::new(), cached_references: 0 };
+    let mut out = EvalResults {
+        shard: "merged".into(),
+        extractor: String::new(),
+        methods: Vec::new(),
+        cached_references: 0,
+        tokenizer_convs: String::new(),
+    };
     for p in parts {
         out.cached_references += p.cached_references;
         if !out.extractor.is_empty() && out.extractor != p.extractor {
             bail!("shard {} used extractor `{}`, others `{}`", p.shard, p.extractor, out.extractor);
         }
+        if !out.tokenizer_convs.is_empty() && out.tokenizer_convs != p.tokenizer_convs {
+            bail!("shard {} ran the tokenizer's convolutions in `{}`, others in `{}`", p.shard, p.tokenizer_convs, out.tokenizer_convs);
+        }
         out.extractor = p.extractor;
+        out.tokenizer_convs = p.tokenizer_convs;
         for m in p.methods {
             match out.methods.iter_mut().find(|x| x.name == m.name) {
                 Some(x) => {
@@ -124,8 +142,8 @@ pub fn markdown(r: &EvalResults) -> String {
         ),
     };
     out.push_str(&format!(
-        "\nPDMS: NAVSIM v1.1 definition, mean of per-scene scores; EP against {reference}. L2 is project-defined (not a NAVSIM metric). FD column: {}. Schemes A–D exist only as names in the paper (Table 4); their layouts here are uniworld's reading of those names (see each row's description).\n",
-        r.extractor
+        "\nPDMS: NAVSIM v1.1 definition, mean of per-scene scores; EP against {reference}. L2 is project-defined (not a NAVSIM metric). FD column: {}. Tokenizer convolutions: {}. Schemes A–D exist only as names in the paper (Table 4); their layouts here are uniworld's reading of those names (see each row's description).\n",
+        r.extractor, r.tokenizer_convs
     ));
     out
 }

@@ -57,6 +57,15 @@ pub fn bf16_runs() -> bool {
     bf16_convs() && crate::kernels::amx::available()
 }
 
+/// The precision the convolutions run in, as recordings, eval tables and benches name it.
+pub fn precision() -> &'static str {
+    if bf16_runs() {
+        "bf16 operands on AMX, f32 sums"
+    } else {
+        "f32"
+    }
+}
+
 /// How the input is read: `stride`, zero `padding` on every side plus `pad_after` more at the
 /// bottom and right (MagVIT's Downsample pads right and bottom by one), over the input
 /// upsampled `upsample` times by nearest neighbour (its Upsample), never materialised.
