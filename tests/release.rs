@@ -148,3 +148,35 @@ fn bench_pipeline_times_every_phase_of_a_rollout_with_peak_rss() {
         assert!(floor("tokenise history").1 >= 1.0 && floor("decode frames").1 >= 1.0, "{text}");
     }
 }
+
+/// `bench --tokenizer`: every op's row on each conv path, each run held to the FMA peak probed
+/// just before it (the floor column names the probe), and the probes' spread on the last line.
+#[test]
+fn bench_tokenizer_holds_each_run_to_the_peak_probed_before_it() {
+    let o = uniworld().args(["bench", "--tokenizer", "small", "--reps", "2"]).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Vec<&str> = ["encode context", "decode context", "encode dynamic", "decode dynamic"]
+        .iter()
+        .map(|op| text.lines().find(|l| l.trim_start().starts_with(op)).unwrap_or_else(|| panic!("no {op} row in\n{text}")))
+        .collect();
+    if text.contains("FMA peak n/a") {
+        return;
+    }
+    for r in &rows {
+        // | GFLOP | floor s at PEAK | time s GFLOP/s xX | gemm time s xX | candle time s xX | ...
+        let cells: Vec<&str> = r.split('|').map(str::trim).collect();
+        let probe: f64 = cells[2].split(" at ").nth(1).unwrap().trim().parse().unwrap();
+        let (floor, time): (f64, f64) =
+            (cells[2].split_whitespace().next().unwrap().parse().unwrap(), cells[3].split_whitespace().next().unwrap().parse().unwrap());
+        let gflop: f64 = cells[1].parse().unwrap();
+        assert!(probe > 0.0 && (floor - gflop / probe).abs() <= 0.006, "the floor is the FLOPs at the run's probe: {r}");
+        let x: f64 = cells[3].rsplit('x').next().unwrap().parse().unwrap();
+        assert!((x - time / (gflop / probe)).abs() <= 0.02 * x + 0.3, "the ratio is the run's time over its floor: {r}");
+    }
+    // 4 ops x 3 conv paths x 2 runs, each after its own probe.
+    let spread = text.lines().find(|l| l.contains("FMA peak probed before each of the")).unwrap_or_else(|| panic!("{text}"));
+    assert!(spread.contains("each of the 24 runs"), "{spread}");
+    let nums: Vec<f64> = spread.split("runs:").nth(1).unwrap().split_whitespace().filter_map(|w| w.parse().ok()).collect();
+    assert!(nums.len() == 2 && 0.0 < nums[0] && nums[0] <= nums[1], "{spread}");
+}

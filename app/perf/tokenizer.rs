@@ -14,22 +14,42 @@ use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
 use uniworld_model::train::{seeded_var_builder, tokenizer_loss, TokenizerSample};
 use uniworld_model::weights;
 
-/// Median seconds of `reps` runs of `f` (after one warm-up), the conv FLOPs of one run and
-/// the layer profile of the median run.
-fn timed(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, u64, Profile)> {
+/// One timed run: its seconds, the f32 FMA peak probed just before it (GFLOP/s; `None`
+/// without a vector ISA) and where its time went.
+struct Run {
+    seconds: f64,
+    peak: Option<f64>,
+    profile: Profile,
+}
+
+impl Run {
+    /// The run's multiple of its floor (`flops` at its own peak).
+    fn x_floor(&self, flops: u64) -> Option<f64> {
+        self.peak.map(|p| self.seconds / (flops as f64 / 1e9 / p))
+    }
+}
+
+/// `reps` runs of `f` after one warm-up, each right after an FMA peak probe on `threads`
+/// threads (~50 ms), so that each run is held to what the box gave at that moment: a shared
+/// box's peak drifts by a third and more from one minute to the next. Returns the median run
+/// by its ratio to its floor (by time where there is no probe), the conv FLOPs of one run and
+/// every probe.
+fn timed(reps: usize, threads: usize, mut f: impl FnMut() -> Result<()>) -> Result<(Run, u64, Vec<f64>)> {
     let before = conv::flops_so_far();
     f()?;
     let flops = conv::flops_so_far() - before;
-    let mut runs: Vec<(f64, Profile)> = (0..reps.max(1))
+    let mut runs: Vec<Run> = (0..reps.max(1))
         .map(|_| {
+            let peak = kernels::simd::fma_peak_gflops(threads);
             let s = Instant::now();
-            let (r, p) = profile::collect(&mut f);
-            r.map(|_| (s.elapsed().as_secs_f64(), p))
+            let (r, profile) = profile::collect(&mut f);
+            r.map(|_| Run { seconds: s.elapsed().as_secs_f64(), peak, profile })
         })
         .collect::<Result<_>>()?;
-    runs.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let (t, p) = runs.swap_remove(runs.len() / 2);
-    Ok((t, flops, p))
+    let probes = runs.iter().filter_map(|r| r.peak).collect();
+    runs.sort_by(|a, b| a.x_floor(flops).unwrap_or(a.seconds).total_cmp(&b.x_floor(flops).unwrap_or(b.seconds)));
+    let median = runs.swap_remove(runs.len() / 2);
+    Ok((median, flops, probes))
 }
 
 /// Where one run's `total` seconds went, by layer kind: calls, time, share, and for the
@@ -59,48 +79,50 @@ fn breakdown(p: &Profile, total: f64, peak: Option<f64>, rest: &str) -> String {
 
 /// One row of the table: `op` timed in this run with the project's conv and GroupNorm kernels
 /// (the conv's product on its register tiles), with the same kernels but the product on the
-/// gemm crate, and with candle's ops; beneath it, where the first run's time went.
-fn row(name: &str, reps: usize, peak: Option<f64>, rest: &str, op: &dyn Fn() -> Result<()>) -> Result<String> {
+/// gemm crate, and with candle's ops, each run against the peak probed just before it; beneath
+/// it, where the first path's run went. Also returns the row's peak probes.
+fn row(name: &str, reps: usize, threads: usize, rest: &str, op: &dyn Fn() -> Result<()>) -> Result<(String, Vec<f64>)> {
     let before = kernels::switch::current();
     let time = |conv: bool, conv_tiles: bool| {
         kernels::switch::select(Kernels { conv, conv_tiles, ..before });
-        timed(reps, op)
+        timed(reps, threads, op)
     };
     let (tiles, gemm, candle) = (time(true, true), time(true, false), time(false, false));
     kernels::switch::select(before);
-    let ((t_tiles, flops, profile), (t_gemm, ..), (t_candle, ..)) = (tiles?, gemm?, candle?);
+    let ((tiles, flops, mut probes), (gemm, _, p_gemm), (candle, _, p_candle)) = (tiles?, gemm?, candle?);
+    probes.extend(p_gemm.into_iter().chain(p_candle));
     // Where the CPU has AMX: the same kernels with bf16 operands on the tile unit.
     let bf16 = if kernels::amx::available() {
         conv::set_bf16(true);
-        let t = timed(reps, op);
+        let t = timed(reps, threads, op);
         conv::set_bf16(false);
-        let t = t?.0;
-        format!(" | {t:8.2} s x{:.2}", t_tiles / t)
+        let t = t?.0.seconds;
+        format!(" | {t:8.2} s x{:.2}", tiles.seconds / t)
     } else {
         " | n/a (no AMX)".into()
     };
     let gflop = flops as f64 / 1e9;
-    let floor = peak.map(|p| gflop / p);
-    let x_floor = |t: f64| floor.map_or("n/a".into(), |f| format!("x{:.2}", t / f));
-    Ok(format!(
+    let x_floor = |r: &Run| r.x_floor(flops).map_or("n/a".into(), |x| format!("x{x:.2}"));
+    let text = format!(
         "  {name:<24} | {gflop:8.1} | {} | {:8.2} s {:6.1} GFLOP/s {} | {:8.2} s {} | {:8.2} s {} | x{:.2} / x{:.2}{bf16}\n{}",
-        floor.map_or("n/a".into(), |f| format!("{f:7.2} s")),
-        t_tiles,
-        gflop / t_tiles,
-        x_floor(t_tiles),
-        t_gemm,
-        x_floor(t_gemm),
-        t_candle,
-        x_floor(t_candle),
-        t_gemm / t_tiles,
-        t_candle / t_tiles,
-        breakdown(&profile, t_tiles, peak, rest)
-    ))
+        tiles.peak.map_or("n/a".into(), |p| format!("{:7.2} s at {p:5.1}", gflop / p)),
+        tiles.seconds,
+        gflop / tiles.seconds,
+        x_floor(&tiles),
+        gemm.seconds,
+        x_floor(&gemm),
+        candle.seconds,
+        x_floor(&candle),
+        gemm.seconds / tiles.seconds,
+        candle.seconds / tiles.seconds,
+        breakdown(&tiles.profile, tiles.seconds, tiles.peak, rest)
+    );
+    Ok((text, probes))
 }
 
 /// The training step's row: forward and backward of the tokenizer stage's loss on one sample
 /// (a context pair and two dynamic frames), the parameters as trainable variables.
-fn training_row(cfg: &MagvitConfig, reps: usize, peak: Option<f64>) -> Result<String> {
+fn training_row(cfg: &MagvitConfig, reps: usize, threads: usize) -> Result<(String, Vec<f64>)> {
     let dev = Device::Cpu;
     let varmap = candle_nn::VarMap::new();
     let tok = CompressiveMagvit::load(cfg, Parts::Full, seeded_var_builder(&varmap, 7, DType::F32, &dev))?;
@@ -113,7 +135,7 @@ fn training_row(cfg: &MagvitConfig, reps: usize, peak: Option<f64>) -> Result<St
         tokenizer_loss(&tok, &sample)?.0.backward()?;
         Ok(())
     };
-    row("training step (fwd+bwd)", reps, peak, "other (elementwise ops, the whole backward)", &step)
+    row("training step (fwd+bwd)", reps, threads, "other (elementwise ops, the whole backward)", &step)
 }
 
 pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
@@ -130,16 +152,18 @@ pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
     let threads = candle_core::utils::get_num_threads();
     let peak = kernels::simd::fma_peak_gflops(threads);
     let mut out = format!(
-        "tokenizer `{preset}`: {} tensors, {:.1} M parameters, built in {:.1} s; median of {reps}; {threads} threads, f32 FMA peak {} (measured)\n",
+        "tokenizer `{preset}`: {} tensors, {:.1} M parameters, built in {:.1} s; median of {reps}; {threads} threads, f32 FMA peak {} (measured at the start)\n",
         expected.len(),
         params as f64 / 1e6,
         t0.elapsed().as_secs_f64(),
         peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
     );
-    let header = "  | conv GFLOP | floor at peak | kernels: time, GFLOP/s, x floor | product on gemm: time, x floor | candle's ops: time, x floor | speed-up vs gemm / candle | bf16 convs on AMX: time, speed-up vs kernels\n";
+    let header = "  | conv GFLOP | floor at the peak probed before the run (GFLOP/s) | kernels: time, GFLOP/s, x floor | product on gemm: time, x floor | candle's ops: time, x floor | speed-up vs gemm / candle | bf16 convs on AMX: time, speed-up vs kernels\n";
     if train {
         out.push_str(&format!("  one sample: 2 context + 2 dynamic frames, loss and gradients{header}"));
-        out.push_str(&training_row(&cfg, reps, peak)?);
+        let (text, probes) = training_row(&cfg, reps, threads)?;
+        out.push_str(&text);
+        out.push_str(&probe_range(&probes));
         return Ok(out);
     }
     let dev = Device::Cpu;
@@ -159,13 +183,30 @@ pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
         (format!("decode dynamic {hd}x{wd}"), Box::new(|| Ok(tok.decode_dynamic(&codes, &dec.cond_features).map(|_| ())?))),
     ];
     out.push_str(&format!("  per frame (dynamic: conditioned on 2 context frames){header}"));
+    let mut probes = Vec::new();
     for (name, op) in &ops {
-        out.push_str(&row(name, reps, peak, "other (elementwise, reshapes, copies)", op)?);
+        let (text, p) = row(name, reps, threads, "other (elementwise, reshapes, copies)", op)?;
+        out.push_str(&text);
+        probes.extend(p);
     }
+    out.push_str(&probe_range(&probes));
     if kernels::amx::available() {
         out.push_str(&bf16_agreement(&tok, &ctx1, &dynamic, &enc, &dec.cond_features)?);
     }
     Ok(out)
+}
+
+/// The spread of the peak probes taken before the runs: how much the box drifted meanwhile.
+fn probe_range(probes: &[f64]) -> String {
+    let (lo, hi) = probes.iter().fold((f64::INFINITY, 0f64), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+    if probes.is_empty() {
+        String::new()
+    } else {
+        format!(
+            "  f32 FMA peak probed before each of the {} runs: {lo:.1} to {hi:.1} GFLOP/s (each run's floor at its own probe)\n",
+            probes.len()
+        )
+    }
 }
 
 /// How far bf16 convolutions move the results from f32's (random weights): codes equal, and
