@@ -146,6 +146,9 @@ fn bench_pipeline_times_every_phase_of_a_rollout_with_peak_rss() {
         assert!(phases.iter().all(|p| floor(p).0 > 0.0), "{text}");
         assert!((floor("total").0 - sum).abs() <= 0.01 * phases.len() as f64, "{text}");
         assert!(floor("tokenise history").1 >= 1.0 && floor("decode frames").1 >= 1.0, "{text}");
+        // The peak probed at the start, before tokenising, depth and prefill, and before each step.
+        let probes: usize = text.split(" probes,").next().unwrap().rsplit('(').next().unwrap().parse().unwrap();
+        assert_eq!(probes, 1 + 3 + 8, "{text}");
     }
 }
 
@@ -167,12 +170,13 @@ fn bench_tokenizer_holds_each_run_to_the_peak_probed_before_it() {
         // | GFLOP | floor s at PEAK | time s GFLOP/s xX | gemm time s xX | candle time s xX | ...
         let cells: Vec<&str> = r.split('|').map(str::trim).collect();
         let probe: f64 = cells[2].split(" at ").nth(1).unwrap().trim().parse().unwrap();
-        let (floor, time): (f64, f64) =
-            (cells[2].split_whitespace().next().unwrap().parse().unwrap(), cells[3].split_whitespace().next().unwrap().parse().unwrap());
+        let floor: f64 = cells[2].split_whitespace().next().unwrap().parse().unwrap();
         let gflop: f64 = cells[1].parse().unwrap();
         assert!(probe > 0.0 && (floor - gflop / probe).abs() <= 0.006, "the floor is the FLOPs at the run's probe: {r}");
+        // time / floor = the probe over the run's GFLOP/s (both printed to a tenth).
+        let rate: f64 = cells[3].split_whitespace().nth(2).unwrap().parse().unwrap();
         let x: f64 = cells[3].rsplit('x').next().unwrap().parse().unwrap();
-        assert!((x - time / (gflop / probe)).abs() <= 0.02 * x + 0.3, "the ratio is the run's time over its floor: {r}");
+        assert!((x - probe / rate).abs() <= 0.01 * x + 0.01, "the ratio is the run's time over its floor: {r}");
     }
     // 4 ops x 3 conv paths x 2 runs, each after its own probe.
     let spread = text.lines().find(|l| l.contains("FMA peak probed before each of the")).unwrap_or_else(|| panic!("{text}"));

@@ -32,11 +32,15 @@ fn tokenizer_for(cfg: &Config) -> TokenizerChoice {
 /// The least time each phase can take on this box: conv FLOPs (counted by the kernels as they
 /// ran) and the backbone's FLOPs at the FMA peak, every pass at least the read of the weights
 /// it streams and of its KV cache. A lower bound: the tokenizer's attention and elementwise
-/// work, and the steps' growing cache, are left out.
+/// work, and the steps' growing cache, are left out. The peak is probed again before each
+/// phase and each step (`reprobe`, ~50 ms, not timed): a shared box's peak drifts by a third
+/// and more within a minute, and each part is held to what the box gave just then.
 struct Floor {
     peak_gflops: f64,
     bandwidth_gbs: f64,
     weights: WeightCount,
+    threads: usize,
+    probes: Vec<f64>,
 }
 
 impl Floor {
@@ -45,7 +49,23 @@ impl Floor {
         let Some(peak_gflops) = uniworld_model::kernels::simd::fma_peak_gflops(threads).filter(|_| dtype == DType::F32) else {
             return Ok(None);
         };
-        Ok(Some(Floor { peak_gflops, bandwidth_gbs: read_bandwidth_gbs(threads), weights: WeightCount::of(cfg)? }))
+        let bandwidth_gbs = read_bandwidth_gbs(threads);
+        Ok(Some(Floor { peak_gflops, bandwidth_gbs, weights: WeightCount::of(cfg)?, threads, probes: vec![peak_gflops] }))
+    }
+
+    /// Probes the FMA peak again for what runs next.
+    fn reprobe(floor: &mut Option<Self>) {
+        if let Some(f) = floor.as_mut() {
+            if let Some(p) = uniworld_model::kernels::simd::fma_peak_gflops(f.threads) {
+                f.peak_gflops = p;
+                f.probes.push(p);
+            }
+        }
+    }
+
+    /// The probes' lowest and highest reading.
+    fn probe_range(&self) -> (f64, f64) {
+        self.probes.iter().fold((f64::INFINITY, 0f64), |(lo, hi), &p| (lo.min(p), hi.max(p)))
     }
 
     fn compute(&self, flops: f64) -> f64 {
@@ -62,18 +82,13 @@ impl Floor {
         (((self.weights.streamed + extra) * 4 + cache * 4) as f64) / (self.bandwidth_gbs * 1e9)
     }
 
-    /// `steps` frame-action steps after a prefix of `prefix` tokens: an action pass of 3 tokens
-    /// each, and a 30-token frame pass with code logits after every step but the last.
-    fn steps(&self, cfg: &Config, prefix: usize, steps: usize) -> f64 {
-        (0..steps)
-            .map(|i| {
-                let kv = prefix + 33 * i;
-                let action = self.compute(self.weights.pass_flops(cfg, 3, kv, false)).max(self.read(cfg, 0, kv));
-                let frame =
-                    self.compute(self.weights.pass_flops(cfg, 30, kv + 3, true)).max(self.read(cfg, self.weights.code_head, kv + 3));
-                action + if i + 1 < steps { frame } else { 0.0 }
-            })
-            .sum()
+    /// Frame-action step `i` after a prefix of `prefix` tokens: an action pass of 3 tokens, and
+    /// unless it is the `last`, a 30-token frame pass with code logits.
+    fn step(&self, cfg: &Config, prefix: usize, i: usize, last: bool) -> f64 {
+        let kv = prefix + 33 * i;
+        let action = self.compute(self.weights.pass_flops(cfg, 3, kv, false)).max(self.read(cfg, 0, kv));
+        let frame = self.compute(self.weights.pass_flops(cfg, 30, kv + 3, true)).max(self.read(cfg, self.weights.code_head, kv + 3));
+        action + if last { 0.0 } else { frame }
     }
 }
 
@@ -86,8 +101,7 @@ struct Phase {
 
 pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let scene = uniworld_model::world::generate(0);
-    let floor = Floor::measure(cfg, dtype)?;
-    let conv_floor = |flops: u64| floor.as_ref().map(|f| f.compute(flops as f64));
+    let mut floor = Floor::measure(cfg, dtype)?;
     let mut phases: Vec<Phase> = Vec::new();
     reset_peak_rss();
     let t = Instant::now();
@@ -96,19 +110,24 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let build = t.elapsed().as_secs_f64();
     // The depth encoder's convolutions run in f32 only (candle's CPU conv has no bf16 matmul here).
     let depth = if model.depth_encoder.is_some() && dtype == DType::F32 { DepthMode::Paper } else { DepthMode::Off };
+    let conv_floor = |floor: &Option<Floor>, flops: u64| floor.as_ref().map(|f| f.compute(flops as f64));
+    Floor::reprobe(&mut floor);
     let (t, flops) = (Instant::now(), conv::flops_so_far());
     let prepared = prepare(&scene, &model.config, &mut codec, depth)?;
-    phases.push(Phase { name: "tokenise history", seconds: t.elapsed().as_secs_f64(), floor: conv_floor(conv::flops_so_far() - flops) });
+    let seconds = t.elapsed().as_secs_f64();
+    phases.push(Phase { name: "tokenise history", seconds, floor: conv_floor(&floor, conv::flops_so_far() - flops) });
     // Depth and prefill: the runner's start does both; time depth alone on the side first.
     let mut depth_s = 0.0;
     if depth == DepthMode::Paper {
+        Floor::reprobe(&mut floor);
         let (t, flops) = (Instant::now(), conv::flops_so_far());
         let embeds = model.prefix_embeddings(&prepared.sequence, &prepared.ids, &prepared.ego)?;
         let maps = prepared.context_depth.as_ref().expect("paper mode prepares depth maps");
         let _ = model.fuse_context_depth(&embeds, &prepared.sequence, &model.context_depth_tokens(maps)?)?;
         depth_s = t.elapsed().as_secs_f64();
-        phases.push(Phase { name: "depth (paper)", seconds: depth_s, floor: conv_floor(conv::flops_so_far() - flops) });
+        phases.push(Phase { name: "depth (paper)", seconds: depth_s, floor: conv_floor(&floor, conv::flops_so_far() - flops) });
     }
+    Floor::reprobe(&mut floor);
     let t = Instant::now();
     let mut runner = Runner::start(&model, &prepared, depth, RolloutOptions::default())?;
     let prefill = t.elapsed().as_secs_f64();
@@ -119,20 +138,25 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         seconds: (prefill - depth_s).max(0.0),
         floor: floor.as_ref().map(|f| f.prefill(&model.config, prefix)),
     });
-    let (mut steps, mut decode, mut decode_flops) = (0.0, 0.0, 0);
+    // Per step: its pass floor and its frame's decode floor, each at the probe before the step.
+    let (mut steps, mut decode) = (0.0, 0.0);
+    let (mut steps_floor, mut decode_floor) = (Some(0.0), Some(0.0));
     let mut n = 0;
     while !runner.is_done() {
+        Floor::reprobe(&mut floor);
         let t = Instant::now();
         let step = runner.step()?;
         steps += t.elapsed().as_secs_f64();
+        let step_floor = floor.as_ref().map(|f| f.step(&model.config, prefix, n, runner.is_done()));
         let (t, flops) = (Instant::now(), conv::flops_so_far());
         codec.decode(&scene, step.out.frame_tenths, &step.codes, &model.config)?;
         decode += t.elapsed().as_secs_f64();
-        decode_flops += conv::flops_so_far() - flops;
+        steps_floor = steps_floor.zip(step_floor).map(|(a, b)| a + b);
+        decode_floor = decode_floor.zip(conv_floor(&floor, conv::flops_so_far() - flops)).map(|(a, b)| a + b);
         n += 1;
     }
-    phases.push(Phase { name: "steps", seconds: steps, floor: floor.as_ref().map(|f| f.steps(&model.config, prefix, n)) });
-    phases.push(Phase { name: "decode frames", seconds: decode, floor: conv_floor(decode_flops) });
+    phases.push(Phase { name: "steps", seconds: steps, floor: steps_floor });
+    phases.push(Phase { name: "decode frames", seconds: decode, floor: decode_floor });
     let total: f64 = phases.iter().map(|p| p.seconds).sum();
     let (tokenizer, _) = codec.describe();
     let mut out = format!(
@@ -144,9 +168,10 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         rayon_threads()
     );
     if let Some(f) = &floor {
+        let (lo, hi) = f.probe_range();
         out.push_str(&format!(
-            "  floor: conv and backbone FLOPs at the f32 FMA peak {:.1} GFLOP/s, weight and KV reads at {:.1} GB/s (both measured now); a lower bound{}\n",
-            f.peak_gflops,
+            "  floor: conv and backbone FLOPs at the f32 FMA peak probed before each phase and step ({} probes, {lo:.1} to {hi:.1} GFLOP/s), weight and KV reads at {:.1} GB/s (measured now); a lower bound{}\n",
+            f.probes.len(),
             f.bandwidth_gbs,
             if conv::bf16_runs() { " for f32 convs (the bf16 ones on AMX are not bound by it)" } else { "" }
         ));
