@@ -96,6 +96,18 @@ fn tokenizer_round_trip_shapes_ranges_and_determinism() {
     assert_eq!(ctx.image.dims(), &[2, 3, 256, 448]);
     let img = tok.decode_dynamic(std::slice::from_ref(&a.current_dynamic), &ctx.cond_features).unwrap();
     assert_eq!(img.dims(), &[1, 3, 128, 224]);
+    // The cond features alone are the whole decode's, bit for bit, for a fraction of its
+    // convolutions (the levels above the last feature are not run).
+    let pair = [a.prev_2s_context.clone(), a.current_context.clone()];
+    let conv_flops = |p: &uniworld_model::profile::Profile| p.parts.iter().map(|(_, e)| e.flops).sum::<u64>();
+    let (cond, only) = uniworld_model::profile::collect(|| tok.context_cond_features(&pair).unwrap());
+    let (_, whole) = uniworld_model::profile::collect(|| tok.decode_context(&pair).unwrap());
+    assert_eq!(cond.len(), ctx.cond_features.len());
+    for (c, d) in cond.iter().zip(&ctx.cond_features) {
+        assert_eq!(c.dims(), d.dims());
+        assert_eq!(c.flatten_all().unwrap().to_vec1::<f32>().unwrap(), d.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    }
+    assert!(conv_flops(&only) > 0 && 4 * conv_flops(&only) < conv_flops(&whole), "{} vs {}", conv_flops(&only), conv_flops(&whole));
     // Wrong sizes and out-of-range codes are refused with what was expected.
     let err = tok.encode_context(&Tensor::zeros((1, 3, 128, 224), DType::F32, &Device::Cpu).unwrap()).unwrap_err().to_string();
     assert!(err.contains("(N, 3, 256, 448)"), "{err}");

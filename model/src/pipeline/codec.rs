@@ -401,7 +401,7 @@ impl FrameCodec {
                             model.encode_context(&px)?.codes
                         }
                     };
-                    Ok(model.decode_context(&codes)?.cond_features)
+                    Ok(model.context_cond_features(&codes)?)
                 })?;
                 let codes = codes.context("the MagVIT decoder needs codes")?;
                 let img = model.decode_dynamic(&[codes.to_vec()], cond)?;

@@ -50,6 +50,8 @@ pub struct Decoder {
     /// Conditional decoder: (level after whose upsample it runs, or None for mid, triple).
     triples: Vec<(Option<usize>, CondTriple)>,
     cond_feature_max_att: usize,
+    /// How many cond features the context decoder gives (`context_cond_shapes`).
+    cond_feature_count: usize,
 }
 
 impl Decoder {
@@ -116,6 +118,7 @@ impl Decoder {
             conv_out: conv3x3(ch * cfg.decoder_ch_mult[0], 3, vb.pp("conv_out"))?,
             triples,
             cond_feature_max_att: cfg.context_decoder_max_att,
+            cond_feature_count: if conditional { 0 } else { context_cond_shapes(cfg).len() },
         })
     }
 
@@ -127,6 +130,23 @@ impl Decoder {
     /// the conditional decoder expects it applied (and the patch MLP undone) by the caller,
     /// and needs `context`: the context decoder's cond features of its two frames.
     pub fn forward(&self, z: &Tensor, context: Option<&[Tensor]>) -> Result<DecoderOutput> {
+        let (image, cond_features) = self.walk(z, context, false)?;
+        Ok(DecoderOutput { image: image.expect("the whole decoder ran"), cond_features })
+    }
+
+    /// The context decoder's cond features of latents `z`, bit for bit `forward`'s, without
+    /// running the levels above the last of them: what conditioning a dynamic frame needs (for
+    /// the released tokenizer the 16x28 and 32x56 levels, ~6 % of the decoder's FLOPs).
+    pub fn cond_features(&self, z: &Tensor) -> Result<Vec<Tensor>> {
+        if self.is_conditional() {
+            candle_core::bail!("cond features come from the context decoder, not the conditional one");
+        }
+        Ok(self.walk(z, None, true)?.1)
+    }
+
+    /// The decoder from latents up: the image and the cond features, or with `cond_only` the
+    /// cond features alone, stopping once the last of them is formed.
+    fn walk(&self, z: &Tensor, context: Option<&[Tensor]>, cond_only: bool) -> Result<(Option<Tensor>, Vec<Tensor>)> {
         let ctx_for = |k: usize| -> Result<&Tensor> {
             let ctx = context.ok_or_else(|| candle_core::Error::Msg("the conditional decoder needs context cond features".into()))?;
             ctx.get(k).ok_or_else(|| {
@@ -147,6 +167,10 @@ impl Decoder {
         if !conditional {
             cond_features.push(h.clone());
         }
+        let done = |c: &Vec<Tensor>| cond_only && c.len() >= self.cond_feature_count;
+        if done(&cond_features) {
+            return Ok((None, cond_features));
+        }
         for i in (0..self.up.len()).rev() {
             let level = &self.up[i];
             for b in &level.blocks {
@@ -160,10 +184,13 @@ impl Decoder {
                 }
                 if !conditional && h.dim(2)? <= self.cond_feature_max_att {
                     cond_features.push(h.clone());
+                    if done(&cond_features) {
+                        return Ok((None, cond_features));
+                    }
                 }
             }
         }
         let image = self.conv_out.forward(&self.norm_out.forward_silu(&h)?)?;
-        Ok(DecoderOutput { image, cond_features })
+        Ok((Some(image), cond_features))
     }
 }

@@ -161,11 +161,21 @@ impl CompressiveMagvit {
     /// Context codes -> images (N, 3, Hc, Wc), unclamped, plus the cond features the dynamic
     /// decoder attends to.
     pub fn decode_context(&self, codes: &[Vec<u32>]) -> Result<super::decoder::DecoderOutput> {
-        let dec = self.decoder(&self.context_vq_model)?;
+        self.decoder(&self.context_vq_model)?.forward(&self.context_latents(codes)?, None)
+    }
+
+    /// `decode_context(codes).cond_features` without decoding the images: the context decoder
+    /// run only as far as its last cond feature (what decoding dynamic frames against a pair
+    /// needs; for the released tokenizer ~30 of the 526 GFLOP per frame).
+    pub fn context_cond_features(&self, codes: &[Vec<u32>]) -> Result<Vec<Tensor>> {
+        self.decoder(&self.context_vq_model)?.cond_features(&self.context_latents(codes)?)
+    }
+
+    /// Context codes -> the LFQ latents the context decoder starts from.
+    fn context_latents(&self, codes: &[Vec<u32>]) -> Result<Tensor> {
         let dev = self.context_vq_model.encoder.quant_conv.weight().device();
         let dtype = self.context_vq_model.encoder.quant_conv.weight().dtype();
-        let z = self.context_vq_model.quantize.latents(codes, self.config.context_grid(), dtype, dev)?;
-        dec.forward(&z, None)
+        self.context_vq_model.quantize.latents(codes, self.config.context_grid(), dtype, dev)
     }
 
     /// Dynamic codes -> images (N, 3, Hd, Wd), unclamped, conditioned on the context decoder's
