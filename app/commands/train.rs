@@ -77,6 +77,10 @@ pub struct Args {
     /// the card's val_loss is then the held-out round-trip PSNR (dB).
     #[arg(long)]
     pub tokenizer_stage: Option<String>,
+    /// With --tokenizer-stage: weight of MagVIT-v2's LFQ entropy penalty (per-position entropy
+    /// minus codebook entropy; upstream 0.1; 0 = reconstruction and commitment only).
+    #[arg(long, default_value_t = 0.1, requires = "tokenizer_stage")]
+    pub entropy_weight: f64,
     /// Train the placeholder tokenizer's conditional decoder (`patch` tokenizer) for the
     /// preset's codes instead of the VLA; the card's `decoder_val` holds the held-out PSNR
     /// per horizon beside copying the context frame.
@@ -99,6 +103,7 @@ pub fn run(a: Args) -> Result<()> {
         head_lr_mult: in_range("head-lr-mult", a.head_lr_mult, 0.0, 1e4)?,
         video_coeff: in_range("video-coeff", a.video_coeff, 0.0, 1e4)?,
         init_head_bias: !a.zero_head_bias,
+        entropy_weight: in_range("entropy-weight", a.entropy_weight, 0.0, 100.0)?,
         ..Default::default()
     };
     let spec = TrainSpec {

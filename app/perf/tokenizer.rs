@@ -11,7 +11,7 @@ use std::time::Instant;
 use uniworld_model::kernels::{self, conv, Kernels};
 use uniworld_model::profile::{self, Profile};
 use uniworld_model::tokenizer::{CompressiveMagvit, MagvitConfig, Parts};
-use uniworld_model::train::{seeded_var_builder, tokenizer_loss, TokenizerSample};
+use uniworld_model::train::{seeded_var_builder, tokenizer_loss, TokenizerSample, TrainConfig};
 use uniworld_model::weights;
 
 /// One timed run: its seconds, the f32 FMA peak probed just before it (GFLOP/s; `None`
@@ -132,7 +132,7 @@ fn training_row(cfg: &MagvitConfig, reps: usize, threads: usize) -> Result<(Stri
         dynamic: Tensor::rand(-1f32, 1.0, (2, 3, hd, wd), &dev)?,
     };
     let step = || -> Result<()> {
-        tokenizer_loss(&tok, &sample)?.0.backward()?;
+        tokenizer_loss(&tok, &sample, &TrainConfig::default())?.total.backward()?;
         Ok(())
     };
     row("training step (fwd+bwd)", reps, threads, "other (elementwise ops, the whole backward)", &step)

@@ -12,12 +12,18 @@ use uniworld_model::train::{seeded_var_builder, tokenizer_loss, tokenizer_step, 
 
 /// Every trained parameter's gradient of the tokenizer loss on `sample`, by name.
 fn gradients(tok: &CompressiveMagvit, varmap: &VarMap, sample: &TokenizerSample) -> Vec<(String, Tensor)> {
-    let grads = tokenizer_loss(tok, sample).unwrap().0.backward().unwrap();
+    let grads = tokenizer_loss(tok, sample, &reconstruction_only()).unwrap().total.backward().unwrap();
     let data = varmap.data().lock().unwrap();
     let mut out: Vec<(String, Tensor)> =
         data.iter().filter(|(k, _)| !k.contains("quantize.")).filter_map(|(k, v)| grads.get(v).map(|g| (k.clone(), g.clone()))).collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
+}
+
+/// The conv kernels' test: reconstruction and commitment (the entropy penalty's temperature
+/// of 0.01 would magnify last-digit differences of the latents near 0).
+fn reconstruction_only() -> TrainConfig {
+    TrainConfig { entropy_weight: 0.0, ..TrainConfig::default() }
 }
 
 fn norm(t: &Tensor) -> f32 {
@@ -58,7 +64,7 @@ fn tokenizer_gradients_on_the_kernels_match_candles_and_training_descends() {
 
     // A few AdamW steps on the kernels' gradients lower the loss on that sample.
     let mut opt = AdamW::new(&varmap, |n| !n.contains("quantize.")).unwrap();
-    let train = TrainConfig { lr: 1e-3, warmup: 0, ..TrainConfig::default() };
+    let train = TrainConfig { lr: 1e-3, warmup: 0, ..reconstruction_only() };
     let first = tokenizer_step(&tok, &mut opt, &sample, &train).unwrap().loss;
     let mut last = first;
     for _ in 0..5 {

@@ -6,7 +6,7 @@ use super::blocks::PatchMlp;
 use super::config::MagvitConfig;
 use super::decoder::Decoder;
 use super::encoder::{Encoder, EncoderOutput, CONTEXT_FRAMES};
-use super::lfq::Lfq;
+use super::lfq::{straight_through_signs, Lfq};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -189,24 +189,18 @@ impl CompressiveMagvit {
     }
 
     /// Differentiable round trip for training: both branches encoded, quantised with a
-    /// straight-through LFQ (sign forward, identity gradient) and decoded. Returns the context
-    /// and dynamic reconstructions and the commitment loss mean((z - sign(z))²).
-    pub fn autoencode(&self, context: &Tensor, dynamic: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    /// straight-through LFQ (sign forward, identity gradient) and decoded; the latents before
+    /// quantisation come back too, for the commitment and entropy terms.
+    pub fn autoencode(&self, context: &Tensor, dynamic: &Tensor) -> Result<Autoencoded> {
         let enc = self.context_features(context)?;
-        let zc = self.context_vq_model.encoder.quant_conv.forward(&enc.latent)?;
+        let context_latent = self.context_vq_model.encoder.quant_conv.forward(&enc.latent)?;
         let dyn_enc = self.dynamic_features(dynamic, &enc.cond_features)?;
-        let zd = self.compress(&dyn_enc.latent)?;
-        let st = |z: &Tensor| -> Result<(Tensor, Tensor)> {
-            let sign = ((z.gt(&z.zeros_like()?)?.to_dtype(z.dtype())? * 2.0)? - 1.0)?;
-            let commit = (z - &sign)?.sqr()?.mean_all()?;
-            Ok(((z + (sign - z)?.detach())?, commit))
-        };
-        let (qc, cc) = st(&zc)?;
-        let (qd, cd) = st(&zd)?;
-        let ctx_dec = self.decoder(&self.context_vq_model)?.forward(&qc, None)?;
+        let dynamic_latent = self.compress(&dyn_enc.latent)?;
+        let ctx_dec = self.decoder(&self.context_vq_model)?.forward(&straight_through_signs(&context_latent)?, None)?;
         let dyn_dec = self.decoder(&self.dynamic_vq_model)?;
-        let rec_d = dyn_dec.forward(&self.decompress(dyn_dec, &qd)?, Some(&ctx_dec.cond_features))?.image;
-        Ok((ctx_dec.image, rec_d, (cc + cd)?))
+        let qd = self.decompress(dyn_dec, &straight_through_signs(&dynamic_latent)?)?;
+        let dynamic_image = dyn_dec.forward(&qd, Some(&ctx_dec.cond_features))?.image;
+        Ok(Autoencoded { context_image: ctx_dec.image, dynamic_image, context_latent, dynamic_latent })
     }
 
     /// `detokenize`: the two context frames resized to the dynamic size (bilinear), then the
@@ -217,4 +211,13 @@ impl CompressiveMagvit {
         let resized = super::resize::bilinear(&ctx.image, self.config.dynamic_hw)?;
         Tensor::cat(&[&resized, &dynamic], 0)
     }
+}
+
+/// `CompressiveMagvit::autoencode`'s result: the reconstructions and the latents LFQ quantised.
+pub struct Autoencoded {
+    pub context_image: Tensor,
+    pub dynamic_image: Tensor,
+    /// (N, bits, h, w) before the sign, context and dynamic branch.
+    pub context_latent: Tensor,
+    pub dynamic_latent: Tensor,
 }

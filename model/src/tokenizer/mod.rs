@@ -15,4 +15,4 @@ pub mod placeholder;
 pub mod resize;
 
 pub use config::MagvitConfig;
-pub use magvit::{CompressiveMagvit, Parts};
+pub use magvit::{Autoencoded, CompressiveMagvit, Parts};

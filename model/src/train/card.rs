@@ -63,6 +63,12 @@ pub struct TokenizerValidation {
     pub dynamic_frames: usize,
     pub dynamic_psnr: f64,
     pub dynamic_ssim: f64,
+    /// Distinct codes the held-out frames were encoded to, of the codebook's 2^bits (a
+    /// collapsed codebook shows here first); absent on cards written before it was recorded.
+    #[serde(default)]
+    pub context_codes_used: Option<usize>,
+    #[serde(default)]
+    pub dynamic_codes_used: Option<usize>,
 }
 
 /// What `--refit-head` did: ridge regression of `pred_trajectory` on the teacher-forced head

@@ -42,10 +42,28 @@ pub struct TrainConfig {
     /// weights, instead of candle's random init.
     #[serde(default)]
     pub init_head_bias: bool,
+    /// Tokenizer stage: weight of LFQ's commitment mean((z − sign z)²) (upstream 0.25).
+    #[serde(default = "quarter")]
+    pub commitment_weight: f64,
+    /// Tokenizer stage: weight of MagVIT-v2's entropy penalty (upstream 0.1; cards written
+    /// before it existed read 0, which is how those runs trained).
+    #[serde(default)]
+    pub entropy_weight: f64,
+    /// Its softmax temperature over the codebook (upstream 0.01).
+    #[serde(default = "hundredth")]
+    pub entropy_temperature: f64,
 }
 
 fn one() -> f64 {
     1.0
+}
+
+fn quarter() -> f64 {
+    0.25
+}
+
+fn hundredth() -> f64 {
+    0.01
 }
 
 /// Parameters in the learning-rate group of `TrainConfig::head_lr_mult`.
@@ -75,6 +93,9 @@ impl Default for TrainConfig {
             seed: 10086,
             head_lr_mult: 1.0,
             init_head_bias: true,
+            commitment_weight: quarter(),
+            entropy_weight: 0.1,
+            entropy_temperature: hundredth(),
         }
     }
 }

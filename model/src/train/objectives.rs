@@ -111,13 +111,36 @@ pub struct TokenizerSample {
     pub dynamic: Tensor,
 }
 
-/// The tokenizer stage's loss on one sample: L1 reconstruction of both branches plus 0.25 ×
-/// commitment, through the straight-through quantiser; (total, context L1, dynamic L1).
-pub fn tokenizer_loss(tok: &crate::tokenizer::CompressiveMagvit, s: &TokenizerSample) -> Result<(Tensor, Tensor, Tensor)> {
-    let (rc, rd, commit) = tok.autoencode(&s.context, &s.dynamic)?;
-    let lc = (rc - &s.context)?.abs()?.mean_all()?;
-    let ld = (rd - &s.dynamic)?.abs()?.mean_all()?;
-    Ok((((&lc + &ld)? + (&commit * 0.25)?)?, lc, ld))
+/// The tokenizer stage's loss on one sample, term by term (MagVIT-v2 §3.1 and upstream's
+/// LFQ training losses): L1 reconstruction of both branches + `commitment_weight` ×
+/// commitment + `entropy_weight` × (per-position entropy − codebook entropy), the LFQ terms
+/// summed over the two branches.
+pub struct TokenizerLoss {
+    pub total: Tensor,
+    pub context_l1: Tensor,
+    pub dynamic_l1: Tensor,
+    pub commitment: Tensor,
+    /// Per-position minus codebook entropy (nats), before its weight.
+    pub entropy: Tensor,
+}
+
+pub fn tokenizer_loss(tok: &crate::tokenizer::CompressiveMagvit, s: &TokenizerSample, cfg: &TrainConfig) -> Result<TokenizerLoss> {
+    use crate::tokenizer::lfq::{commitment, entropy_terms};
+    let out = tok.autoencode(&s.context, &s.dynamic)?;
+    let context_l1 = (&out.context_image - &s.context)?.abs()?.mean_all()?;
+    let dynamic_l1 = (&out.dynamic_image - &s.dynamic)?.abs()?.mean_all()?;
+    let latents = [&out.context_latent, &out.dynamic_latent];
+    let commitment = (commitment(latents[0])? + commitment(latents[1])?)?;
+    let mut total = ((&context_l1 + &dynamic_l1)? + (&commitment * cfg.commitment_weight)?)?;
+    let mut entropy = commitment.zeros_like()?;
+    if cfg.entropy_weight > 0.0 {
+        for z in latents {
+            let (per_position, codebook) = entropy_terms(z, cfg.entropy_temperature)?;
+            entropy = (entropy + (per_position - codebook)?)?;
+        }
+        total = (total + (&entropy * cfg.entropy_weight)?)?;
+    }
+    Ok(TokenizerLoss { total, context_l1, dynamic_l1, commitment, entropy })
 }
 
 /// Tokenizer stage (the VQ autoencoder with LFQ): one AdamW step down `tokenizer_loss`.
@@ -127,8 +150,8 @@ pub fn tokenizer_step(
     s: &TokenizerSample,
     cfg: &TrainConfig,
 ) -> Result<StepLog> {
-    let (total, lc, ld) = tokenizer_loss(tok, s)?;
-    descend(opt, cfg, &total, &lc, Some(&ld))
+    let loss = tokenizer_loss(tok, s, cfg)?;
+    descend(opt, cfg, &loss.total, &loss.context_l1, Some(&loss.dynamic_l1))
 }
 
 /// Patch-decoder stage: mean squared error of the decoded frames (B, 3, H, W) in [-1, 1]

@@ -40,9 +40,12 @@ fn tokenizer_samples(cfg: &MagvitConfig, (a, b): (u64, u64), progress: &dyn Prog
 /// frames and of the dynamic frames (decoded conditioned on the decoded context pair).
 pub fn validate(tok: &CompressiveMagvit, samples: &[TokenizerSample]) -> Result<TokenizerValidation> {
     let (mut context, mut dynamic) = (Vec::new(), Vec::new());
+    let (mut context_codes, mut dynamic_codes) = (std::collections::HashSet::new(), std::collections::HashSet::new());
     for s in samples {
         let ctx = tok.encode_context(&s.context)?;
         let dy = tok.encode_dynamic(&s.dynamic, &ctx.cond_features)?;
+        context_codes.extend(ctx.codes.iter().flatten().copied());
+        dynamic_codes.extend(dy.codes.iter().flatten().copied());
         let dec = tok.decode_context(&ctx.codes)?;
         let rec = tok.decode_dynamic(&dy.codes, &dec.cond_features)?;
         let scores = |a: &candle_core::Tensor, b: &candle_core::Tensor| -> Result<Vec<(f64, f64)>> {
@@ -61,6 +64,8 @@ pub fn validate(tok: &CompressiveMagvit, samples: &[TokenizerSample]) -> Result<
         dynamic_frames: dynamic.len(),
         dynamic_psnr: mean(&dynamic, |p| p.0),
         dynamic_ssim: mean(&dynamic, |p| p.1),
+        context_codes_used: Some(context_codes.len()),
+        dynamic_codes_used: Some(dynamic_codes.len()),
     })
 }
 
@@ -91,8 +96,9 @@ pub fn run(spec: &TrainSpec, preset: &str, progress: &dyn Progress) -> Result<Ca
     let stage_card = |opt: &AdamW, curve: &[_]| {
         card(spec, format!("tokenizer {preset}"), format!("MagVIT-v2 `{preset}` (this checkpoint)"), false, opt, curve, t0)
     };
-    // One sample a step, no checkpoints during the run (the stage writes one at the end).
-    let schedule = Schedule { batch: 1, checkpoints: false, ..Schedule::of(spec, "tokenizer", progress) };
+    // One sample a step (a context pair and two dynamic frames); a resumable checkpoint every
+    // `driver::CHECKPOINT_EVERY` steps, as the other stages write.
+    let schedule = Schedule { batch: 1, ..Schedule::of(spec, "tokenizer", progress) };
     let indices: Vec<usize> = (0..train_set.len()).collect();
     driver::train(
         &schedule,
@@ -100,7 +106,7 @@ pub fn run(spec: &TrainSpec, preset: &str, progress: &dyn Progress) -> Result<Ca
         &indices,
         &mut curve,
         |opt, i| Ok(tokenizer_step(&tok, opt, &train_set[i[0]], &spec.train)?),
-        |log| format!("loss {:.4} (context L1 {:.4}, dynamic L1 {:.4})", log.loss, log.frame_loss, log.traj_loss),
+        |log| format!("loss {:.4} (context L1 {:.4}, dynamic L1 {:.4}; LFQ terms the rest)", log.loss, log.frame_loss, log.traj_loss),
         |opt, curve| {
             save(&varmap, opt, None, &spec.out)?;
             write_card(&spec.out, &stage_card(opt, curve))
