@@ -255,6 +255,13 @@ fn cases() -> Vec<Case> {
             says: &["--lr NaN", "finite"],
         },
         Case {
+            name: "train --entropy-weight inf",
+            args: Box::new(|_, d| {
+                s(&["train", "--tokenizer-stage", "small", "--entropy-weight", "inf", "--out", d.join("t.safetensors").to_str().unwrap()])
+            }),
+            says: &["--entropy-weight inf", "finite"],
+        },
+        Case {
             name: "a checkpoint with NaN weights",
             args: Box::new(|_, d| {
                 let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/small-nodepth.safetensors");
