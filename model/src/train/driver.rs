@@ -21,22 +21,12 @@ pub struct Schedule<'a> {
     pub batch: usize,
     pub seed: u64,
     pub log_every: usize,
-    /// Write checkpoints during the run (at the end the caller writes the final one).
-    pub checkpoints: bool,
 }
 
 impl<'a> Schedule<'a> {
-    /// `spec`'s steps, batch, seed and logging, with checkpoints during the run.
+    /// `spec`'s steps, batch, seed and logging.
     pub fn of(spec: &super::spec::TrainSpec, stage: &'a str, progress: &'a dyn Progress) -> Self {
-        Schedule {
-            stage,
-            progress,
-            steps: spec.train.steps,
-            batch: spec.train.batch,
-            seed: spec.train.seed,
-            log_every: spec.log_every,
-            checkpoints: true,
-        }
+        Schedule { stage, progress, steps: spec.train.steps, batch: spec.train.batch, seed: spec.train.seed, log_every: spec.log_every }
     }
 }
 
@@ -97,7 +87,7 @@ pub fn train<T: Clone>(
                     "train"
                 );
             }
-            if schedule.checkpoints && log.step % CHECKPOINT_EVERY == 0 && log.step < schedule.steps {
+            if log.step % CHECKPOINT_EVERY == 0 && log.step < schedule.steps {
                 checkpoint(opt, curve)?;
             }
         }
