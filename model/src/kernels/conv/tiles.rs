@@ -3,8 +3,9 @@
 //! image is copied once as the conv reads it (zero-padded, upsampled, and at stride s split
 //! into s·s phase planes, so that a strided tap still reads consecutive floats), and a tile's B
 //! operand, tap (c, i, j) of a strip of consecutive pixels, is then one row of that copy at a
-//! fixed offset; the weights are
-//! packed once per call so a tile's broadcasts are one forward stream. A ResnetBlock's
+//! fixed offset. Per k block a strip's rows are gathered once into an aligned panel that every
+//! output-channel block of the task then reads as one forward stream; the weights are packed
+//! once per call so a tile's broadcasts are one forward stream too. A ResnetBlock's
 //! GroupNorm + SiLU is applied in that copy (`prologue`), so its output is never written.
 //!
 //! Why: the im2col bands over gemm wrote and re-packed 9 copies of every input; here there are
@@ -12,6 +13,11 @@
 //! by side (`uniworld bench --tokenizer released --reps 3`, Intel Xeon AVX-512, 2 threads):
 //! x1.14–1.29 faster per frame than the bands over gemm (before the strided convs joined them).
 //! The 1x1 convs stay on gemm (their im2col is the image itself; the tiles ran them slower).
+//! The panel: without it each k's row lay at its own tap offset, mostly across two cache lines
+//! and fetched again from L2 by each of the 16 channel blocks; gathered once (1/16 of the reads)
+//! into aligned lines, the conv ran a median x1.09–1.15 faster on AMD EPYC Zen 3, AVX2 (one 3x3
+//! conv after GroupNorm at 128x256x448, 256x64x112, 512x32x56 and 128x128x224, five rounds
+//! alternated in one sitting).
 //!
 //! Tiles: AVX-512 8 channels x 48 pixels (24 zmm accumulators), AVX2 6 x 16 (12 ymm); the
 //! pixels are the vector lanes, so a tile adds onto NCHW output rows as they lie.
@@ -28,6 +34,8 @@ use rayon::prelude::*;
 const KC: usize = 512;
 /// The widest strip of any ISA's tile (AVX-512: 3 vectors of 16).
 const MAX_NR: usize = 48;
+/// Floats in a cache line: a panel row is a whole number of them on every ISA.
+const LINE: usize = 16;
 /// Strips per task of the implicit conv, at most: 384 pixels on AVX-512.
 const STRIPS_PER_TASK: usize = 8;
 /// Tile-row blocks of output channels per task of the implicit conv (128 on AVX-512).
@@ -86,6 +94,12 @@ impl PackedWeights {
     }
 }
 
+/// One cache line of a strip's panel, aligned so that a tile's vector loads never split a line.
+#[derive(Clone, Copy)]
+#[repr(align(64))]
+#[allow(dead_code)] // written and read through pointers only
+struct Line([f32; LINE]);
+
 /// What an output starts from: bias (c_out) and residual (the output's shape), either absent.
 pub(super) struct Start<'a> {
     pub bias: Option<&'a [f32]>,
@@ -93,17 +107,18 @@ pub(super) struct Start<'a> {
 }
 
 /// One strip's product for one k block: `out` += w[:, k0..k0 + kc] · B (on the first block,
-/// `first`: `out` = bias + residual + that, `out` not read), where row k of B is
-/// the NR floats at `b + offsets[k]`. The strip's lanes are `lanes` consecutive pixels of a
-/// grid `wp` pixels wide from column `x`, of which columns below `ow` are output pixels (at
-/// `out` + row · ow + column; rows of channel co `plane` apart) and the rest never stored.
+/// `first`: `out` = bias + residual + that, `out` not read), where B is the strip's panel: row
+/// k the floats at `b + k·row` (`row`: the ISA's full strip width, also for a narrower tail).
+/// The strip's lanes are `lanes` consecutive pixels of a grid `wp` pixels wide from column `x`,
+/// of which columns below `ow` are output pixels (at `out` + row · ow + column; rows of channel
+/// co `plane` apart) and the rest never stored.
 struct Strip {
     /// The k block of the packed weights (`PackedWeights::block`).
     a: *const f32,
     kc: usize,
     c_out: usize,
     b: *const f32,
-    offsets: *const usize,
+    row: usize,
     out: *mut f32,
     first: bool,
     /// The bias at the strip's first channel, or null.
@@ -165,27 +180,32 @@ pub(super) unsafe fn implicit(
     let want = (4 * rayon::current_num_threads()).div_ceil(g.b * groups);
     let per_task = STRIPS_PER_TASK.min(strips.div_ceil(want)).max(1);
     let chunks = strips.div_ceil(per_task);
-    let (read_at, offsets_at) = (read.as_ptr() as usize, offsets.as_ptr() as usize);
+    let read_at = read.as_ptr() as usize;
     let (bias_at, residual_at) = (start.bias.map_or(0, |b| b.as_ptr() as usize), start.residual.map_or(0, |r| r.as_ptr() as usize));
     // SAFETY: each task adds onto its own output pixels and channels of image bi; every tap
     // row read lies inside `read` (the last strip's full-width loads inside its slack).
     let task = |t: usize| unsafe {
         let o = out;
+        let mut panel = vec![Line([0.0; LINE]); KC * nr / LINE];
         let (bi, chunk, group) = (t / (chunks * groups), t / groups % chunks, t % groups);
         let (first, co0) = (chunk * per_task * nr, group * mc);
         let last = pixels.min(first + per_task * nr);
-        // Per k block, every channel block of the group runs over a strip while its tap rows
-        // are in cache.
+        // Per k block, every channel block of the group runs over a strip's panel while it is
+        // in cache.
         for k0 in (0..g.k_size()).step_by(KC) {
             let kc = KC.min(g.k_size() - k0);
             for q in (first..last).step_by(nr) {
+                let (strip_at, panel_at) = ((read_at as *const f32).add(bi * read_len + q), panel.as_mut_ptr() as *mut f32);
+                for (k, offset) in offsets[k0..k0 + kc].iter().enumerate() {
+                    std::ptr::copy_nonoverlapping(strip_at.add(*offset), panel_at.add(k * nr), nr);
+                }
                 let at = (bi * g.c_out + co0) * g.plane() + q / wp * g.ow;
                 let strip = Strip {
                     a: w.block(k0).add(co0 * kc),
                     kc,
                     c_out: mc.min(g.c_out - co0),
-                    b: (read_at as *const f32).add(bi * read_len + q),
-                    offsets: (offsets_at as *const usize).add(k0),
+                    b: panel_at,
+                    row: nr,
                     out: o.0.add(at),
                     first: k0 == 0,
                     bias: if bias_at == 0 { std::ptr::null() } else { (bias_at as *const f32).add(co0) },
@@ -293,7 +313,7 @@ mod x86 {
             let a = s.a.add(co * s.kc);
             let mut acc = [[I::zero(); VECS]; MR];
             for k in 0..s.kc {
-                let b = s.b.add(*s.offsets.add(k));
+                let b = s.b.add(k * s.row);
                 let mut bv = [I::zero(); VECS];
                 for v in 0..VECS {
                     bv[v] = I::load(b.add(v * I::LANES));
