@@ -85,16 +85,25 @@ fn affine((mean, inv): (f64, f64), gamma: f32, beta: f32) -> (f32, f32) {
     ((inv * gamma as f64) as f32, (beta as f64 - mean * inv * gamma as f64) as f32)
 }
 
-/// GroupNorm (then SiLU when `silu`) of x, one threaded pass per (image, group) block.
+/// x's GroupNorm as one affine map (a, b) per (image, channel), image-major: the statistics of
+/// each (image, group) block, threaded over the blocks.
+fn channel_maps(g: &Groups, x: &[f32], gamma: &[f32], beta: &[f32], eps: f64) -> Vec<(f32, f32)> {
+    x.par_chunks(g.len())
+        .enumerate()
+        .flat_map_iter(|(bg, block)| {
+            let stats = statistics(block, eps);
+            let c0 = (bg % g.groups) * g.channels;
+            (c0..c0 + g.channels).map(move |c| affine(stats, gamma[c], beta[c]))
+        })
+        .collect()
+}
+
+/// GroupNorm (then SiLU when `silu`) of x: its channel maps, then one threaded pass over the
+/// channels.
 fn normalize(g: &Groups, x: &[f32], gamma: &[f32], beta: &[f32], eps: f64, silu: bool) -> Vec<f32> {
+    let maps = channel_maps(g, x, gamma, beta, eps);
     let mut out = vec![0f32; x.len()];
-    out.par_chunks_mut(g.len()).zip(x.par_chunks(g.len())).enumerate().for_each(|(bg, (o, xs))| {
-        let stats = statistics(xs, eps);
-        let c0 = (bg % g.groups) * g.channels;
-        for (ci, (oc, xc)) in o.chunks_mut(g.plane).zip(xs.chunks(g.plane)).enumerate() {
-            apply(xc, affine(stats, gamma[c0 + ci], beta[c0 + ci]), silu, oc);
-        }
-    });
+    out.par_chunks_mut(g.plane).zip(x.par_chunks(g.plane)).zip(maps.par_iter()).for_each(|((o, xc), &map)| apply(xc, map, silu, o));
     out
 }
 
@@ -107,8 +116,8 @@ fn apply(xc: &[f32], (a, b): (f32, f32), silu: bool, out: &mut [f32]) {
 }
 
 /// GroupNorm (+ SiLU) of an NCHW input as per-(image, channel) affine maps, for a consumer that
-/// reads every value once anyway (the conv's input copy) to apply while it reads: the same
-/// statistics and arithmetic as `group_norm`, so the values are bit for bit its output's.
+/// reads every value once anyway (the conv's input copy) to apply while it reads: the maps
+/// `group_norm` applies (`channel_maps`), so the values are bit for bit its output's.
 pub struct ChannelAffine {
     /// (a, b) per image and channel, image-major: GroupNorm(x) = x·a + b.
     maps: Vec<(f32, f32)>,
@@ -125,18 +134,7 @@ impl ChannelAffine {
         let (storage, layout) = x.storage_and_layout();
         let candle_core::Storage::Cpu(cpu) = &*storage else { return Ok(None) };
         let xs = f32_slice(cpu, layout, "input")?;
-        let g = Groups::of(layout, groups);
-        let maps = xs
-            .par_chunks(g.len())
-            .enumerate()
-            .flat_map_iter(|(bg, block)| {
-                let stats = statistics(block, eps);
-                let c0 = (bg % g.groups) * g.channels;
-                (c0..c0 + g.channels).map(move |c| (stats, c))
-            })
-            .map(|(stats, c)| affine(stats, gamma[c], beta[c]))
-            .collect();
-        Ok(Some(ChannelAffine { maps, silu }))
+        Ok(Some(ChannelAffine { maps: channel_maps(&Groups::of(layout, groups), xs, &gamma, &beta, eps), silu }))
     }
 
     /// Channel `c` of image `image` (its values `xc`) normalised into `out`.
