@@ -3,6 +3,8 @@
 
 use anyhow::Result;
 use std::time::Instant;
+use uniworld_model::depth::DepthConfig;
+use uniworld_model::vla::checkpoint::expected_depth_tensors;
 use uniworld_model::vla::Config;
 
 /// Parameters by role: `streamed` are read in full by every pass (all but the token embedding,
@@ -48,6 +50,22 @@ impl WeightCount {
     }
 }
 
+/// FLOPs of fusing `frames` context depth frames of `per_frame` tokens each into the prefix
+/// (spec §8.4), 2 per multiply-add: every weight matrix of the context path (`context_mlp`,
+/// the context cross-attention, its projector) on each row, and QKᵀ and PV within each frame.
+/// The depth MagVIT's convolutions are counted by the conv kernels themselves.
+pub fn context_depth_fusion_flops(depth: &DepthConfig, frames: usize, per_frame: usize) -> Result<f64> {
+    let prefixes =
+        ["context_mlp.", "depth_cross_attention_module.context_cross_attention.", "depth_cross_attention_module.context_projector."];
+    let matrices: usize = expected_depth_tensors(depth)?
+        .iter()
+        .filter(|t| t.shape.len() == 2 && prefixes.iter().any(|p| t.key.starts_with(&format!("depth_encoder.{p}"))))
+        .map(|t| t.shape.iter().product::<usize>())
+        .sum();
+    let (rows, n, w) = ((frames * per_frame) as f64, per_frame as f64, depth.width as f64);
+    Ok(2.0 * rows * matrices as f64 + 4.0 * frames as f64 * n * n * w)
+}
+
 /// Best of 3 multi-threaded sums over a 512 MiB buffer, in GB/s.
 pub fn read_bandwidth_gbs(threads: usize) -> f64 {
     let buf = vec![1.0f32; 128 << 20];
@@ -71,4 +89,24 @@ pub fn read_bandwidth_gbs(threads: usize) -> f64 {
             (buf.len() * 4) as f64 / t.elapsed().as_secs_f64() / 1e9
         })
         .fold(0.0, f64::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use uniworld_model::tokenizer::MagvitConfig;
+
+    /// The context path's matrices, counted by hand from spec §8.4: `context_mlp` C→W→W, the
+    /// cross-attention's q, k, v, out (4 W²) and FFN W→4W→W (8 W²), the projector W→W→W; the
+    /// dynamic path's and the depth MagVIT's weights are not in it.
+    #[test]
+    fn context_depth_fusion_counts_each_context_matrix_once_per_row() {
+        let depth = DepthConfig { width: 64, heads: 8, tokenizer: MagvitConfig::small() };
+        let (w, c) = (64.0, depth.cde_channels() as f64);
+        let matrices = c * w + w * w + 4.0 * w * w + 8.0 * w * w + 2.0 * w * w;
+        let (frames, per_frame) = (2.0, 448.0);
+        let expected = 2.0 * frames * per_frame * matrices + 4.0 * frames * per_frame * per_frame * w;
+        let got = context_depth_fusion_flops(&depth, 2, 448).unwrap();
+        assert_eq!(got, expected);
+    }
 }

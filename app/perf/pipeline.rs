@@ -5,7 +5,7 @@
 //! each phase's floor measured in the same run: its convolution and backbone FLOPs at the box's
 //! FMA peak, and for the memory-bound steps the weights' bytes at its read bandwidth.
 
-use super::floor::{read_bandwidth_gbs, WeightCount};
+use super::floor::{context_depth_fusion_flops, read_bandwidth_gbs, WeightCount};
 use super::rollout::{peak_rss_mib, rayon_threads, reset_peak_rss};
 use anyhow::Result;
 use candle_core::DType;
@@ -123,9 +123,17 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         let (t, flops) = (Instant::now(), conv::flops_so_far());
         let embeds = model.prefix_embeddings(&prepared.sequence, &prepared.ids, &prepared.ego)?;
         let maps = prepared.context_depth.as_ref().expect("paper mode prepares depth maps");
-        let _ = model.fuse_context_depth(&embeds, &prepared.sequence, &model.context_depth_tokens(maps)?)?;
+        let tokens = model.context_depth_tokens(maps)?;
+        let _ = model.fuse_context_depth(&embeds, &prepared.sequence, &tokens)?;
         depth_s = t.elapsed().as_secs_f64();
-        phases.push(Phase { name: "depth (paper)", seconds: depth_s, floor: conv_floor(&floor, conv::flops_so_far() - flops) });
+        // The floor: the depth MagVIT's convs and the fusion's matmuls.
+        let (_, frames, per_frame, _) = tokens.dims4()?;
+        let fusion = match &model.config.depth {
+            Some(d) => context_depth_fusion_flops(d, frames, per_frame)?,
+            None => 0.0,
+        };
+        let floor_s = conv_floor(&floor, conv::flops_so_far() - flops).zip(floor.as_ref()).map(|(convs, f)| convs + f.compute(fusion));
+        phases.push(Phase { name: "depth (paper)", seconds: depth_s, floor: floor_s });
     }
     Floor::reprobe(&mut floor);
     let t = Instant::now();
