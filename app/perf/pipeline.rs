@@ -7,7 +7,7 @@
 
 use super::floor::{context_depth_fusion_flops, read_bandwidth_gbs, WeightCount};
 use super::rollout::{peak_rss_mib, rayon_threads, reset_peak_rss};
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::DType;
 use std::time::Instant;
 use uniworld_model::depth::DepthMode;
@@ -122,7 +122,7 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         Floor::reprobe(&mut floor);
         let (t, flops) = (Instant::now(), conv::flops_so_far());
         let embeds = model.prefix_embeddings(&prepared.sequence, &prepared.ids, &prepared.ego)?;
-        let maps = prepared.context_depth.as_ref().expect("paper mode prepares depth maps");
+        let maps = prepared.context_depth.as_ref().context("paper depth mode prepared no depth maps")?;
         let tokens = model.context_depth_tokens(maps)?;
         let _ = model.fuse_context_depth(&embeds, &prepared.sequence, &tokens)?;
         depth_s = t.elapsed().as_secs_f64();
@@ -132,8 +132,8 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
             Some(d) => context_depth_fusion_flops(d, frames, per_frame)?,
             None => 0.0,
         };
-        let floor_s = conv_floor(&floor, conv::flops_so_far() - flops).zip(floor.as_ref()).map(|(convs, f)| convs + f.compute(fusion));
-        phases.push(Phase { name: "depth (paper)", seconds: depth_s, floor: floor_s });
+        let conv_flops = (conv::flops_so_far() - flops) as f64;
+        phases.push(Phase { name: "depth (paper)", seconds: depth_s, floor: floor.as_ref().map(|f| f.compute(conv_flops + fusion)) });
     }
     Floor::reprobe(&mut floor);
     let t = Instant::now();
