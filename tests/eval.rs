@@ -92,6 +92,45 @@ fn sharded_eval_merges_into_the_unsharded_table() {
     assert_eq!(all, std::fs::read_to_string(p("merged_old.md")).unwrap());
 }
 
+/// `--counterfactual`: rows whose rollout takes one input from the next scene of the whole set
+/// (the last scene's from the first), the same in a shard as in one run; the swapped camera
+/// history changes the frames, the swapped ego status the plan of the shipped model.
+#[test]
+fn counterfactual_rows_take_one_input_from_the_next_scene_of_the_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/small-nodepth.safetensors");
+    let eval = |extra: &[&str], json: &str| {
+        stdout_of(
+            &[&["eval", "--seeds", "1000..1002", "--checkpoint", model, "--counterfactual", "history,ego", "--json", &p(json)], extra]
+                .concat(),
+        );
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p(json)).unwrap()).unwrap();
+        v["methods"].as_array().unwrap().iter().map(|m| (m["name"].as_str().unwrap().to_string(), m["scenes"].clone())).collect::<Vec<_>>()
+    };
+    let all = eval(&[], "all.json");
+    let rows = |name: &str| all.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("row {name} missing: {all:?}")).1.clone();
+    let own = rows("small-nodepth depth off");
+    let history = rows("small-nodepth depth off, history from another scene");
+    let ego = rows("small-nodepth depth off, ego from another scene");
+    for i in 0..2 {
+        assert_eq!(history[i]["scene"], own[i]["scene"], "rows are scored against the scene they stand for");
+        assert_ne!(history[i]["psnr"], own[i]["psnr"], "the other camera history reaches the frames");
+        assert_ne!(ego[i]["l2"], own[i]["l2"], "the other ego status reaches the plan");
+    }
+    // Shard 1/2 holds the last scene only; its donor is still the set's first.
+    let shard = eval(&["--shard", "1/2"], "s1.json");
+    for name in ["small-nodepth depth off, history from another scene", "small-nodepth depth off, ego from another scene"] {
+        let s = &shard.iter().find(|(n, _)| n == name).unwrap().1;
+        assert_eq!(s[0], rows(name)[1], "{name}: shard and one run disagree");
+    }
+    let o = uniworld().args(["eval", "--seeds", "1000..1001", "--counterfactual", "ego"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--counterfactual") && err.contains("holds 1"), "{err}");
+    let o = uniworld().args(["eval", "--counterfactual", "camera"]).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("expected history or ego"));
+}
+
 /// `--tokenizer-convs` on eval and roundtrip as on demo: bf16 runs where the CPU has AMX-BF16
 /// and the outputs say so; where it has not, it is refused with the reason before any work and
 /// no output is written.

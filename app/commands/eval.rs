@@ -6,7 +6,7 @@ use crate::progress::Bars;
 use anyhow::{bail, Context, Result};
 use std::path::PathBuf;
 use uniworld_model::error::Error;
-use uniworld_model::eval::{evaluate, markdown as table_markdown, merge, parse_shard, EvalResults, EvalSpec};
+use uniworld_model::eval::{evaluate, markdown as table_markdown, merge, parse_shard, Counterfactual, EvalResults, EvalScene, EvalSpec};
 use uniworld_model::pipeline::codec::{DecodeContext, TokenizerChoice};
 use uniworld_model::pipeline::load::{shipped_checkpoint, shipped_scheme_checkpoints, FrameDecodeChoice};
 use uniworld_model::progress::Progress;
@@ -46,6 +46,11 @@ pub struct Args {
     /// Evaluate only scenes i, i+n, i+2n, … (`I/N`), for a cluster scheduler; join with `eval merge`.
     #[arg(long)]
     pub shard: Option<String>,
+    /// Extra rows per model and depth mode, the rollout with one input from the next scene of
+    /// the set (the last scene's from the first): `history` (the camera history's codes and
+    /// depth) or `ego` (speed, acceleration, command). What the plan and the frames rest on.
+    #[arg(long, value_delimiter = ',')]
+    pub counterfactual: Vec<Counterfactual>,
     #[arg(long)]
     pub json: Option<PathBuf>,
     #[arg(long)]
@@ -132,13 +137,19 @@ pub fn run(a: Args) -> Result<()> {
             (s..e).map(Err).collect()
         }
     };
-    let mine: Vec<Result<PathBuf, u64>> = sources.into_iter().enumerate().filter(|(i, _)| i % shard_n == shard_i).map(|(_, s)| s).collect();
+    if !a.counterfactual.is_empty() && sources.len() < 2 {
+        bail!("--counterfactual takes inputs from another scene of the set; it holds {}", sources.len());
+    }
+    // Each scene with its donor (the next of the whole set, so shards agree with one run).
+    let donor_of = |i: usize| (!a.counterfactual.is_empty()).then(|| sources[(i + 1) % sources.len()].clone());
+    let mine: Vec<_> = (0..sources.len()).filter(|i| i % shard_n == shard_i).map(|i| (sources[i].clone(), donor_of(i))).collect();
     let progress = Bars::default();
     progress.begin("eval", mine.len() as u64, 0);
-    let scenes = mine.into_iter().map(|s| match s {
+    let load = |s: Result<PathBuf, u64>| match s {
         Ok(dir) => io::read_scene(&dir).map_err(Error::from),
         Err(seed) => Ok(world::generate(seed)),
-    });
+    };
+    let scenes = mine.into_iter().map(move |(s, d)| Ok(EvalScene { scene: load(s)?, donor: d.map(load).transpose()? }));
     let spec = EvalSpec {
         config,
         checkpoints,
@@ -147,6 +158,7 @@ pub fn run(a: Args) -> Result<()> {
         frame_decodes: a.frame_decode.clone(),
         i3d: a.i3d.clone(),
         seed: a.seed,
+        counterfactuals: a.counterfactual.clone(),
     };
     let r = evaluate(&spec, scenes, &format!("{shard_i}/{shard_n}"), &progress)?;
     progress.finish();

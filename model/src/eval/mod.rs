@@ -1,12 +1,14 @@
 //! `uniworld eval`: the ablation table over a scene set (PDMS and sub-scores, L2 at
 //! 1/2/3/4 s, PSNR/SSIM per horizon, a Fréchet distance on the shipped extractor), one row per
-//! model, depth mode and frame decoding, beside constant-velocity and expert baselines;
-//! sharded and mergeable.
+//! model, depth mode and frame decoding, beside constant-velocity and expert baselines, and
+//! on request counterfactual rows (an input from another scene); sharded and mergeable.
 
+pub mod counterfactual;
 pub mod roundtrip;
 pub mod score;
 pub mod table;
 
+pub use counterfactual::Counterfactual;
 pub use score::{constant_velocity_waypoints, expert_waypoints, read_trajectory, result_json, score_report};
 pub use table::{markdown, merge, parse_shard, summarize, EvalResults, MethodResults, SceneRow, Summary};
 
@@ -38,6 +40,18 @@ pub struct EvalSpec {
     /// I3D weights for the FD column (then FVD); `None`: the shipped rand3d extractor.
     pub i3d: Option<PathBuf>,
     pub seed: u64,
+    /// Extra rows per model and depth mode (first frame decoding only): the rollout with this
+    /// input taken from the scene's donor (`EvalScene::donor`).
+    pub counterfactuals: Vec<Counterfactual>,
+}
+
+/// One scene to evaluate.
+pub struct EvalScene {
+    pub scene: Scene,
+    /// The scene counterfactual rows take their input from (the caller's choice: `uniworld eval`
+    /// takes the next scene of the whole set, the last taking the first's); needed only with
+    /// `EvalSpec::counterfactuals`.
+    pub donor: Option<Scene>,
 }
 
 fn l2_at(pred: &[[f64; 3]], meta: &SceneMeta) -> [f64; 4] {
@@ -124,7 +138,12 @@ fn rollout(
 }
 
 /// Evaluates every method on `scenes` (yielded lazily, e.g. rendered on demand).
-pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, shard: &str, progress: &dyn Progress) -> Result<EvalResults> {
+pub fn evaluate(
+    spec: &EvalSpec,
+    scenes: impl Iterator<Item = Result<EvalScene>>,
+    shard: &str,
+    progress: &dyn Progress,
+) -> Result<EvalResults> {
     let fd = Extractor::load(spec.i3d.as_deref())?;
     if spec.frame_decodes.is_empty() {
         bail!("eval needs at least one frame decoding");
@@ -150,7 +169,12 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
                 methods.first().map_or(0, |m| m.scenes.len())
             )));
         }
-        let scene = scene?;
+        let EvalScene { scene, donor } = scene?;
+        let donor = match (spec.counterfactuals.is_empty(), donor) {
+            (true, _) => None,
+            (false, Some(d)) => Some(d),
+            (false, None) => bail!("scene `{}`: counterfactual rows need another scene to take inputs from", scene.meta.name),
+        };
         let meta = &scene.meta;
         let now = meta.current_frame;
         // Once per scene: the GT frames every row compares with, and the PDM-Closed reference.
@@ -158,6 +182,17 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
         let real = fd.features(&video::fvd_clips(&gt, &gt).0)?;
         let scorer = pdm::ScenePdm::new(meta);
         cached_references += usize::from(scorer.reference_source() == pdm::ReferenceSource::Cached);
+        let row = |wps: &[[f64; 3]], frames: &[image::RgbImage]| -> Result<SceneRow> {
+            let (psnr, ssim, feats) = frame_metrics(frames, &gt, &fd, &real)?;
+            Ok(SceneRow {
+                scene: meta.name.clone(),
+                pdm: Some(*scorer.score(wps).model()),
+                l2: l2_at(wps, meta),
+                psnr,
+                ssim,
+                features: Some(feats),
+            })
+        };
         for (label, model, decodes) in &models {
             let modes: Vec<DepthMode> =
                 if model.depth_encoder.is_some() { vec![DepthMode::Paper, DepthMode::Off] } else { vec![DepthMode::Off] };
@@ -165,7 +200,6 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
             let prep = prepare(&scene, &model.config, &mut codec, modes[0])?;
             for (mode, &decode) in modes.iter().flat_map(|&m| decodes.iter().map(move |d| (m, d))) {
                 let (wps, frames) = rollout(model, &scene, &prep, &mut codec, mode, decode)?;
-                let (psnr, ssim, feats) = frame_metrics(&frames, &gt, &fd, &real)?;
                 // Rows keep their old names under upstream's argmax.
                 let codes = if decode == FrameDecode::Argmax { String::new() } else { format!(", codes {}", decode.name()) };
                 let name = format!("{label} depth {}{codes}", mode.name());
@@ -176,41 +210,41 @@ pub fn evaluate(spec: &EvalSpec, scenes: impl Iterator<Item = Result<Scene>>, sh
                     mode.name(),
                     decode.describe()
                 );
-                add(
-                    name,
-                    description,
-                    SceneRow {
-                        scene: meta.name.clone(),
-                        pdm: Some(*scorer.score(&wps).model()),
-                        l2: l2_at(&wps, meta),
-                        psnr,
-                        ssim,
-                        features: Some(feats),
-                    },
-                );
+                add(name, description, row(&wps, &frames)?);
+            }
+            if let Some(donor) = &donor {
+                // The donor tokenised by this model's config, then one row per input swapped.
+                let donor_prep = prepare(donor, &model.config, &mut codec, modes[0])?;
+                for (mode, &what) in modes.iter().flat_map(|&m| spec.counterfactuals.iter().map(move |c| (m, c))) {
+                    let inputs = counterfactual::with_input_of(&prep, &donor_prep, what)?;
+                    // Frames are decoded over the scene whose camera history the model saw.
+                    let seen = if what == Counterfactual::History { donor } else { &scene };
+                    let (wps, frames) = rollout(model, seen, &inputs, &mut codec, mode, decodes[0])?;
+                    add(
+                        format!("{label} depth {}, {} from another scene", mode.name(), what.name()),
+                        format!(
+                            "scheme {}, depth {}, tokenizer {codec_name}; counterfactual: {}",
+                            model.config.scheme,
+                            mode.name(),
+                            what.describe()
+                        ),
+                        row(&wps, &frames)?,
+                    );
+                }
             }
         }
         // Baselines: constant velocity (frames: copy the last history frame), and the expert.
         let copies = vec![scene.dynamic_frame(now).rgb; 8];
-        let (psnr, ssim, feats) = frame_metrics(&copies, &gt, &fd, &real)?;
         let cv = constant_velocity_waypoints(meta);
         add(
             "constant velocity + copy last frame".into(),
             "baseline: current speed along the current heading; frames: the last history frame repeated".into(),
-            SceneRow {
-                scene: meta.name.clone(),
-                pdm: Some(*scorer.score(&cv).model()),
-                l2: l2_at(&cv, meta),
-                psnr,
-                ssim,
-                features: Some(feats),
-            },
+            row(&cv, &copies)?,
         );
         if codec.has_trained_patch_decoder() {
             // The decoder's share: the context's own codes (no change predicted), decoded.
             let unchanged = (1..=8u32).map(|k| codec.decode_unchanged(&scene, 5 * k, &spec.config)).collect::<Result<Vec<_>>>()?;
-            let (psnr, ssim, feats) = frame_metrics(&unchanged, &gt, &fd, &real)?;
-            add("constant velocity + unchanged codes decoded".into(), format!("baseline: constant-velocity waypoints; frames: the context frame's own codes (no change predicted) through the trained decoder of {codec_name}, {}", spec.decode.describe()), SceneRow { scene: meta.name.clone(), pdm: Some(*scorer.score(&cv).model()), l2: l2_at(&cv, meta), psnr, ssim, features: Some(feats) });
+            add("constant velocity + unchanged codes decoded".into(), format!("baseline: constant-velocity waypoints; frames: the context frame's own codes (no change predicted) through the trained decoder of {codec_name}, {}", spec.decode.describe()), row(&cv, &unchanged)?);
         }
         let ex = expert_waypoints(meta);
         add(
