@@ -30,9 +30,9 @@ impl Counterfactual {
     pub fn describe(self) -> &'static str {
         match self {
             Counterfactual::History => {
-                "camera history (every history frame's codes and the context depth) from the next scene of the set, ego status its own"
+                "camera history (every history frame's codes and the context depth) from the donor scene (eval: the next of the set), ego status its own"
             }
-            Counterfactual::Ego => "ego status (speed, acceleration, command) from the next scene of the set, camera history its own",
+            Counterfactual::Ego => "ego status (speed, acceleration, command) from the donor scene (eval: the next of the set), camera history its own",
         }
     }
 }
