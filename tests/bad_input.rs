@@ -250,6 +250,11 @@ fn cases() -> Vec<Case> {
             says: &["--batch 0"],
         },
         Case {
+            name: "train --ego-dropout 1.5",
+            args: Box::new(|_, d| s(&["train", "--ego-dropout", "1.5", "--out", d.join("m.safetensors").to_str().unwrap()])),
+            says: &["--ego-dropout 1.5", "[0e0, 1e0]"],
+        },
+        Case {
             name: "train --lr NaN",
             args: Box::new(|_, d| s(&["train", "--lr", "NaN", "--out", d.join("m.safetensors").to_str().unwrap()])),
             says: &["--lr NaN", "finite"],

@@ -10,6 +10,7 @@ fn run(spec: &TrainSpec) -> uniworld_model::error::Result<uniworld_model::train:
 }
 use uniworld_model::train::TrainConfig;
 use uniworld_model::vla::Config;
+use uniworld_model::world::scene::EgoStatus;
 
 fn spec(out: &std::path::Path, steps: usize, resume: bool) -> TrainSpec {
     TrainSpec {
@@ -120,4 +121,29 @@ fn scheme_examples_target_each_query_time_and_label_every_frame_slot() {
         assert_eq!(labelled, cfg.plan().len() * (cfg.layout.dynamic_tokens + 2), "scheme {scheme}: every frame slot is labelled");
         assert_eq!(ex.ids.len(), seq.len());
     }
+}
+
+#[test]
+fn ego_dropout_of_one_never_trains_the_ego_mlp_on_the_kinematics() {
+    let dir = tempfile::tempdir().unwrap();
+    let trained = |name: &str, steps: usize, ego_dropout: f64| {
+        let out = dir.path().join(name);
+        let mut s = spec(&out, steps, false);
+        s.train.ego_dropout = ego_dropout;
+        let card = run(&s).unwrap();
+        assert_eq!(card.config.ego_dropout, ego_dropout, "the card records the recipe");
+        uniworld_model::vla::checkpoint::read_tensors(&out).unwrap()["ego_mlps.0.weight"].to_vec2::<f32>().unwrap()
+    };
+    let (fresh, blind, sighted) =
+        (trained("fresh.safetensors", 0, 0.0), trained("blind.safetensors", 6, 1.0), trained("sighted.safetensors", 6, 0.0));
+    // Ratio trained / fresh of the ego MLP's input columns, over the rows where the weight is not tiny.
+    let ratios = |w: &[Vec<f32>], cols: std::ops::Range<usize>| -> Vec<f32> {
+        w.iter().zip(&fresh).flat_map(|(r, f)| cols.clone().filter(|&c| f[c].abs() > 1e-3).map(move |c| r[c] / f[c])).collect()
+    };
+    let spread = |v: Vec<f32>| v.iter().cloned().fold(f32::MIN, f32::max) - v.iter().cloned().fold(f32::MAX, f32::min);
+    // Hidden kinematics get no gradient: those columns only shrink by the common weight decay.
+    let kinematics = EgoStatus::KINEMATICS;
+    assert!(spread(ratios(&blind, kinematics.clone())) < 1e-5, "the hidden kinematics' weights moved");
+    assert!(spread(ratios(&blind, kinematics.end..8)) > 1e-3, "the command's weights still train");
+    assert!(spread(ratios(&sighted, kinematics)) > 1e-3, "without dropout the kinematics' weights train");
 }

@@ -37,6 +37,12 @@ pub struct Args {
     /// (upstream: 0.3).
     #[arg(long, default_value_t = 0.3)]
     pub video_coeff: f64,
+    /// Ego-status dropout: the chance (0..1) that a training example of a step hides its ego
+    /// velocity and acceleration from the model (the command stays; the constant-velocity
+    /// waypoint prior keeps the true speed), so the planner must read them off the camera
+    /// history. 0 = upstream's recipe.
+    #[arg(long, default_value_t = 0.0, conflicts_with_all = ["tokenizer_stage", "patch_decoder"])]
+    pub ego_dropout: f64,
     /// Keep `pred_trajectory.bias` at 0 instead of the mean training waypoint.
     #[arg(long)]
     pub zero_head_bias: bool,
@@ -104,6 +110,7 @@ pub fn run(a: Args) -> Result<()> {
         video_coeff: in_range("video-coeff", a.video_coeff, 0.0, 1e4)?,
         init_head_bias: !a.zero_head_bias,
         entropy_weight: in_range("entropy-weight", a.entropy_weight, 0.0, 100.0)?,
+        ego_dropout: in_range("ego-dropout", a.ego_dropout, 0.0, 1.0)?,
         ..Default::default()
     };
     let spec = TrainSpec {

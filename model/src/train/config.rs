@@ -52,6 +52,13 @@ pub struct TrainConfig {
     /// Its softmax temperature over the codebook (upstream 0.01).
     #[serde(default = "hundredth")]
     pub entropy_temperature: f64,
+    /// VLA stage: ego-status dropout, the chance that an example of a step trains without its
+    /// ego velocity and acceleration (zeros at the ego MLP's input, so also in the action
+    /// queries' ego embedding; the command stays, and the constant-velocity waypoint prior
+    /// keeps the true speed). A planner that can read its kinematics off the ego status never
+    /// needs the camera (the ego-status shortcut of open-loop planning); 0 = upstream's recipe.
+    #[serde(default)]
+    pub ego_dropout: f64,
 }
 
 fn one() -> f64 {
@@ -96,6 +103,7 @@ impl Default for TrainConfig {
             commitment_weight: quarter(),
             entropy_weight: 0.1,
             entropy_temperature: hundredth(),
+            ego_dropout: 0.0,
         }
     }
 }
@@ -110,6 +118,18 @@ impl TrainConfig {
         let floor = self.lr * self.min_lr_ratio;
         floor + (self.lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
     }
+
+    /// Whether training example `index` hides its ego kinematics at optimiser step `step`
+    /// (`ego_dropout`): a draw seeded by (seed, step, index), so a resumed run and a rerun
+    /// drop the same examples as the first run.
+    pub fn ego_dropped(&self, step: usize, index: usize) -> bool {
+        use rand::{Rng, SeedableRng};
+        if self.ego_dropout <= 0.0 {
+            return false;
+        }
+        let key = self.seed ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (index as u64).rotate_left(32);
+        rand_chacha::ChaCha8Rng::seed_from_u64(key).random_bool(self.ego_dropout.min(1.0))
+    }
 }
 
 /// What one step measured.
@@ -121,4 +141,28 @@ pub struct StepLog {
     pub frame_loss: f64,
     pub traj_loss: f64,
     pub grad_norm: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TrainConfig;
+
+    #[test]
+    fn ego_dropout_draws_its_fraction_the_same_way_every_run() {
+        let draws = |p: f64| {
+            let cfg = TrainConfig { ego_dropout: p, ..Default::default() };
+            (0..100).flat_map(|step| (0..40).map(move |i| (step, i))).map(|(s, i)| cfg.ego_dropped(s, i)).collect::<Vec<bool>>()
+        };
+        assert!(draws(0.0).iter().all(|&d| !d), "0 keeps every ego status");
+        assert!(draws(1.0).iter().all(|&d| d), "1 hides every one");
+        let half = draws(0.5);
+        let share = half.iter().filter(|&&d| d).count() as f64 / half.len() as f64;
+        assert!((share - 0.5).abs() < 0.03, "dropped share {share}");
+        assert_eq!(half, draws(0.5), "the same seed draws the same examples");
+        // An example is not dropped at every step, nor every example at one step.
+        assert!(half.chunks(40).any(|step| step.iter().any(|&d| d) && step.iter().any(|&d| !d)));
+        assert!((0..40).any(|i| (0..100).map(|s| half[s * 40 + i]).collect::<std::collections::HashSet<_>>().len() == 2));
+        let other = TrainConfig { ego_dropout: 0.5, seed: 7, ..Default::default() };
+        assert_ne!(half, (0..4000).map(|k| other.ego_dropped(k / 40, k % 40)).collect::<Vec<_>>(), "another seed, another draw");
+    }
 }

@@ -11,6 +11,7 @@ use crate::vla::mask::{AllowedMask, MaskVariant};
 use crate::vla::phi::Capture;
 use crate::vla::sequence::Sequence;
 use crate::vla::UniWorldVla;
+use crate::world::scene::EgoStatus;
 use candle_core::{DType, Device, Result, Tensor};
 
 /// The context depth tokens of a batch, by the examples' indices.
@@ -43,14 +44,26 @@ impl<'m> Trainer<'m> {
         Ok(Self { model, sequence, mask, frame_positions, frame_index, action_index, context_depth: None })
     }
 
-    /// Final hidden states of a teacher-forced batch (B, L, H).
-    fn hidden(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
+    /// The ego status rows (B, 8) of `batch`; where `hidden_kinematics[i]`, example i's
+    /// velocity and acceleration read 0 (ego-status dropout, `TrainConfig::ego_dropout`).
+    fn ego_status(&self, batch: &[&Example], hidden_kinematics: Option<&[bool]>) -> Result<Tensor> {
+        let rows = batch.iter().enumerate().flat_map(|(i, e)| {
+            let mut row = e.ego;
+            if hidden_kinematics.is_some_and(|h| h[i]) {
+                row[EgoStatus::KINEMATICS].fill(0.0);
+            }
+            row
+        });
+        Tensor::from_vec(rows.collect::<Vec<_>>(), (batch.len(), 8), self.model.device())
+    }
+
+    /// Final hidden states of a teacher-forced batch (B, L, H), the model reading `ego` (B, 8).
+    fn hidden(&self, batch: &[&Example], indices: &[usize], ego: &Tensor) -> Result<Tensor> {
         let dev = self.model.device();
         let b = batch.len();
         let l = self.sequence.len();
         let ids = Tensor::from_vec(batch.iter().flat_map(|e| e.ids.iter().copied()).collect::<Vec<_>>(), (b, l), dev)?;
-        let ego = Tensor::from_vec(batch.iter().flat_map(|e| e.ego).collect::<Vec<_>>(), (b, 8), dev)?;
-        let mut embeds = self.model.input_embeddings(&ids, &self.sequence, &ego)?;
+        let mut embeds = self.model.input_embeddings(&ids, &self.sequence, ego)?;
         if let Some(depth) = &self.context_depth {
             embeds = self.model.fuse_context_depth(&embeds, &self.sequence, &depth(indices)?)?;
         }
@@ -59,35 +72,43 @@ impl<'m> Trainer<'m> {
 
     /// Teacher-forced waypoints (B, queries, 3): every frame slot holds the ground-truth frame.
     pub fn teacher_forced_waypoints(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
-        self.waypoints(&self.hidden(batch, indices)?, batch)
+        let ego = self.ego_status(batch, None)?;
+        self.waypoints(&self.hidden(batch, indices, &ego)?, &ego)
     }
 
     /// Teacher-forced hidden states at the action-query rows, (B, queries, H).
     pub fn query_hidden(&self, batch: &[&Example], indices: &[usize]) -> Result<Tensor> {
-        self.hidden(batch, indices)?.index_select(&self.action_index, 1)
+        self.hidden(batch, indices, &self.ego_status(batch, None)?)?.index_select(&self.action_index, 1)
     }
 
-    /// The action head at the query rows of `hidden`, plus the model's waypoint prior.
-    fn waypoints(&self, hidden: &Tensor, batch: &[&Example]) -> Result<Tensor> {
+    /// The action head at the query rows of `hidden`, plus the model's waypoint prior of the
+    /// true ego status `ego` (B, 8).
+    fn waypoints(&self, hidden: &Tensor, ego: &Tensor) -> Result<Tensor> {
         let wp = self.model.action_head.forward(&hidden.index_select(&self.action_index, 1)?)?;
-        let ego = Tensor::from_vec(batch.iter().flat_map(|e| e.ego).collect::<Vec<_>>(), (batch.len(), 8), self.model.device())?;
-        match self.model.waypoint_prior(&ego, &self.model.query_tenths())? {
+        match self.model.waypoint_prior(ego, &self.model.query_tenths())? {
             Some(p) => wp + p,
             None => Ok(wp),
         }
     }
 
-    /// Loss of a batch: (total, frame, trajectory), differentiable.
-    pub fn loss(&self, batch: &[&Example], indices: &[usize], cfg: &TrainConfig) -> Result<(Tensor, Tensor, Tensor)> {
+    /// Loss of a batch: (total, frame, trajectory), differentiable; the model reads every
+    /// example's full ego status unless `hidden_kinematics` hides it (ego-status dropout).
+    pub fn loss(
+        &self,
+        batch: &[&Example],
+        indices: &[usize],
+        cfg: &TrainConfig,
+        hidden_kinematics: Option<&[bool]>,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let dev = self.model.device();
         let b = batch.len();
-        let hidden = self.hidden(batch, indices)?;
+        let hidden = self.hidden(batch, indices, &self.ego_status(batch, hidden_kinematics)?)?;
         let frame_logits = self.model.logits(&hidden.index_select(&self.frame_index, 1)?)?;
         let labels: Vec<Vec<i64>> = batch.iter().map(|e| e.labels.clone()).collect();
         let inputs: Vec<Vec<i64>> = batch.iter().map(|e| e.ids.iter().map(|&v| v as i64).collect()).collect();
         let (lab, w) = frame_labels(&labels, &inputs, &self.frame_positions, cfg.alpha, cfg.beta);
         let frame = weighted_frame_ce(&frame_logits, &lab, &w)?;
-        let wp = self.waypoints(&hidden, batch)?;
+        let wp = self.waypoints(&hidden, &self.ego_status(batch, None)?)?;
         let q = self.action_index.dim(0)?;
         if let Some(e) = batch.iter().find(|e| e.waypoints.len() != q) {
             candle_core::bail!("an example has {} waypoint targets, the sequence has {q} action queries", e.waypoints.len());
@@ -98,9 +119,11 @@ impl<'m> Trainer<'m> {
         Ok((total, frame, traj))
     }
 
-    /// One optimisation step on `batch`.
+    /// One optimisation step on `batch` (examples `indices` of the training set), hiding the
+    /// ego kinematics of the examples `TrainConfig::ego_dropped` draws for this step.
     pub fn step(&self, opt: &mut AdamW, batch: &[&Example], indices: &[usize], cfg: &TrainConfig) -> Result<StepLog> {
-        let (total, frame, traj) = self.loss(batch, indices, cfg)?;
+        let hidden_kinematics: Vec<bool> = indices.iter().map(|&i| cfg.ego_dropped(opt.step, i)).collect();
+        let (total, frame, traj) = self.loss(batch, indices, cfg, Some(&hidden_kinematics))?;
         descend(opt, cfg, &total, &frame, Some(&traj))
     }
 }

@@ -179,7 +179,7 @@ pub fn run(spec: &TrainSpec, progress: &dyn Progress) -> Result<Card> {
     };
     let mut val = 0.0;
     for (i, e) in val_set.iter().enumerate() {
-        val += val_trainer.loss(&[e], &[i], &spec.train)?.0.to_scalar::<f32>()? as f64;
+        val += val_trainer.loss(&[e], &[i], &spec.train, None)?.0.to_scalar::<f32>()? as f64;
     }
     let val_loss = (!val_set.is_empty()).then(|| val / val_set.len() as f64);
     save(&varmap, &opt, Some(&model.config), &spec.out)?;

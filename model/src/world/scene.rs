@@ -68,6 +68,9 @@ pub struct EgoStatus {
 }
 
 impl EgoStatus {
+    /// Where `feature` holds the kinematics (velocity, then acceleration).
+    pub const KINEMATICS: std::ops::Range<usize> = 0..4;
+
     /// The upstream ego feature [vx, vy, ax, ay, cmd0..cmd3].
     pub fn feature(&self) -> [f32; 8] {
         let c = self.driving_command.one_hot();
