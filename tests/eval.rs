@@ -128,7 +128,35 @@ fn counterfactual_rows_take_one_input_from_the_next_scene_of_the_set() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--counterfactual") && err.contains("holds 1"), "{err}");
     let o = uniworld().args(["eval", "--counterfactual", "camera"]).output().unwrap();
-    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("expected history or ego"));
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("expected history, ego or no-kinematics"));
+}
+
+#[test]
+fn the_no_kinematics_row_hides_speed_and_acceleration_from_the_model_and_needs_no_other_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("e.json");
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/small-nodepth.safetensors");
+    stdout_of(&[
+        "eval",
+        "--seeds",
+        "1000..1001",
+        "--checkpoint",
+        model,
+        "--counterfactual",
+        "no-kinematics",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let row = |name: &str| {
+        v["methods"].as_array().unwrap().iter().find(|m| m["name"] == name).unwrap_or_else(|| panic!("row {name} missing: {v}"))["scenes"]
+            [0]
+        .clone()
+    };
+    let (own, hidden) = (row("small-nodepth depth off"), row("small-nodepth depth off, ego kinematics hidden"));
+    assert_ne!(hidden["l2"], own["l2"], "the hidden kinematics reach the plan");
+    assert_eq!(hidden["psnr"].as_array().map(|p| p.len()), own["psnr"].as_array().map(|p| p.len()), "the row has its frames");
+    assert_eq!(hidden["scene"], own["scene"]);
 }
 
 /// `--tokenizer-convs` on eval and roundtrip as on demo: bf16 runs where the CPU has AMX-BF16

@@ -48,7 +48,9 @@ pub struct Args {
     pub shard: Option<String>,
     /// Extra rows per model and depth mode, the rollout with one input from the next scene of
     /// the set (the last scene's from the first): `history` (the camera history's codes and
-    /// depth) or `ego` (speed, acceleration, command). What the plan and the frames rest on.
+    /// depth) or `ego` (speed, acceleration, command); or `no-kinematics`, the ego velocity and
+    /// acceleration hidden from the model (the prior keeps them). What the plan and the frames
+    /// rest on.
     #[arg(long, value_delimiter = ',')]
     pub counterfactual: Vec<Counterfactual>,
     #[arg(long)]
@@ -137,11 +139,12 @@ pub fn run(a: Args) -> Result<()> {
             (s..e).map(Err).collect()
         }
     };
-    if !a.counterfactual.is_empty() && sources.len() < 2 {
-        bail!("--counterfactual takes inputs from another scene of the set; it holds {}", sources.len());
+    let donors = a.counterfactual.iter().any(|c| c.needs_donor());
+    if donors && sources.len() < 2 {
+        bail!("--counterfactual history and ego take inputs from another scene of the set; it holds {}", sources.len());
     }
     // Each scene with its donor (the next of the whole set, so shards agree with one run).
-    let donor_of = |i: usize| (!a.counterfactual.is_empty()).then(|| sources[(i + 1) % sources.len()].clone());
+    let donor_of = |i: usize| donors.then(|| sources[(i + 1) % sources.len()].clone());
     let mine: Vec<_> = (0..sources.len()).filter(|i| i % shard_n == shard_i).map(|i| (sources[i].clone(), donor_of(i))).collect();
     let progress = Bars::default();
     progress.begin("eval", mine.len() as u64, 0);

@@ -170,10 +170,10 @@ pub fn evaluate(
             )));
         }
         let EvalScene { scene, donor } = scene?;
-        let donor = match (spec.counterfactuals.is_empty(), donor) {
-            (true, _) => None,
-            (false, Some(d)) => Some(d),
-            (false, None) => bail!("scene `{}`: counterfactual rows need another scene to take inputs from", scene.meta.name),
+        let donor = match (spec.counterfactuals.iter().any(|c| c.needs_donor()), donor) {
+            (false, _) => None,
+            (true, Some(d)) => Some(d),
+            (true, None) => bail!("scene `{}`: counterfactual rows need another scene to take inputs from", scene.meta.name),
         };
         let meta = &scene.meta;
         let now = meta.current_frame;
@@ -212,25 +212,26 @@ pub fn evaluate(
                 );
                 add(name, description, row(&wps, &frames)?);
             }
-            if let Some(donor) = &donor {
-                // The donor tokenised by this model's config, then one row per input swapped.
-                let donor_prep = prepare(donor, &model.config, &mut codec, modes[0])?;
-                for (mode, &what) in modes.iter().flat_map(|&m| spec.counterfactuals.iter().map(move |c| (m, c))) {
-                    let inputs = counterfactual::with_input_of(&prep, &donor_prep, what)?;
-                    // Frames are decoded over the scene whose camera history the model saw.
-                    let seen = if what == Counterfactual::History { donor } else { &scene };
-                    let (wps, frames) = rollout(model, seen, &inputs, &mut codec, mode, decodes[0])?;
-                    add(
-                        format!("{label} depth {}, {} from another scene", mode.name(), what.name()),
-                        format!(
-                            "scheme {}, depth {}, tokenizer {codec_name}; counterfactual: {}",
-                            model.config.scheme,
-                            mode.name(),
-                            what.describe()
-                        ),
-                        row(&wps, &frames)?,
-                    );
-                }
+            // The donor tokenised by this model's config, then one row per input swapped.
+            let donor_prep = donor.as_ref().map(|d| prepare(d, &model.config, &mut codec, modes[0])).transpose()?;
+            for (mode, &what) in modes.iter().flat_map(|&m| spec.counterfactuals.iter().map(move |c| (m, c))) {
+                let inputs = counterfactual::with_input_of(&prep, donor_prep.as_ref(), what)?;
+                // Frames are decoded over the scene whose camera history the model saw.
+                let seen = match (&donor, what) {
+                    (Some(donor), Counterfactual::History) => donor,
+                    _ => &scene,
+                };
+                let (wps, frames) = rollout(model, seen, &inputs, &mut codec, mode, decodes[0])?;
+                add(
+                    format!("{label} depth {}, {}", mode.name(), what.row_name()),
+                    format!(
+                        "scheme {}, depth {}, tokenizer {codec_name}; counterfactual: {}",
+                        model.config.scheme,
+                        mode.name(),
+                        what.describe()
+                    ),
+                    row(&wps, &frames)?,
+                );
             }
         }
         // Baselines: constant velocity (frames: copy the last history frame), and the expert.

@@ -12,7 +12,7 @@ use crate::vla::scheme::Scheme;
 use crate::vla::sequence::{Sequence, SequenceBuilder, SequenceInputs};
 use crate::vla::{Config, UniWorldVla};
 use crate::world::render::RenderedFrame;
-use crate::world::scene::{Command, Scene};
+use crate::world::scene::{Command, EgoStatus, Scene};
 use candle_core::{Device, Tensor};
 use std::sync::Arc;
 
@@ -58,6 +58,9 @@ pub struct Prepared {
     pub context_depth: Option<Tensor>,
     /// Where the prompt ids came from (`Prompts::source`).
     pub prompts: String,
+    /// The model reads the ego status with its velocity and acceleration as 0 (the
+    /// `no-kinematics` counterfactual); the waypoint prior still reads `ego`.
+    pub kinematics_hidden: bool,
 }
 
 impl Prepared {
@@ -68,6 +71,14 @@ impl Prepared {
         p.ego_feature[4..].copy_from_slice(&c);
         p.ego = Tensor::new(&p.ego_feature, &Device::Cpu)?.unsqueeze(0)?;
         Ok(p)
+    }
+
+    /// The ego status (1, 8) the model's embeddings read: `ego`, or without its kinematics.
+    pub fn model_ego(&self) -> Result<Tensor> {
+        if !self.kinematics_hidden {
+            return Ok(self.ego.clone());
+        }
+        Ok(Tensor::new(&EgoStatus::without_kinematics(self.ego_feature), &Device::Cpu)?.unsqueeze(0)?)
     }
 }
 
@@ -132,6 +143,7 @@ pub fn prepare_with(scene: &Scene, cfg: &Config, prompts: &Prompts, codec: &mut 
         history,
         context_depth,
         prompts: prompts.source.clone(),
+        kinematics_hidden: false,
     })
 }
 
@@ -148,7 +160,8 @@ pub fn ground_truth_slot_codes(scene: &Scene, cfg: &Config, codec: &mut FrameCod
 
 /// Starts the rollout: prefix embeddings, depth fused in as `depth` says, then the prefill.
 pub fn start_rollout<'m>(model: &'m UniWorldVla, prep: &Prepared, depth: DepthMode, opts: RolloutOptions) -> Result<Rollout<'m>> {
-    let embeds = model.prefix_embeddings(&prep.sequence, &prep.ids, &prep.ego)?;
+    let seen_ego = prep.model_ego()?;
+    let embeds = model.prefix_embeddings(&prep.sequence, &prep.ids, &seen_ego)?;
     let embeds = match (depth, &prep.context_depth) {
         (DepthMode::Off, _) => embeds,
         (_, None) => bail!("depth mode {} needs the context depth maps", depth.name()),
@@ -162,5 +175,5 @@ pub fn start_rollout<'m>(model: &'m UniWorldVla, prep: &Prepared, depth: DepthMo
             }
         }
     };
-    Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, &prep.ids, &prep.ego, opts)?)
+    Ok(Rollout::prefill_embeddings(model, &prep.sequence, embeds, &prep.ids, &seen_ego, &prep.ego, opts)?)
 }

@@ -48,11 +48,11 @@ impl<'m> Trainer<'m> {
     /// velocity and acceleration read 0 (ego-status dropout, `TrainConfig::ego_dropout`).
     fn ego_status(&self, batch: &[&Example], hidden_kinematics: Option<&[bool]>) -> Result<Tensor> {
         let rows = batch.iter().enumerate().flat_map(|(i, e)| {
-            let mut row = e.ego;
             if hidden_kinematics.is_some_and(|h| h[i]) {
-                row[EgoStatus::KINEMATICS].fill(0.0);
+                EgoStatus::without_kinematics(e.ego)
+            } else {
+                e.ego
             }
-            row
         });
         Tensor::from_vec(rows.collect::<Vec<_>>(), (batch.len(), 8), self.model.device())
     }

@@ -176,18 +176,20 @@ impl<'m> Rollout<'m> {
     /// Runs the prefill over `seq`'s prefix (prompt + the current frame slot).
     /// `ids` is (B, L) (only the prefix is read), `ego` (B, 8).
     pub fn prefill(model: &'m UniWorldVla, seq: &Sequence, ids: &Tensor, ego: &Tensor, opts: RolloutOptions) -> Result<Self> {
-        Self::prefill_embeddings(model, seq, model.prefix_embeddings(seq, ids, ego)?, ids, ego, opts)
+        Self::prefill_embeddings(model, seq, model.prefix_embeddings(seq, ids, ego)?, ids, ego, ego, opts)
     }
 
     /// Runs the prefill over given prefix embeddings (B, prefix, H), e.g. with depth fused in;
     /// `ids` (B, L) and `ego` (B, 8) are what those embeddings were built from (the current
-    /// frame's ids for `FrameDecode`, the ego status for the waypoint prior).
+    /// frame's ids for `FrameDecode`, the ego status for the action queries); the waypoint
+    /// prior reads `prior_ego` (B, 8), the true ego status where the model's was masked.
     pub fn prefill_embeddings(
         model: &'m UniWorldVla,
         seq: &Sequence,
         embeds: Tensor,
         ids: &Tensor,
         ego: &Tensor,
+        prior_ego: &Tensor,
         opts: RolloutOptions,
     ) -> Result<Self> {
         let prefix_len = seq.prefix_len();
@@ -237,7 +239,7 @@ impl<'m> Rollout<'m> {
             traces,
             prefill_duration,
             prefix_len,
-            prior: model.waypoint_prior(ego, &model.query_tenths())?,
+            prior: model.waypoint_prior(prior_ego, &model.query_tenths())?,
             plan: model.config.plan(),
             queries_done: 0,
             queries: model.action_query_embeddings(ego)?,

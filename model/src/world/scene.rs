@@ -71,6 +71,13 @@ impl EgoStatus {
     /// Where `feature` holds the kinematics (velocity, then acceleration).
     pub const KINEMATICS: std::ops::Range<usize> = 0..4;
 
+    /// `feature` with the kinematics read as 0 and the command kept: the ego status a model
+    /// sees under ego-status dropout and the `no-kinematics` counterfactual.
+    pub fn without_kinematics(mut feature: [f32; 8]) -> [f32; 8] {
+        feature[Self::KINEMATICS].fill(0.0);
+        feature
+    }
+
     /// The upstream ego feature [vx, vy, ax, ay, cmd0..cmd3].
     pub fn feature(&self) -> [f32; 8] {
         let c = self.driving_command.one_hot();
