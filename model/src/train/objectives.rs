@@ -102,13 +102,18 @@ impl<'m> Trainer<'m> {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let dev = self.model.device();
         let b = batch.len();
-        let hidden = self.hidden(batch, indices, &self.ego_status(batch, hidden_kinematics)?)?;
+        let ego = self.ego_status(batch, None)?;
+        let seen_ego = match hidden_kinematics {
+            Some(h) if h.iter().any(|&d| d) => self.ego_status(batch, Some(h))?,
+            _ => ego.clone(),
+        };
+        let hidden = self.hidden(batch, indices, &seen_ego)?;
         let frame_logits = self.model.logits(&hidden.index_select(&self.frame_index, 1)?)?;
         let labels: Vec<Vec<i64>> = batch.iter().map(|e| e.labels.clone()).collect();
         let inputs: Vec<Vec<i64>> = batch.iter().map(|e| e.ids.iter().map(|&v| v as i64).collect()).collect();
         let (lab, w) = frame_labels(&labels, &inputs, &self.frame_positions, cfg.alpha, cfg.beta);
         let frame = weighted_frame_ce(&frame_logits, &lab, &w)?;
-        let wp = self.waypoints(&hidden, &self.ego_status(batch, None)?)?;
+        let wp = self.waypoints(&hidden, &ego)?;
         let q = self.action_index.dim(0)?;
         if let Some(e) = batch.iter().find(|e| e.waypoints.len() != q) {
             candle_core::bail!("an example has {} waypoint targets, the sequence has {q} action queries", e.waypoints.len());
