@@ -40,6 +40,13 @@ const LINE: usize = 16;
 const STRIPS_PER_TASK: usize = 8;
 /// Tile-row blocks of output channels per task of the implicit conv (128 on AVX-512).
 const CHANNEL_BLOCKS: usize = 16;
+/// How many strips ahead a panel's gather asks for its rows into L2: a 3x3 conv's k block
+/// reads ~170 rows of the input copy at once, more streams than the hardware prefetcher
+/// follows, and at 256x448 the copy (59 MB at 128 channels) is past L3. Measured on AMD EPYC
+/// Zen 5, AVX-512, one 3x3 conv after GroupNorm (`cargo bench --bench conv`, alternated five
+/// rounds, one thread): 128x256x448 150 -> 165 GFLOP/s, 256x128x224 169 -> 182, 512x32x56
+/// 154 -> 156; 2, 4 and 8 strips within noise of each other.
+const PREFETCH_STRIPS: usize = 4;
 
 /// Pixels per strip (the tile's width) on `isa`.
 fn strip_width(isa: VectorIsa) -> usize {
@@ -159,11 +166,11 @@ pub(super) unsafe fn implicit(
     let channel_len = s * s * hp * wp;
     let read_len = g.c_in * channel_len;
     // A tile's loads reach past the last pixel by up to NR - 1 floats (lanes never stored).
-    let mut read = vec![0f32; g.b * read_len + MAX_NR];
-    read[..g.b * read_len]
-        .par_chunks_mut(channel_len)
-        .enumerate()
-        .for_each_init(Vec::new, |normalized, (p, phases)| copy_channel(g, x, prologue, (p / g.c_in, p % g.c_in), normalized, phases));
+    let mut read = ReadCopy::take(g.b * read_len + MAX_NR);
+    read[..g.b * read_len].par_chunks_mut(channel_len).enumerate().for_each_init(Vec::new, |normalized, (p, phases)| {
+        phases.fill(0.0);
+        copy_channel(g, x, prologue, (p / g.c_in, p % g.c_in), normalized, phases)
+    });
     let per_channel = g.kh * g.kw;
     let offsets: Vec<usize> = (0..g.k_size())
         .map(|t| {
@@ -196,9 +203,7 @@ pub(super) unsafe fn implicit(
             let kc = KC.min(g.k_size() - k0);
             for q in (first..last).step_by(nr) {
                 let (strip_at, panel_at) = ((read_at as *const f32).add(bi * read_len + q), panel.as_mut_ptr() as *mut f32);
-                for (k, offset) in offsets[k0..k0 + kc].iter().enumerate() {
-                    std::ptr::copy_nonoverlapping(strip_at.add(*offset), panel_at.add(k * nr), nr);
-                }
+                gather(isa, strip_at, &offsets[k0..k0 + kc], panel_at);
                 let at = (bi * g.c_out + co0) * g.plane() + q / wp * g.ow;
                 let strip = Strip {
                     a: w.block(k0).add(co0 * kc),
@@ -221,10 +226,58 @@ pub(super) unsafe fn implicit(
         }
     };
     (0..g.b * chunks * groups).into_par_iter().for_each(task);
+    read.give_back();
 }
 
-/// Channel c of image bi of x as the conv reads it (`Geometry::read_phases`, into `dst`, zeros
-/// already), through the prologue (GroupNorm + SiLU) where there is one, `normalized` its
+/// The input copy of the last conv, kept for the next: at full size a copy is tens of MB, and
+/// glibc maps every buffer over 32 MiB anew, so a fresh one is faulted in page by page at every
+/// call (at 128x256x448 and 256x128x224 a tenth to a fifth of the conv's time on AMD EPYC Zen 5,
+/// two threads: `cargo bench --bench conv`, four rounds alternated). Holds at most
+/// `ReadCopy::KEPT` floats between convs; concurrent convs each take their own.
+struct ReadCopy(Vec<f32>);
+
+static KEPT_COPY: std::sync::Mutex<Vec<f32>> = std::sync::Mutex::new(Vec::new());
+
+impl ReadCopy {
+    /// 1 GiB: a batch of 18 dynamic frames at 128 channels reads 270 MB.
+    const KEPT: usize = 1 << 28;
+
+    /// A buffer of `len` floats, the kept one where there is one; only the floats past what it
+    /// held before are zeroed here (each conv zeroes the channels it writes).
+    fn take(len: usize) -> Self {
+        let mut v = std::mem::take(&mut *KEPT_COPY.lock().unwrap_or_else(|e| e.into_inner()));
+        if v.len() < len {
+            v.resize(len, 0.0);
+        }
+        v.truncate(len);
+        ReadCopy(v)
+    }
+
+    /// Keeps the buffer for the next conv, unless a larger one is kept already or it is over
+    /// `KEPT`.
+    fn give_back(self) {
+        let mut kept = KEPT_COPY.lock().unwrap_or_else(|e| e.into_inner());
+        if self.0.capacity() <= Self::KEPT && self.0.capacity() > kept.capacity() {
+            *kept = self.0;
+        }
+    }
+}
+
+impl std::ops::Deref for ReadCopy {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for ReadCopy {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.0
+    }
+}
+
+/// Channel c of image bi of x as the conv reads it (`Geometry::read_phases`, into `dst`, zeroed
+/// by the caller), through the prologue (GroupNorm + SiLU) where there is one, `normalized` its
 /// scratch.
 pub(super) fn copy_channel(
     g: &Geometry,
@@ -265,6 +318,24 @@ pub(super) fn output_runs(x0: usize, lanes: usize, wp: usize, ow: usize) -> impl
     })
 }
 
+/// The strip's panel: row k the strip's full width of floats at `strip + offsets[k]`, into
+/// `panel` (row k at `panel + k·width`, 64-byte aligned), while the same rows `PREFETCH_STRIPS`
+/// strips on are asked into L2. Inline vector moves: as a `memcpy` call per 192-byte row the
+/// gather took a third of the tile's time on AMD EPYC Zen 5 (perf, one thread).
+///
+/// # Safety
+/// `isa` must be this CPU's; every row read must lie inside the read copy, `panel` must have
+/// room for `offsets.len()` aligned rows.
+unsafe fn gather(isa: VectorIsa, strip: *const f32, offsets: &[usize], panel: *mut f32) {
+    #[cfg(target_arch = "x86_64")]
+    match isa {
+        VectorIsa::Avx512 => x86::gather_avx512(strip, offsets, panel),
+        VectorIsa::Avx2 => x86::gather_avx2(strip, offsets, panel),
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (isa, strip, offsets, panel);
+}
+
 /// # Safety
 /// `isa` must be this CPU's; `s`'s pointers must cover what it names.
 unsafe fn multiply(isa: VectorIsa, s: &Strip) {
@@ -279,7 +350,7 @@ unsafe fn multiply(isa: VectorIsa, s: &Strip) {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{output_runs, Strip, MAX_NR};
+    use super::{output_runs, Strip, MAX_NR, PREFETCH_STRIPS};
     use crate::kernels::simd::isa::{Avx2, Avx512, Isa};
 
     /// A strip on AVX-512: 8 channels x 48 pixels, or 16 / 32 pixels for a narrower tail.
@@ -289,6 +360,32 @@ mod x86 {
             1 => strip::<Avx512, 8, 1>(s),
             2 => strip::<Avx512, 8, 2>(s),
             _ => strip::<Avx512, 8, 3>(s),
+        }
+    }
+
+    /// `super::gather` on AVX-512: rows of 48 floats.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn gather_avx512(strip: *const f32, offsets: &[usize], panel: *mut f32) {
+        gather_rows::<Avx512, 3>(strip, offsets, panel)
+    }
+
+    /// `super::gather` on AVX2: rows of 16 floats.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gather_avx2(strip: *const f32, offsets: &[usize], panel: *mut f32) {
+        gather_rows::<Avx2, 2>(strip, offsets, panel)
+    }
+
+    #[inline(always)]
+    unsafe fn gather_rows<I: Isa, const VECS: usize>(strip: *const f32, offsets: &[usize], panel: *mut f32) {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        let ahead = PREFETCH_STRIPS * VECS * I::LANES;
+        for (k, offset) in offsets.iter().enumerate() {
+            let (from, to) = (strip.add(*offset), panel.add(k * VECS * I::LANES));
+            for v in 0..VECS {
+                // A prefetch never faults: past the copy's end it is only a wasted hint.
+                _mm_prefetch::<_MM_HINT_T1>(from.wrapping_add(ahead + v * I::LANES) as *const i8);
+                I::store(to.add(v * I::LANES), I::load(from.add(v * I::LANES)));
+            }
         }
     }
 
