@@ -404,10 +404,23 @@ mod x86 {
     /// columns past `s.ow` are computed from whatever lies there and never stored.
     #[inline(always)]
     unsafe fn strip<I: Isa, const MR: usize, const VECS: usize>(s: &Strip) {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
         let nr = VECS * I::LANES;
         for co in (0..s.c_out).step_by(MR) {
             let rows = MR.min(s.c_out - co);
             let a = s.a.add(co * s.kc);
+            // What the sums land on (the output, or on the first k block the residual), asked
+            // into L1 now so its loads after the k loop do not stall: each channel row's
+            // stored lanes are consecutive floats from column x, also across a row's end.
+            let onto = if !s.first { s.out as *const f32 } else { s.residual };
+            if !onto.is_null() {
+                for r in 0..rows {
+                    let row = onto.wrapping_add((co + r) * s.plane + s.x);
+                    for line in 0..=VECS {
+                        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(line * I::LANES) as *const i8);
+                    }
+                }
+            }
             let mut acc = [[I::zero(); VECS]; MR];
             for k in 0..s.kc {
                 let b = s.b.add(k * s.row);
