@@ -191,9 +191,8 @@ pub(super) unsafe fn implicit(
     let (bias_at, residual_at) = (start.bias.map_or(0, |b| b.as_ptr() as usize), start.residual.map_or(0, |r| r.as_ptr() as usize));
     // SAFETY: each task adds onto its own output pixels and channels of image bi; every tap
     // row read lies inside `read` (the last strip's full-width loads inside its slack).
-    let task = |t: usize| unsafe {
+    let task = |panel: &mut Vec<Line>, t: usize| unsafe {
         let o = out;
-        let mut panel = vec![Line([0.0; LINE]); KC * nr / LINE];
         let (bi, chunk, group) = (t / (chunks * groups), t / groups % chunks, t % groups);
         let (first, co0) = (chunk * per_task * nr, group * mc);
         let last = pixels.min(first + per_task * nr);
@@ -225,7 +224,8 @@ pub(super) unsafe fn implicit(
             }
         }
     };
-    (0..g.b * chunks * groups).into_par_iter().for_each(task);
+    // One panel per thread, not per task.
+    (0..g.b * chunks * groups).into_par_iter().for_each_init(|| vec![Line([0.0; LINE]); KC * nr / LINE], task);
     read.give_back();
 }
 
