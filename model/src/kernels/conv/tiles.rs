@@ -4,9 +4,11 @@
 //! into s·s phase planes, so that a strided tap still reads consecutive floats), and a tile's B
 //! operand, tap (c, i, j) of a strip of consecutive pixels, is then one row of that copy at a
 //! fixed offset. Per k block a strip's rows are gathered once into an aligned panel that every
-//! output-channel block of the task then reads as one forward stream; the weights are packed
-//! once per call so a tile's broadcasts are one forward stream too. A ResnetBlock's
-//! GroupNorm + SiLU is applied in that copy (`prologue`), so its output is never written.
+//! output-channel block of the task then reads as one forward stream, while the rows of a strip
+//! a few on are prefetched; the weights are packed once per call so a tile's broadcasts are one
+//! forward stream too. The copy's buffer is kept from one conv to the next (`ReadCopy`). A
+//! ResnetBlock's GroupNorm + SiLU is applied in that copy (`prologue`), so its output is never
+//! written.
 //!
 //! Why: the im2col bands over gemm wrote and re-packed 9 copies of every input; here there are
 //! none, and the Upsample convs no longer gather through the x2 index per pixel. Measured side
@@ -167,6 +169,7 @@ pub(super) unsafe fn implicit(
     let read_len = g.c_in * channel_len;
     // A tile's loads reach past the last pixel by up to NR - 1 floats (lanes never stored).
     let mut read = ReadCopy::take(g.b * read_len + MAX_NR);
+    read[g.b * read_len..].fill(0.0);
     read[..g.b * read_len].par_chunks_mut(channel_len).enumerate().for_each_init(Vec::new, |normalized, (p, phases)| {
         phases.fill(0.0);
         copy_channel(g, x, prologue, (p / g.c_in, p % g.c_in), normalized, phases)
@@ -243,7 +246,7 @@ impl ReadCopy {
     const KEPT: usize = 1 << 28;
 
     /// A buffer of `len` floats, the kept one where there is one; only the floats past what it
-    /// held before are zeroed here (each conv zeroes the channels it writes).
+    /// held before are zeroed here (each conv zeroes what it reads: its channels, the slack).
     fn take(len: usize) -> Self {
         let mut v = std::mem::take(&mut *KEPT_COPY.lock().unwrap_or_else(|e| e.into_inner()));
         if v.len() < len {
