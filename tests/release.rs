@@ -183,4 +183,16 @@ fn bench_tokenizer_holds_each_run_to_the_peak_probed_before_it() {
     assert!(spread.contains("each of the 24 runs"), "{spread}");
     let nums: Vec<f64> = spread.split("runs:").nth(1).unwrap().split_whitespace().filter_map(|w| w.parse().ok()).collect();
     assert!(nums.len() == 2 && 0.0 < nums[0] && nums[0] <= nums[1], "{spread}");
+    // Each kernel run again at the highest of those probes: its floor no larger, so its ratio
+    // no smaller than at its own probe (both to two decimals).
+    let best = text.lines().find(|l| l.contains("the kernels held to the highest probe")).unwrap_or_else(|| panic!("{text}"));
+    assert!(best.contains(&format!("({:.1} GFLOP/s)", nums[1])), "the highest probe of the spread line: {best}");
+    for (op, r) in ["encode context", "decode context", "encode dynamic", "decode dynamic"].iter().zip(&rows) {
+        let own: f64 = r.split('|').nth(3).unwrap().trim().rsplit('x').next().unwrap().parse().unwrap();
+        // "... encode context 256x448 x3.50, ...": the last word before the comma.
+        let cell = best.split(op).nth(1).and_then(|t| t.split(',').next()).and_then(|t| t.split_whitespace().last());
+        let at_best: f64 =
+            cell.and_then(|w| w.strip_prefix('x')).and_then(|x| x.parse().ok()).unwrap_or_else(|| panic!("no ratio for {op} in {best}"));
+        assert!(at_best + 0.011 >= own, "{op}: x{at_best} at the highest probe, x{own} at its own: {best}");
+    }
 }

@@ -80,8 +80,9 @@ fn breakdown(p: &Profile, total: f64, peak: Option<f64>, rest: &str) -> String {
 /// One row of the table: `op` timed in this run with the project's conv and GroupNorm kernels
 /// (the conv's product on its register tiles), with the same kernels but the product on the
 /// gemm crate, and with candle's ops, each run against the peak probed just before it; beneath
-/// it, where the first path's run went. Also returns the row's peak probes.
-fn row(name: &str, reps: usize, threads: usize, rest: &str, op: &dyn Fn() -> Result<()>) -> Result<(String, Vec<f64>)> {
+/// it, where the first path's run went. Also returns the row's peak probes and the first path's
+/// run as (seconds, conv FLOPs).
+fn row(name: &str, reps: usize, threads: usize, rest: &str, op: &dyn Fn() -> Result<()>) -> Result<(String, Vec<f64>, (f64, u64))> {
     let before = kernels::switch::current();
     let time = |conv: bool, conv_tiles: bool| {
         kernels::switch::select(Kernels { conv, conv_tiles, ..before });
@@ -117,7 +118,7 @@ fn row(name: &str, reps: usize, threads: usize, rest: &str, op: &dyn Fn() -> Res
         candle.seconds / tiles.seconds,
         breakdown(&tiles.profile, tiles.seconds, tiles.peak, rest)
     );
-    Ok((text, probes))
+    Ok((text, probes, (tiles.seconds, flops)))
 }
 
 /// The training step's row: forward and backward of the tokenizer stage's loss on one sample
@@ -135,7 +136,8 @@ fn training_row(cfg: &MagvitConfig, reps: usize, threads: usize) -> Result<(Stri
         tokenizer_loss(&tok, &sample, &TrainConfig::default())?.total.backward()?;
         Ok(())
     };
-    row("training step (fwd+bwd)", reps, threads, "other (elementwise ops, the whole backward)", &step)
+    let (text, probes, _) = row("training step (fwd+bwd)", reps, threads, "other (elementwise ops, the whole backward)", &step)?;
+    Ok((text, probes))
 }
 
 pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
@@ -183,13 +185,15 @@ pub fn run(preset: &str, reps: usize, train: bool) -> Result<String> {
         (format!("decode dynamic {hd}x{wd}"), Box::new(|| Ok(tok.decode_dynamic(&codes, &dec.cond_features).map(|_| ())?))),
     ];
     out.push_str(&format!("  per frame (dynamic: conditioned on 2 context frames){header}"));
-    let mut probes = Vec::new();
+    let (mut probes, mut kernel_runs) = (Vec::new(), Vec::new());
     for (name, op) in &ops {
-        let (text, p) = row(name, reps, threads, "other (elementwise, reshapes, copies)", op)?;
+        let (text, p, run) = row(name, reps, threads, "other (elementwise, reshapes, copies)", op)?;
         out.push_str(&text);
         probes.extend(p);
+        kernel_runs.push((name.as_str(), run));
     }
     out.push_str(&probe_range(&probes));
+    out.push_str(&at_highest_probe(&kernel_runs, &probes));
     if kernels::amx::available() {
         out.push_str(&bf16_agreement(&tok, &ctx1, &dynamic, &enc, &dec.cond_features)?);
     }
@@ -207,6 +211,15 @@ fn probe_range(probes: &[f64]) -> String {
             probes.len()
         )
     }
+}
+
+/// The kernels' runs (op, (seconds, conv FLOPs)) held to the highest probe of the whole run
+/// rather than each to its own: on a box whose speed swings (a probe taken at a slow moment
+/// makes its run look close to the floor), the ratio had the box stayed at its fastest.
+fn at_highest_probe(runs: &[(&str, (f64, u64))], probes: &[f64]) -> String {
+    let Some(best) = probes.iter().copied().reduce(f64::max) else { return String::new() };
+    let ratios: Vec<String> = runs.iter().map(|(op, (s, flops))| format!("{op} x{:.2}", s / (*flops as f64 / 1e9 / best))).collect();
+    format!("  the kernels held to the highest probe ({best:.1} GFLOP/s): {}\n", ratios.join(", "))
 }
 
 /// How far bf16 convolutions move the results from f32's (random weights): codes equal, and
