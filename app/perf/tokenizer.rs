@@ -25,8 +25,13 @@ struct Run {
 impl Run {
     /// The run's multiple of its floor (`flops` at its own peak).
     fn x_floor(&self, flops: u64) -> Option<f64> {
-        self.peak.map(|p| self.seconds / (flops as f64 / 1e9 / p))
+        self.peak.map(|p| x_floor(self.seconds, flops, p))
     }
+}
+
+/// `seconds` over the floor of `flops` at `peak` GFLOP/s.
+fn x_floor(seconds: f64, flops: u64, peak: f64) -> f64 {
+    seconds / (flops as f64 / 1e9 / peak)
 }
 
 /// `reps` runs of `f` after one warm-up, each right after an FMA peak probe on `threads`
@@ -67,8 +72,8 @@ fn breakdown(p: &Profile, total: f64, peak: Option<f64>, rest: &str) -> String {
                 String::new()
             } else {
                 let gflop = e.flops as f64 / 1e9;
-                let x_floor = peak.map_or(String::new(), |pk| format!(" x{:.2}", e.seconds / (gflop / pk)));
-                format!("{gflop:8.1} GFLOP {:6.1} GFLOP/s{x_floor}", gflop / e.seconds)
+                let ratio = peak.map_or(String::new(), |pk| format!(" x{:.2}", x_floor(e.seconds, e.flops, pk)));
+                format!("{gflop:8.1} GFLOP {:6.1} GFLOP/s{ratio}", gflop / e.seconds)
             };
             line(part.label(), format!("{} calls", e.calls), e.seconds, rate)
         })
@@ -218,7 +223,7 @@ fn probe_range(probes: &[f64]) -> String {
 /// makes its run look close to the floor), the ratio had the box stayed at its fastest.
 fn at_highest_probe(runs: &[(&str, (f64, u64))], probes: &[f64]) -> String {
     let Some(best) = probes.iter().copied().reduce(f64::max) else { return String::new() };
-    let ratios: Vec<String> = runs.iter().map(|(op, (s, flops))| format!("{op} x{:.2}", s / (*flops as f64 / 1e9 / best))).collect();
+    let ratios: Vec<String> = runs.iter().map(|(op, (s, flops))| format!("{op} x{:.2}", x_floor(*s, *flops, best))).collect();
     format!("  the kernels held to the highest probe ({best:.1} GFLOP/s): {}\n", ratios.join(", "))
 }
 

@@ -36,7 +36,10 @@ fn main() -> candle_core::Result<()> {
         let (gamma, beta) = (Tensor::ones(c, candle_core::DType::F32, &dev)?, Tensor::zeros(c, candle_core::DType::F32, &dev)?);
         let norm = GroupNormParams { groups: 32, gamma: &gamma, beta: &beta, eps: 1e-6, silu: true };
         let run = || conv2d_after_group_norm(&x, &norm, &wt, Some(&bias), Some(&skip), ConvSpec::new(1, 1));
+        // The warm-up run also reads the conv's FLOPs off the kernel's own counter.
+        let before = uniworld_model::kernels::conv::flops_so_far();
         std::hint::black_box(run()?.expect("the conv kernel applies"));
+        let flops = (uniworld_model::kernels::conv::flops_so_far() - before) as f64;
         let peak = uniworld_model::kernels::simd::fma_peak_gflops(threads).unwrap_or(f64::NAN);
         let mut best = f64::INFINITY;
         for _ in 0..reps.max(1) {
@@ -44,7 +47,7 @@ fn main() -> candle_core::Result<()> {
             std::hint::black_box(run()?);
             best = best.min(s.elapsed().as_secs_f64());
         }
-        let gflops = 2.0 * (c * c * 9 * h * w) as f64 / best / 1e9;
+        let gflops = flops / best / 1e9;
         println!("{label:>12}: {:8.2} ms  {gflops:6.1} GFLOP/s  peak probed {peak:6.1}  x{:.2} of the floor", best * 1e3, peak / gflops);
     }
     Ok(())
