@@ -115,12 +115,20 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             ));
         }
         if kernel_ab {
-            // The same rollout with the AMX path off (bf16 on the AVX-512 kernel up to its row
-            // limit), with the dot form only (on AVX2), with candle's attention instead of
+            // The same rollout with the prefill's tiles off, with the AMX path off (bf16 on the
+            // AVX-512 kernel up to its row limit), with the dot form only (on AVX2), with candle's attention instead of
             // the fused kernel, with the lm_head over the whole vocabulary, with the scalar gelu,
             // then on candle alone.
             let on = Variant { kernels: Kernels::ALL, code_logits: true };
             let mut variants = Vec::new();
+            // The tiles take f32 prefills, and bf16 ones where AMX does not.
+            let amx_bf16 = dtype == DType::BF16 && uniworld_model::kernels::amx::available();
+            if !uniworld_model::kernels::simd::vector_isas().is_empty() && !amx_bf16 {
+                variants.push((
+                    "large-m tiles off (the prefill's products on candle's gemm; bf16 on its f32 gemm over widened copies)",
+                    Variant { kernels: Kernels { large_m: false, ..Kernels::ALL }, ..on },
+                ));
+            }
             if dtype == DType::BF16 && uniworld_model::kernels::amx::available() {
                 variants.push((
                     "AMX off (AVX-512 small-m kernel, candle beyond it)",
@@ -150,7 +158,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
                 Variant { kernels: Kernels { vector_gelu: false, ..Kernels::ALL }, ..on },
             ));
             variants.push((
-                "candle only (small-m kernel, AMX, widened gemm, fused attention and vector gelu off, full lm_head)",
+                "candle only (small-m kernel, large-m tiles, AMX, widened gemm, fused attention and vector gelu off, full lm_head)",
                 Variant { kernels: Kernels::NONE, code_logits: false },
             ));
             let mut measured = Vec::new();
@@ -377,7 +385,8 @@ fn layer_shapes(cfg: &Config) -> [(usize, usize); 3] {
 
 /// The best of the model's matmul paths at (m, k) · (k, n) in `dtype`, in GFLOP/s, best of 3
 /// each: candle's gemm, the small-M / AMX kernel where it takes the shape (for bf16 on an AMX
-/// CPU it does at any row count), and the widened f32 gemm where bf16 takes it.
+/// CPU it does at any row count), the register tiles where they take it (the prefill's rows),
+/// and the widened f32 gemm where bf16 takes it.
 fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
     use uniworld_model::kernels::small_m;
     let dev = candle_core::Device::Cpu;
@@ -385,6 +394,7 @@ fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
     let w = candle_core::Tensor::randn(0f32, 1.0, (n, k), &dev)?.to_dtype(dtype)?;
     let wt = w.t()?.contiguous()?;
     let (kernel, widened) = (linear::takes(&a, &w)?, linear::widens(&a, &w)?);
+    let tiles = uniworld_model::kernels::large_m::applies(&a, &w)?;
     let mut best = 0f64;
     let mut time = |f: &dyn Fn() -> Result<candle_core::Tensor>| -> Result<()> {
         let t = Instant::now();
@@ -399,6 +409,9 @@ fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
         }
         if widened {
             time(&|| Ok(linear::widened_linear(&a, &w, None, false)?))?;
+        }
+        if tiles {
+            time(&|| Ok(uniworld_model::kernels::large_m::linear(&a, &w, None, false)?))?;
         }
     }
     Ok(best)

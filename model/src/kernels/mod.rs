@@ -1,5 +1,6 @@
 //! The CPU kernels behind the model's hot paths, on candle's storage with half and rayon only:
-//! `small_m` (the step loop's few-row matmuls, AVX-512 / AVX2), `amx` (bf16 on the tile unit),
+//! `small_m` (the step loop's few-row matmuls, AVX-512 / AVX2), `large_m` (the prefill's, on
+//! the register tiles of `tiles`, which the convolutions share), `amx` (bf16 on the tile unit),
 //! `attention` (fused softmax attention), `ops` (threaded gelu and dtype conversion), `conv`
 //! (the tokenizer's convolutions as im2col bands over gemm, with their backward), `norm` (its
 //! GroupNorm + SiLU in one pass, with its backward), `simd`
@@ -66,10 +67,12 @@ pub mod amx;
 pub mod attention;
 pub mod conv;
 pub mod epilogue;
+pub mod large_m;
 pub mod norm;
 pub mod ops;
 pub mod simd;
 pub mod small_m;
 pub mod switch;
+mod tiles;
 
 pub use switch::Kernels;

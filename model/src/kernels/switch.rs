@@ -5,7 +5,7 @@
 //! selects are chosen deep inside candle custom ops (rows, dtype, ISA), and a rollout never
 //! mixes settings.
 
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::atomic::{AtomicU16, Ordering};
 
 /// The kernels `Linear`, the attention, gelu and the tokenizer's convolutions may take instead
 /// of candle's ops.
@@ -17,6 +17,8 @@ pub struct Kernels {
     pub broadcast: bool,
     /// bf16 products beyond the kernel's rows on candle's f32 gemm over widened copies.
     pub widened_gemm: bool,
+    /// The prefill's many-row products on the register tiles (`large_m`).
+    pub large_m: bool,
     /// The AMX tile unit for bf16 products (where the CPU has it).
     pub amx: bool,
     /// The fused attention kernel.
@@ -34,6 +36,7 @@ impl Kernels {
         small_m: true,
         broadcast: true,
         widened_gemm: true,
+        large_m: true,
         amx: true,
         attention: true,
         vector_gelu: true,
@@ -44,6 +47,7 @@ impl Kernels {
         small_m: false,
         broadcast: false,
         widened_gemm: false,
+        large_m: false,
         amx: false,
         attention: false,
         vector_gelu: false,
@@ -51,16 +55,26 @@ impl Kernels {
         conv_tiles: false,
     };
 
-    fn bits(self) -> u8 {
-        [self.small_m, self.broadcast, self.widened_gemm, self.amx, self.attention, self.vector_gelu, self.conv, self.conv_tiles]
-            .iter()
-            .enumerate()
-            .map(|(i, &on)| (on as u8) << i)
-            .sum()
+    fn bits(self) -> u16 {
+        [
+            self.small_m,
+            self.broadcast,
+            self.widened_gemm,
+            self.amx,
+            self.attention,
+            self.vector_gelu,
+            self.conv,
+            self.conv_tiles,
+            self.large_m,
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, &on)| (on as u16) << i)
+        .sum()
     }
 
-    fn from_bits(b: u8) -> Kernels {
-        let on = |i: u8| b & (1 << i) != 0;
+    fn from_bits(b: u16) -> Kernels {
+        let on = |i: u16| b & (1 << i) != 0;
         Kernels {
             small_m: on(0),
             broadcast: on(1),
@@ -70,6 +84,7 @@ impl Kernels {
             vector_gelu: on(5),
             conv: on(6),
             conv_tiles: on(7),
+            large_m: on(8),
         }
     }
 }
@@ -80,7 +95,7 @@ impl Default for Kernels {
     }
 }
 
-static CURRENT: AtomicU8 = AtomicU8::new(0b1111_1111);
+static CURRENT: AtomicU16 = AtomicU16::new(0b1_1111_1111);
 
 /// The kernels in use.
 pub fn current() -> Kernels {
@@ -98,10 +113,10 @@ mod tests {
 
     #[test]
     fn every_switch_round_trips_through_the_stored_value() {
-        for b in 0..=255u8 {
+        for b in 0..=0b1_1111_1111u16 {
             assert_eq!(Kernels::from_bits(b).bits(), b);
         }
-        assert_eq!(Kernels::ALL.bits(), 0b1111_1111);
+        assert_eq!(Kernels::ALL.bits(), 0b1_1111_1111);
         assert_eq!(current(), Kernels::ALL, "all kernels on by default");
     }
 }

@@ -1,7 +1,9 @@
 //! `Linear`: candle's linear layer whose forward takes the project's few-row kernel
-//! (`kernels::small_m`, or AMX) where it applies, candle's f32 gemm over widened copies for
-//! large bf16 products, and candle's own gemm elsewhere.
+//! (`kernels::small_m`, or AMX) where it applies, the register tiles for many rows
+//! (`kernels::large_m`, the prefill's), candle's f32 gemm over widened copies for large bf16
+//! products where the tiles are switched off, and candle's own gemm elsewhere.
 
+use crate::kernels::large_m;
 use crate::kernels::ops::{convert, gelu};
 use crate::kernels::small_m::{apply, kernel_applies, widens_for_gemm, MIN_WEIGHT_ELEMS};
 use candle_core::{DType, Module, Result, Tensor};
@@ -27,6 +29,7 @@ impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match route(x, self.inner.weight())? {
             Route::Kernel => apply(x, self.inner.weight(), self.inner.bias(), false),
+            Route::Tiles => large_m::linear(x, self.inner.weight(), self.inner.bias(), false),
             Route::Widened => widened_linear(x, self.inner.weight(), self.inner.bias(), false),
             Route::Candle => self.inner.forward(x),
         }
@@ -38,6 +41,8 @@ impl Module for Linear {
 enum Route {
     /// The small-M kernel (or AMX): `kernel_applies`.
     Kernel,
+    /// The register tiles for many rows: `large_m::applies`.
+    Tiles,
     /// Candle's f32 gemm over widened bf16 copies: `widens_for_gemm`.
     Widened,
     Candle,
@@ -46,6 +51,7 @@ enum Route {
 fn route(x: &Tensor, w: &Tensor) -> Result<Route> {
     Ok(match kernel_applies(x, w)? {
         true => Route::Kernel,
+        false if large_m::applies(x, w)? => Route::Tiles,
         false if widens_for_gemm(x, w) => Route::Widened,
         false => Route::Candle,
     })
@@ -89,6 +95,7 @@ impl Linear {
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
         match route(x, self.inner.weight())? {
             Route::Kernel => apply(x, self.inner.weight(), self.inner.bias(), true),
+            Route::Tiles => large_m::linear(x, self.inner.weight(), self.inner.bias(), true),
             Route::Widened => widened_linear(x, self.inner.weight(), self.inner.bias(), true),
             // The prefill's many rows: candle's gemm, then the threaded vector gelu (the small
             // presets keep candle's scalar gelu, so their shipped results keep their bits).

@@ -15,8 +15,9 @@
 
 use super::gemm::SharedOut;
 use super::geometry::Geometry;
-use super::tiles::{copy_channel, output_runs};
+use super::tiles::copy_channel;
 use crate::kernels::norm::ChannelAffine;
+use crate::kernels::tiles::output_runs;
 use rayon::prelude::*;
 
 /// Rows of a tile: output channels of a C tile and pixels of its columns.

@@ -95,7 +95,7 @@ pub(super) fn forward_on(g: &Geometry, isa: Option<VectorIsa>, Operands { x, w, 
     let (k_size, plane) = (g.k_size(), g.plane());
     if let Some(isa) = isa {
         let len = g.b * g.c_out * plane;
-        let w = tiles::PackedWeights::new(isa, w, g.c_out, k_size);
+        let w = crate::kernels::tiles::PackedWeights::new(isa, w, g.c_out, k_size);
         let mut out = Vec::with_capacity(len);
         let start = tiles::Start { bias: bias.map(|b| &b[..g.c_out]), residual: residual.map(|r| &r[..len]) };
         // SAFETY: the ISA is this CPU's (asserted); `out` has room for g's

@@ -21,12 +21,7 @@ impl View {
     }
 }
 
-/// A raw output pointer the band or image tasks share; each writes only its own part.
-#[derive(Clone, Copy)]
-pub(super) struct SharedOut(pub *mut f32);
-// SAFETY: every user writes disjoint parts of the output (see each call site).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
+pub(super) use crate::kernels::tiles::SharedOut;
 
 /// dst (m, n; row-major, `dst_rs` floats per row) = lhs (m, k) · rhs (k, n), added onto dst's
 /// contents when `accumulate`, on `threads` threads.
