@@ -121,9 +121,9 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             // then on candle alone.
             let on = Variant { kernels: Kernels::ALL, code_logits: true };
             let mut variants = Vec::new();
-            // The tiles take f32 prefills, and bf16 ones where AMX does not.
+            // The tiles take f32 prefills, and bf16 ones where AMX does not (on AVX-512).
             let amx_bf16 = dtype == DType::BF16 && uniworld_model::kernels::amx::available();
-            if !uniworld_model::kernels::simd::vector_isas().is_empty() && !amx_bf16 {
+            if uniworld_model::kernels::large_m::runs_here() && !amx_bf16 {
                 variants.push((
                     "large-m tiles off (the prefill's products on candle's gemm; bf16 on its f32 gemm over widened copies)",
                     Variant { kernels: Kernels { large_m: false, ..Kernels::ALL }, ..on },

@@ -5,13 +5,14 @@
 //! each output row's NR consecutive features are one tile row. Each task adds bias and gelu
 //! to its own outputs after its last k block, while they are in L2 (candle adds the bias and
 //! the gelu as two more passes over the output). bf16 weights are widened as they are packed
-//! and the sums kept in f32, rounded once at the end.
+//! and the sums kept in f32, rounded once at the end. Products run here on AVX-512 only (`isa`).
 //!
-//! Why: at the real-size prefill's shapes (1521 rows; 2048x2048, 8192x2048, 2048x8192)
-//! candle's gemm (the `gemm` crate) reached 210–310 GFLOP/s against a 360–450 FMA probe on
-//! an AMD EPYC Zen 5 (AVX-512, 2 threads), a tenth of its time in packing; the tiles ran the
-//! same products x1.06–1.29 faster (`cargo bench -p uniworld-model --bench linear`, six
-//! shapes-rounds alternated in one run). Results are the same sums in the same order at any
+//! Why: at the real-size prefill's shapes (1521 rows; 2048x2048, 2048->8192, 8192->2048)
+//! candle's gemm (the `gemm` crate) reached 190–300 GFLOP/s against a 370–450 FMA probe on
+//! an AMD EPYC Zen 5 (AVX-512, 2 threads), an eighth of its time packing (perf, prefill); the
+//! tiles ran the first two x1.12–1.29 faster and the third x0.96–1.09 in f32, and bf16 x1.05–1.41
+//! faster than the widened f32 gemm (`cargo bench -p uniworld-model --bench linear`, the two
+//! alternated per repetition, four runs). Results are the same sums in the same order at any
 //! thread count.
 
 use super::tiles::{
@@ -27,7 +28,7 @@ use rayon::prelude::*;
 /// `small_m`'s.
 pub const MIN_ROWS: usize = 128;
 
-/// Whether the tiles take `x · Wᵀ`: switched on, a vector ISA here, CPU, no gradient, f32 x f32
+/// Whether the tiles take `x · Wᵀ`: switched on, AVX-512 here (`isa`), CPU, no gradient, f32 x f32
 /// or bf16 x bf16 (the latter where AMX does not take it), contiguous, at least `MIN_ROWS`
 /// rows and a weight of at least `small_m::MIN_WEIGHT_ELEMS` (the small presets' linears stay
 /// on candle's gemm, so their shipped results keep their bits).
@@ -50,23 +51,22 @@ pub fn applies(x: &Tensor, w: &Tensor) -> Result<bool> {
         && w.dim(1)? == k)
 }
 
+/// Whether this CPU runs the tiles' products at all (switch aside).
+pub fn runs_here() -> bool {
+    isa().is_some()
+}
+
+/// The ISA the tiles take products on: AVX-512 only. They were measured against candle's
+/// gemm there; on an AVX2-only CPU (6 x 16 tiles) that comparison has not been run, so those
+/// products stay on candle's gemm (the tests still check the AVX2 tiles' sums).
 fn isa() -> Option<VectorIsa> {
-    crate::kernels::simd::vector_isas().first().copied()
+    crate::kernels::simd::vector_isas().first().copied().filter(|i| *i == VectorIsa::Avx512)
 }
 
 /// `gelu?(x · Wᵀ + b)` over `x` (…, K) flattened to rows, reshaped back to (…, N), in x's
 /// dtype. Needs `applies(x, w)`.
 pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, gelu: bool) -> Result<Tensor> {
-    let k = x.dim(candle_core::D::Minus1)?;
-    let mut out_dims = x.dims().to_vec();
-    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
-    let x2 = x.reshape((x.elem_count() / k.max(1), k))?;
-    let op = LargeM { gelu };
-    match bias {
-        Some(b) => x2.apply_op3_no_bwd(w, &b.contiguous()?, &op)?,
-        None => x2.apply_op2_no_bwd(w, &op)?,
-    }
-    .reshape(out_dims)
+    super::rows_through(x, w, bias, &LargeM { gelu })
 }
 
 struct LargeM {
@@ -94,7 +94,7 @@ impl LargeM {
     ) -> Result<(CpuStorage, Shape)> {
         let (m, k) = xl.shape().dims2()?;
         let (n, wk) = wl.shape().dims2()?;
-        let Some(isa) = isa().filter(|_| wk == k) else { candle_core::bail!("large-m matmul: needs AVX-512F or AVX2 and W (N, {k})") };
+        let Some(isa) = isa().filter(|_| wk == k) else { candle_core::bail!("large-m matmul: needs AVX-512F and W (N, {k})") };
         let Some((w0, w1)) = wl.contiguous_offsets() else { candle_core::bail!("large-m matmul: contiguous W expected") };
         let bias = bias.map(|(s, l)| widened(s, l, "bias")).transpose()?;
         if bias.as_ref().is_some_and(|b| b.len() != n) {
@@ -300,7 +300,7 @@ mod tests {
         let x = Tensor::from_vec(values(m * k, 11), (1, m, k), &dev).unwrap();
         let w = Tensor::from_vec(values(n * k, 12), (n, k), &dev).unwrap();
         let b = Tensor::from_vec(values(n, 13), n, &dev).unwrap();
-        let vector = !crate::kernels::simd::vector_isas().is_empty();
+        let vector = isa().is_some();
         assert_eq!(applies(&x, &w).unwrap(), vector);
         assert!(!applies(&x.narrow(1, 0, MIN_ROWS - 1).unwrap(), &w).unwrap(), "fewer rows than a task stay off the tiles");
         assert!(
@@ -329,7 +329,7 @@ mod tests {
 
     #[test]
     fn bf16_is_the_f32_product_of_the_widened_values_rounded_once() {
-        if crate::kernels::simd::vector_isas().is_empty() {
+        if isa().is_none() {
             return;
         }
         let dev = candle_core::Device::Cpu;

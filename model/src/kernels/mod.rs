@@ -52,6 +52,25 @@ macro_rules! optional_third_operand {
     };
 }
 
+/// A linear custom op (`x` rows · Wᵀ, with or without a bias as its third operand) over `x`
+/// (…, K) flattened to rows, reshaped back to (…, N).
+fn rows_through<Op: candle_core::CustomOp2 + candle_core::CustomOp3>(
+    x: &candle_core::Tensor,
+    w: &candle_core::Tensor,
+    bias: Option<&candle_core::Tensor>,
+    op: &Op,
+) -> candle_core::Result<candle_core::Tensor> {
+    let k = x.dim(candle_core::D::Minus1)?;
+    let mut out_dims = x.dims().to_vec();
+    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
+    let x2 = x.reshape((x.elem_count() / k.max(1), k))?;
+    match bias {
+        Some(b) => x2.apply_op3_no_bwd(w, &b.contiguous()?, op)?,
+        None => x2.apply_op2_no_bwd(w, op)?,
+    }
+    .reshape(out_dims)
+}
+
 /// The f32 contents of a contiguous operand of `kernel`'s custom op (`what` names the operand
 /// in the error).
 fn contiguous_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, kernel: &str, what: &str) -> candle_core::Result<&'a [f32]> {

@@ -101,16 +101,7 @@ pub fn force_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 /// The kernel over `x` (…, K) flattened to rows, reshaped back to (…, N), with the bias and
 /// gelu applied to each output before it is written.
 pub fn apply(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, gelu: bool) -> Result<Tensor> {
-    let k = x.dim(candle_core::D::Minus1)?;
-    let mut out_dims = x.dims().to_vec();
-    *out_dims.last_mut().expect("rank >= 1") = w.dim(0)?;
-    let x2 = x.reshape((x.elem_count() / k.max(1), k))?;
-    let op = SmallM { gelu };
-    match bias {
-        Some(b) => x2.apply_op3_no_bwd(w, &b.contiguous()?, &op)?,
-        None => x2.apply_op2_no_bwd(w, &op)?,
-    }
-    .reshape(out_dims)
+    super::rows_through(x, w, bias, &SmallM { gelu })
 }
 
 pub use crate::kernels::epilogue::Epilogue;
