@@ -96,6 +96,9 @@ impl LargeM {
         let (n, wk) = wl.shape().dims2()?;
         let Some(isa) = isa().filter(|_| wk == k) else { candle_core::bail!("large-m matmul: needs AVX-512F and W (N, {k})") };
         let Some((w0, w1)) = wl.contiguous_offsets() else { candle_core::bail!("large-m matmul: contiguous W expected") };
+        if k == 0 {
+            candle_core::bail!("large-m matmul: x and W have no columns (K = 0)");
+        }
         let bias = bias.map(|(s, l)| widened(s, l, "bias")).transpose()?;
         if bias.as_ref().is_some_and(|b| b.len() != n) {
             candle_core::bail!("large-m matmul: the bias must be {n} values");
@@ -142,6 +145,10 @@ fn tiles_linear<W: Widen>(
     gelu: bool,
     (m, k, n): (usize, usize, usize),
 ) -> Vec<f32> {
+    assert!(k > 0, "large-m tiles: K = 0");
+    if m == 0 || n == 0 {
+        return Vec::new();
+    }
     let a = PackedWeights::new(isa, x, m, k);
     let (nr, mc) = (strip_width(isa), CHANNEL_BLOCKS * tile_rows(isa));
     let (strips, groups) = (n.div_ceil(nr), m.div_ceil(mc));
@@ -261,6 +268,20 @@ mod tests {
                     assert!(worst <= 1e-5 * scale, "{isa:?} {m}x{k}x{n} gelu {gelu}: off by {worst}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn empty_products_are_empty_and_no_columns_is_an_error() {
+        let dev = candle_core::Device::Cpu;
+        for &isa in crate::kernels::simd::vector_isas() {
+            assert!(tiles_linear(isa, &[], &values(5 * 4, 1), None, true, (0, 4, 5)).is_empty());
+            assert!(tiles_linear::<f32>(isa, &values(3 * 4, 1), &[], None, true, (3, 4, 0)).is_empty());
+        }
+        if isa().is_some() {
+            let err =
+                linear(&Tensor::zeros((3, 0), DType::F32, &dev).unwrap(), &Tensor::zeros((5, 0), DType::F32, &dev).unwrap(), None, false);
+            assert!(err.unwrap_err().to_string().contains("K = 0"));
         }
     }
 
