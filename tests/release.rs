@@ -146,9 +146,10 @@ fn bench_pipeline_times_every_phase_of_a_rollout_with_peak_rss() {
         assert!(phases.iter().all(|p| floor(p).0 > 0.0), "{text}");
         assert!((floor("total").0 - sum).abs() <= 0.01 * phases.len() as f64, "{text}");
         assert!(floor("tokenise history").1 >= 1.0 && floor("decode frames").1 >= 1.0, "{text}");
-        // The peak probed at the start, before tokenising, depth and prefill, and before each step.
+        // The peak probed at the start, before tokenising, then after each part (tokenising,
+        // depth, prefill, each step and each step's decode), each probe also the next part's.
         let probes: usize = text.split(" probes,").next().unwrap().rsplit('(').next().unwrap().parse().unwrap();
-        assert_eq!(probes, 1 + 3 + 8, "{text}");
+        assert_eq!(probes, 1 + 1 + 3 + 2 * 8, "{text}");
     }
 }
 

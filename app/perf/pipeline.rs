@@ -32,15 +32,18 @@ fn tokenizer_for(cfg: &Config) -> TokenizerChoice {
 /// The least time each phase can take on this box: conv FLOPs (counted by the kernels as they
 /// ran) and the backbone's FLOPs at the FMA peak, every pass at least the read of the weights
 /// it streams and of its KV cache. A lower bound: the tokenizer's attention and elementwise
-/// work, and the steps' growing cache, are left out. The peak is probed again before each
-/// phase and each step (`reprobe`, ~50 ms, not timed): a shared box's peak drifts by a third
-/// and more within a minute, and each part is held to what the box gave just then.
+/// work, and the steps' growing cache, are left out. The peak is probed again between parts
+/// (~50 ms, not timed) and each part is held to the higher of the probes just before and just
+/// after it (`reprobe`, `close`): a shared box's peak drifts by a third and more within a
+/// minute, and each part is held to what the box gave just then.
 struct Floor {
     peak_gflops: f64,
     bandwidth_gbs: f64,
     weights: WeightCount,
     threads: usize,
     probes: Vec<f64>,
+    /// The probe taken when the last part closed, for the next part.
+    pending: Option<f64>,
 }
 
 impl Floor {
@@ -50,15 +53,35 @@ impl Floor {
             return Ok(None);
         };
         let bandwidth_gbs = read_bandwidth_gbs(threads);
-        Ok(Some(Floor { peak_gflops, bandwidth_gbs, weights: WeightCount::of(cfg)?, threads, probes: vec![peak_gflops] }))
+        Ok(Some(Floor { peak_gflops, bandwidth_gbs, weights: WeightCount::of(cfg)?, threads, probes: vec![peak_gflops], pending: None }))
     }
 
-    /// Probes the FMA peak again for what runs next.
+    /// The FMA peak for what runs next: the probe taken when the last part closed, else a
+    /// fresh one.
     fn reprobe(floor: &mut Option<Self>) {
         if let Some(f) = floor.as_mut() {
+            match f.pending.take() {
+                Some(p) => f.peak_gflops = p,
+                None => {
+                    if let Some(p) = uniworld_model::kernels::simd::fma_peak_gflops(f.threads) {
+                        f.peak_gflops = p;
+                        f.probes.push(p);
+                    }
+                }
+            }
+        }
+    }
+
+    /// After a part ran: probes again and holds the part to the higher of the probes before and
+    /// after it (a probe at a slow moment just before a part made its floor read above the
+    /// part's time, x0.84, on an AMD EPYC whose peak swings x2 within minutes); the probe is
+    /// also the next part's.
+    fn close(floor: &mut Option<Self>) {
+        if let Some(f) = floor.as_mut() {
             if let Some(p) = uniworld_model::kernels::simd::fma_peak_gflops(f.threads) {
-                f.peak_gflops = p;
+                f.peak_gflops = f.peak_gflops.max(p);
                 f.probes.push(p);
+                f.pending = Some(p);
             }
         }
     }
@@ -115,6 +138,7 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let (t, flops) = (Instant::now(), conv::flops_so_far());
     let prepared = prepare(&scene, &model.config, &mut codec, depth)?;
     let seconds = t.elapsed().as_secs_f64();
+    Floor::close(&mut floor);
     phases.push(Phase { name: "tokenise history", seconds, floor: conv_floor(&floor, conv::flops_so_far() - flops) });
     // Depth and prefill: the runner's start does both; time depth alone on the side first.
     let mut depth_s = 0.0;
@@ -126,6 +150,7 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         let tokens = model.context_depth_tokens(maps)?;
         let _ = model.fuse_context_depth(&embeds, &prepared.sequence, &tokens)?;
         depth_s = t.elapsed().as_secs_f64();
+        Floor::close(&mut floor);
         // The floor: the depth MagVIT's convs and the fusion's matmuls.
         let (_, frames, per_frame, _) = tokens.dims4()?;
         let fusion = match &model.config.depth {
@@ -139,6 +164,7 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     let t = Instant::now();
     let mut runner = Runner::start(&model, &prepared, depth, RolloutOptions::default())?;
     let prefill = t.elapsed().as_secs_f64();
+    Floor::close(&mut floor);
     // The runner's start fused depth again: count it once, under depth.
     let prefix = prepared.sequence.prefix_len();
     phases.push(Phase {
@@ -146,7 +172,7 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         seconds: (prefill - depth_s).max(0.0),
         floor: floor.as_ref().map(|f| f.prefill(&model.config, prefix)),
     });
-    // Per step: its pass floor and its frame's decode floor, each at the probe before the step.
+    // Per step: its pass floor and its frame's decode floor, each at the higher probe around it.
     let (mut steps, mut decode) = (0.0, 0.0);
     let (mut steps_floor, mut decode_floor) = (Some(0.0), Some(0.0));
     let mut n = 0;
@@ -155,10 +181,13 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
         let t = Instant::now();
         let step = runner.step()?;
         steps += t.elapsed().as_secs_f64();
+        Floor::close(&mut floor);
         let step_floor = floor.as_ref().map(|f| f.step(&model.config, prefix, n, runner.is_done()));
+        Floor::reprobe(&mut floor);
         let (t, flops) = (Instant::now(), conv::flops_so_far());
         codec.decode(&scene, step.out.frame_tenths, &step.codes, &model.config)?;
         decode += t.elapsed().as_secs_f64();
+        Floor::close(&mut floor);
         steps_floor = steps_floor.zip(step_floor).map(|(a, b)| a + b);
         decode_floor = decode_floor.zip(conv_floor(&floor, conv::flops_so_far() - flops)).map(|(a, b)| a + b);
         n += 1;
@@ -178,7 +207,7 @@ pub fn run(cfg: &Config, dtype: DType) -> Result<String> {
     if let Some(f) = &floor {
         let (lo, hi) = f.probe_range();
         out.push_str(&format!(
-            "  floor: conv and backbone FLOPs at the f32 FMA peak probed before each phase and step ({} probes, {lo:.1} to {hi:.1} GFLOP/s), weight and KV reads at {:.1} GB/s (measured now); a lower bound{}\n",
+            "  floor: conv and backbone FLOPs at the higher of the f32 FMA peaks probed before and after each phase, step and decode ({} probes, {lo:.1} to {hi:.1} GFLOP/s), weight and KV reads at {:.1} GB/s (measured now); a lower bound{}\n",
             f.probes.len(),
             f.bandwidth_gbs,
             if conv::bf16_runs() { " for f32 convs (the bf16 ones on AMX are not bound by it)" } else { "" }
