@@ -252,8 +252,8 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
         if amx::available() { "available" } else { "not available" }
     );
     out.push_str(&format!(
-        "{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n",
-        "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "f32-gemm", "best/cnd"
+        "{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n",
+        "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "f32-gemm", "large-m", "best/cnd"
     ));
     let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
         f()?;
@@ -292,20 +292,24 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 // bf16 beyond the kernel's rows: candle's f32 gemm over widened copies.
                 let widened = linear::widens(&x, &w)?;
                 let wide = if widened { Some(best(&|| Ok(linear::widened_linear(&x, &w, None, false)?))?) } else { None };
+                // The prefill's rows: the register tiles (`large_m`).
+                let large = uniworld_model::kernels::large_m::applies(&x, &w)?;
+                let lm = if large { Some(best(&|| Ok(uniworld_model::kernels::large_m::linear(&x, &w, None, false)?))?) } else { None };
                 let used = match linear::takes(&x, &w)? {
                     true if tiles.is_some() => "amx",
                     true => "small-m",
+                    false if large => "large-m tiles",
                     false if widened => "f32-gemm (widened)",
                     false => "candle",
                 };
                 let rate = |t: Option<f64>| t.map(|t| format!("{:.1}", flops / t / 1e9)).unwrap_or_else(|| "-".into());
-                let fastest = [avx, tiles, wide].into_iter().flatten().fold(gemm, f64::min);
+                let fastest = [avx, tiles, wide, lm].into_iter().flatten().fold(gemm, f64::min);
                 let used = if used == "small-m" && broadcasts { "small-m broadcast" } else { used };
                 if m == frame_rows {
                     at_frame.push(((k, n), fastest, dot));
                 }
                 out.push_str(&format!(
-                    "{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>8} {:>9}  {used}\n",
+                    "{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  {used}\n",
                     format!("{dtype:?}").to_lowercase(),
                     format!("{k}x{n}"),
                     flops / gemm / 1e9,
@@ -313,6 +317,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                     rate(dot),
                     rate(tiles),
                     rate(wide),
+                    rate(lm),
                     format!("x{:.2}", gemm / fastest)
                 ));
             }

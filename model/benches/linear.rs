@@ -20,10 +20,11 @@ fn main() -> candle_core::Result<()> {
         let x = Tensor::randn(0f32, 1.0, (m, k), &dev)?.to_dtype(dtype)?;
         let w = Tensor::randn(0f32, 0.02, (n, k), &dev)?.to_dtype(dtype)?;
         let b = Tensor::randn(0f32, 0.1, n, &dev)?.to_dtype(dtype)?;
-        if !large_m::applies(&x, &w)? {
-            println!("{m}x{k}x{n}: the tiles do not take this product here (see large_m::applies)");
+        if !large_m::runs_here() {
+            println!("{m}x{k}x{n}: the tiles run on AVX-512 only; nothing to time");
             continue;
         }
+        let takes = if large_m::applies(&x, &w)? { "Linear takes the tiles" } else { "Linear stays off the tiles" };
         let lin = candle_nn::Linear::new(w.clone(), Some(b.clone()));
         let without_tiles = || match dtype {
             DType::BF16 => uniworld_model::nn::linear::widened_linear(&x, &w, Some(&b), false),
@@ -45,7 +46,7 @@ fn main() -> candle_core::Result<()> {
         }
         let rate = |s: f64| flops / s / 1e9;
         println!(
-            "{m}x{k}x{n}: without tiles {:6.1} GFLOP/s, tiles {:6.1} GFLOP/s (x{:.2} faster, x{:.2} of the floor), peak probed {peak:.0}, max |diff| {diff:.1e}",
+            "{m}x{k}x{n}: without tiles {:6.1} GFLOP/s, tiles {:6.1} GFLOP/s (x{:.2} faster, x{:.2} of the floor), peak probed {peak:.0}, max |diff| {diff:.1e}; {takes}",
             rate(best[0]),
             rate(best[1]),
             best[0] / best[1],

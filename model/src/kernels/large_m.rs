@@ -8,12 +8,12 @@
 //! and the sums kept in f32, rounded once at the end. Products run here on AVX-512 only (`isa`).
 //!
 //! Why: at the real-size prefill's shapes (1521 rows; 2048x2048, 2048->8192, 8192->2048)
-//! candle's gemm (the `gemm` crate) reached 190–300 GFLOP/s against a 370–450 FMA probe on
+//! candle's gemm (the `gemm` crate) reached 190–330 GFLOP/s against a 370–450 FMA probe on
 //! an AMD EPYC Zen 5 (AVX-512, 2 threads), an eighth of its time packing (perf, prefill); the
-//! tiles ran the first two x1.12–1.29 faster and the third x0.96–1.09 in f32, and bf16 x1.05–1.41
-//! faster than the widened f32 gemm (`cargo bench -p uniworld-model --bench linear`, the two
-//! alternated per repetition, four runs). Results are the same sums in the same order at any
-//! thread count.
+//! tiles ran the first two x1.08–1.29 faster in f32 but fc2's 8192 columns at a median x0.95
+//! (so those stay on candle's gemm: `MAX_K_F32`), and bf16 x1.05–1.41 faster than the widened
+//! f32 gemm (`cargo bench -p uniworld-model --bench linear`, the two alternated per repetition).
+//! Results are the same sums in the same order at any thread count.
 
 use super::tiles::{
     multiply, strip_width, tile_rows, KeptBuffer, PackedWeights, SharedOut, Strip, CHANNEL_BLOCKS, KC, LINE, STRIPS_PER_TASK,
@@ -28,9 +28,15 @@ use rayon::prelude::*;
 /// `small_m`'s.
 pub const MIN_ROWS: usize = 128;
 
+/// Columns of `x` beyond which f32 products stay on candle's gemm: at fc2's 8192 the tiles
+/// ran x0.90–1.11 of its speed, median x0.95 (twelve runs of the linear bench on the AMD EPYC
+/// Zen 5 box; at 2048, x1.08–1.29). bf16 products take the tiles at any K (fc2's ran x1.05
+/// faster than the widened f32 gemm, which copies W per call).
+pub const MAX_K_F32: usize = 4096;
+
 /// Whether the tiles take `x · Wᵀ`: switched on, AVX-512 here (`isa`), CPU, no gradient, f32 x f32
 /// or bf16 x bf16 (the latter where AMX does not take it), contiguous, at least `MIN_ROWS`
-/// rows and a weight of at least `small_m::MIN_WEIGHT_ELEMS` (the small presets' linears stay
+/// rows, f32 at most `MAX_K_F32` columns, and a weight of at least `small_m::MIN_WEIGHT_ELEMS` (the small presets' linears stay
 /// on candle's gemm, so their shipped results keep their bits).
 pub fn applies(x: &Tensor, w: &Tensor) -> Result<bool> {
     let k = x.dim(candle_core::D::Minus1)?;
@@ -41,6 +47,7 @@ pub fn applies(x: &Tensor, w: &Tensor) -> Result<bool> {
         && dtypes
         && !(x.dtype() == DType::BF16 && crate::kernels::amx::available())
         && rows >= MIN_ROWS
+        && (x.dtype() == DType::BF16 || k <= MAX_K_F32)
         && w.elem_count() >= crate::kernels::small_m::MIN_WEIGHT_ELEMS
         && x.device().is_cpu()
         && !x.track_op()
@@ -332,6 +339,11 @@ mod tests {
             .unwrap(),
             "a small weight stays on candle's gemm"
         );
+        let wide_k = MAX_K_F32 + 16;
+        let (xk, wk) = (Tensor::zeros((m, wide_k), DType::F32, &dev).unwrap(), Tensor::zeros((64, wide_k), DType::F32, &dev).unwrap());
+        assert!(!applies(&xk, &wk).unwrap(), "f32 beyond MAX_K_F32 columns stays on candle's gemm");
+        let bf = |t: &Tensor| t.to_dtype(DType::BF16).unwrap();
+        assert_eq!(applies(&bf(&xk), &bf(&wk)).unwrap(), vector && !crate::kernels::amx::available(), "bf16 takes the tiles at any K");
         let tracked = candle_core::Var::from_tensor(&x).unwrap();
         assert!(!applies(tracked.as_tensor(), &w).unwrap(), "no gradients through the tiles");
         if !vector {
