@@ -11,8 +11,9 @@
 //! broadcast form instead: `x` packed transposed, each weight broadcast against 16 of its rows
 //! (`vector::broadcast_rows`).
 //! Where the CPU has AMX, bf16 products go to the tile unit instead (`crate::kernels::amx`), at any row
-//! count; elsewhere bf16 products beyond the kernel's rows (the prefill's) run on candle's f32
-//! gemm over widened copies (`widened_linear`), which beat its bf16 gemm.
+//! count; elsewhere bf16 products beyond the kernel's rows (the prefill's) run on the register
+//! tiles on AVX-512 (`crate::kernels::large_m`), else on candle's f32 gemm over widened copies
+//! (`widened_linear`), which beat its bf16 gemm.
 
 use candle_core::{backend::BackendStorage, CpuStorage, DType, Layout, Result, Shape, Tensor};
 use half::bf16;
