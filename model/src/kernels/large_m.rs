@@ -48,14 +48,7 @@ pub fn applies(x: &Tensor, w: &Tensor) -> Result<bool> {
         && !(x.dtype() == DType::BF16 && crate::kernels::amx::available())
         && rows >= MIN_ROWS
         && (x.dtype() == DType::BF16 || k <= MAX_K_F32)
-        && w.elem_count() >= crate::kernels::small_m::MIN_WEIGHT_ELEMS
-        && x.device().is_cpu()
-        && !x.track_op()
-        && !w.track_op()
-        && x.is_contiguous()
-        && w.is_contiguous()
-        && w.rank() == 2
-        && w.dim(1)? == k)
+        && super::linear_operands_fit(x, w, k)?)
 }
 
 /// Whether this CPU runs the tiles' products at all (switch aside).

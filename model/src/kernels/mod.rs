@@ -52,6 +52,20 @@ macro_rules! optional_third_operand {
     };
 }
 
+/// Whether `x` (…, K) and `w` (N, K) are operands a linear kernel here reads as they lie: on
+/// the CPU, no gradient tracked, both contiguous, `w` a matrix of K columns and of at least
+/// `small_m::MIN_WEIGHT_ELEMS` values (smaller ones stay on candle's gemm: see there).
+fn linear_operands_fit(x: &candle_core::Tensor, w: &candle_core::Tensor, k: usize) -> candle_core::Result<bool> {
+    Ok(w.elem_count() >= small_m::MIN_WEIGHT_ELEMS
+        && x.device().is_cpu()
+        && !x.track_op()
+        && !w.track_op()
+        && x.is_contiguous()
+        && w.is_contiguous()
+        && w.rank() == 2
+        && w.dim(1)? == k)
+}
+
 /// A linear custom op (`x` rows · Wᵀ, with or without a bias as its third operand) over `x`
 /// (…, K) flattened to rows, reshaped back to (…, N).
 fn rows_through<Op: candle_core::CustomOp2 + candle_core::CustomOp3>(

@@ -80,14 +80,7 @@ pub fn kernel_applies(x: &Tensor, w: &Tensor) -> Result<bool> {
         && kernel_is_fast()
         && rows > 0
         && rows <= max_rows
-        && w.elem_count() >= MIN_WEIGHT_ELEMS
-        && x.device().is_cpu()
-        && !x.track_op()
-        && !w.track_op()
-        && x.is_contiguous()
-        && w.is_contiguous()
-        && w.rank() == 2
-        && w.dim(1)? == k)
+        && super::linear_operands_fit(x, w, k)?)
 }
 
 /// The kernel whatever the row count (for benchmarking where the thresholds lie); errors where
