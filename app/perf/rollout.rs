@@ -40,6 +40,9 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
     );
     for &dtype in dtypes {
         reset_peak_rss();
+        // The variants with the tiles or packed weights off read the plain W, kept beside the
+        // packed one for them (twice the backbone's weights in memory).
+        uniworld_model::nn::linear::keep_plain_weights(kernel_ab);
         let t0 = Instant::now();
         let (model, _) = load::load(cfg, None, 0, dtype)?;
         let build = t0.elapsed().as_secs_f64();
@@ -123,6 +126,12 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
             let mut variants = Vec::new();
             // The tiles take f32 prefills, and bf16 ones where AMX does not (on AVX-512).
             let amx_bf16 = dtype == DType::BF16 && uniworld_model::kernels::amx::available();
+            if uniworld_model::kernels::large_m::runs_here() && dtype == DType::F32 {
+                variants.push((
+                    "weights packed at load off (the plain W: the small-m kernel for a step's rows, the tiles packing W per call for the prefill's)",
+                    Variant { kernels: Kernels { packed: false, ..Kernels::ALL }, ..on },
+                ));
+            }
             if uniworld_model::kernels::large_m::runs_here() && !amx_bf16 {
                 variants.push((
                     "large-m tiles off (the prefill's products on candle's gemm; bf16 on its f32 gemm over widened copies)",
@@ -158,7 +167,7 @@ pub fn run(cfg: &Config, steps: usize, no_cache_steps: usize, dtypes: &[DType], 
                 Variant { kernels: Kernels { vector_gelu: false, ..Kernels::ALL }, ..on },
             ));
             variants.push((
-                "candle only (small-m kernel, large-m tiles, AMX, widened gemm, fused attention and vector gelu off, full lm_head)",
+                "candle only (small-m kernel, large-m tiles and packed weights, AMX, widened gemm, fused attention and vector gelu off, full lm_head)",
                 Variant { kernels: Kernels::NONE, code_logits: false },
             ));
             let mut measured = Vec::new();
@@ -252,8 +261,8 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
         if amx::available() { "available" } else { "not available" }
     );
     out.push_str(&format!(
-        "{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n",
-        "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "f32-gemm", "large-m", "best/cnd"
+        "{:<6} {:>5} {:>12} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  model uses\n",
+        "dtype", "rows", "in x out", "candle", "small-m", "dot", "amx", "f32-gemm", "large-m", "packed", "best/cnd"
     ));
     let best = |f: &dyn Fn() -> Result<Tensor>| -> Result<f64> {
         f()?;
@@ -272,6 +281,9 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
         let mut at_frame: Vec<((usize, usize), f64, Option<f64>)> = Vec::new();
         for (k, n) in layer_shapes(cfg) {
             let w = Tensor::randn(0f32, 0.02, (n, k), &Device::Cpu)?.to_dtype(dtype)?;
+            // W packed at load, as the backbone's layers hold it where they pack (every row
+            // count then takes it).
+            let packed = uniworld_model::kernels::large_m::PackedLinear::pack(&w, None)?;
             for m in [1usize, 3, 8, 16, 30, 32, prefill_rows] {
                 let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?.to_dtype(dtype)?;
                 let flops = 2.0 * (m * k * n) as f64;
@@ -295,7 +307,9 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                 // The prefill's rows: the register tiles (`large_m`).
                 let large = uniworld_model::kernels::large_m::applies(&x, &w)?;
                 let lm = if large { Some(best(&|| Ok(uniworld_model::kernels::large_m::linear(&x, &w, None, false)?))?) } else { None };
+                let at_load = packed.as_ref().map(|p| best(&|| Ok(p.forward(&x, false)?))).transpose()?;
                 let used = match linear::takes(&x, &w)? {
+                    _ if at_load.is_some() => "tiles, W packed at load",
                     true if tiles.is_some() => "amx",
                     true => "small-m",
                     false if large => "large-m tiles",
@@ -303,13 +317,13 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                     false => "candle",
                 };
                 let rate = |t: Option<f64>| t.map(|t| format!("{:.1}", flops / t / 1e9)).unwrap_or_else(|| "-".into());
-                let fastest = [avx, tiles, wide, lm].into_iter().flatten().fold(gemm, f64::min);
+                let fastest = [avx, tiles, wide, lm, at_load].into_iter().flatten().fold(gemm, f64::min);
                 let used = if used == "small-m" && broadcasts { "small-m broadcast" } else { used };
                 if m == frame_rows {
                     at_frame.push(((k, n), fastest, dot));
                 }
                 out.push_str(&format!(
-                    "{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  {used}\n",
+                    "{:<6} {m:>5} {:>12} {:>8.1} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}  {used}\n",
                     format!("{dtype:?}").to_lowercase(),
                     format!("{k}x{n}"),
                     flops / gemm / 1e9,
@@ -318,6 +332,7 @@ pub fn matmul_kernels(cfg: &Config, dtypes: &[DType], reps: usize) -> Result<Str
                     rate(tiles),
                     rate(wide),
                     rate(lm),
+                    rate(at_load),
                     format!("x{:.2}", gemm / fastest)
                 ));
             }
@@ -390,7 +405,8 @@ fn layer_shapes(cfg: &Config) -> [(usize, usize); 3] {
 
 /// The best of the model's matmul paths at (m, k) · (k, n) in `dtype`, in GFLOP/s, best of 3
 /// each: candle's gemm, the small-M / AMX kernel where it takes the shape (for bf16 on an AMX
-/// CPU it does at any row count), the register tiles where they take it (the prefill's rows),
+/// CPU it does at any row count), the register tiles where they take it (the prefill's rows;
+/// at any row count over W packed at load, as the backbone holds it where it packs),
 /// and the widened f32 gemm where bf16 takes it.
 fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
     use uniworld_model::kernels::small_m;
@@ -400,6 +416,8 @@ fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
     let wt = w.t()?.contiguous()?;
     let (kernel, widened) = (linear::takes(&a, &w)?, linear::widens(&a, &w)?);
     let tiles = uniworld_model::kernels::large_m::applies(&a, &w)?;
+    // What a backbone layer holds where it packs its W at load (any row count takes it).
+    let packed = uniworld_model::kernels::large_m::PackedLinear::pack(&w, None)?;
     let mut best = 0f64;
     let mut time = |f: &dyn Fn() -> Result<candle_core::Tensor>| -> Result<()> {
         let t = Instant::now();
@@ -417,6 +435,9 @@ fn matmul_gflops(m: usize, k: usize, n: usize, dtype: DType) -> Result<f64> {
         }
         if tiles {
             time(&|| Ok(uniworld_model::kernels::large_m::linear(&a, &w, None, false)?))?;
+        }
+        if let Some(p) = &packed {
+            time(&|| Ok(p.forward(&a, false)?))?;
         }
     }
     Ok(best)

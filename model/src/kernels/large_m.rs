@@ -16,7 +16,7 @@
 //! Results are the same sums in the same order at any thread count.
 
 use super::tiles::{
-    multiply, strip_width, tile_rows, KeptBuffer, PackedWeights, SharedOut, Strip, CHANNEL_BLOCKS, KC, LINE, STRIPS_PER_TASK,
+    multiply, strip_width, tile_rows, KeptBuffer, Line, PackedWeights, SharedOut, Strip, CHANNEL_BLOCKS, KC, LINE, STRIPS_PER_TASK,
 };
 use crate::kernels::simd::VectorIsa;
 use candle_core::{backend::BackendStorage, CpuStorage, DType, Layout, Result, Shape, Tensor};
@@ -71,6 +71,135 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, gelu: bool) -> Resu
 
 struct LargeM {
     gelu: bool,
+}
+
+/// A linear layer's W (N, K) packed once, at load, into the tiles' strips (`pack_strips`),
+/// with its bias: every product of the layer, the step loop's few rows included, then takes
+/// the tiles without a per-call copy of W (at a frame pass's 30 rows that copy cost twice the
+/// product itself). Holds the only copy of W where the layer keeps no plain one: `unpacked`
+/// gives it back.
+pub struct PackedLinear {
+    panels: Vec<Line>,
+    bias: Option<Vec<f32>>,
+    n: usize,
+    k: usize,
+    isa: VectorIsa,
+}
+
+impl std::fmt::Debug for PackedLinear {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedLinear({} -> {}, {:?})", self.k, self.n, self.isa)
+    }
+}
+
+/// Whether `w` is packed at load (`PackedLinear::pack`): the tiles and packing switched on, the tiles running here
+/// (`isa`), an f32 matrix on the CPU, no gradient tracked (so no trained `Var`), contiguous, and
+/// at least `small_m::MIN_WEIGHT_ELEMS` values (the small presets keep candle's paths and bits).
+pub fn packs(w: &Tensor) -> bool {
+    let on = crate::kernels::switch::current();
+    on.large_m
+        && on.packed
+        && isa().is_some()
+        && w.dtype() == DType::F32
+        && w.device().is_cpu()
+        && !w.track_op()
+        && w.is_contiguous()
+        && w.rank() == 2
+        && w.elem_count() >= crate::kernels::small_m::MIN_WEIGHT_ELEMS
+}
+
+impl PackedLinear {
+    /// W (N, K) and its bias (N) packed, where `packs(w)`; else `None`.
+    pub fn pack(w: &Tensor, bias: Option<&Tensor>) -> Result<Option<Self>> {
+        let Some(isa) = isa().filter(|_| packs(w)) else { return Ok(None) };
+        let (n, k) = w.dims2()?;
+        if k == 0 {
+            candle_core::bail!("large-m packing: W has no columns (K = 0)");
+        }
+        let bias = match bias {
+            Some(b) if b.dims1()? != n => candle_core::bail!("large-m packing: the bias must be {n} values, got {:?}", b.dims()),
+            Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            None => None,
+        };
+        let (storage, layout) = w.storage_and_layout();
+        let candle_core::Storage::Cpu(CpuStorage::F32(v)) = &*storage else { candle_core::bail!("large-m packing: f32 CPU W expected") };
+        let Some((w0, w1)) = layout.contiguous_offsets() else { candle_core::bail!("large-m packing: contiguous W expected") };
+        Ok(Some(Self::from_rows(isa, &v[w0..w1], bias, (n, k))))
+    }
+
+    /// W's `n` rows of `k` packed for `isa`'s tiles.
+    fn from_rows(isa: VectorIsa, w: &[f32], bias: Option<Vec<f32>>, (n, k): (usize, usize)) -> Self {
+        assert!(w.len() == n * k && bias.as_ref().is_none_or(|b| b.len() == n), "large-m packing: W or bias of the wrong size");
+        let nr = strip_width(isa);
+        let len = n.div_ceil(nr) * k * nr;
+        let mut panels = vec![Line([0.0; LINE]); len.div_ceil(LINE)];
+        // SAFETY: `panels` holds len.div_ceil(LINE)·LINE ≥ len floats.
+        let dest = unsafe { std::slice::from_raw_parts_mut(panels.as_mut_ptr() as *mut f32, len) };
+        pack_strips(w, n, k, nr, dest);
+        Self { panels, bias, n, k, isa }
+    }
+
+    /// (N, K).
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    fn panels(&self) -> &[f32] {
+        let len = self.n.div_ceil(strip_width(self.isa)) * self.k * strip_width(self.isa);
+        // SAFETY: `pack` sized `panels` to at least `len` floats.
+        unsafe { std::slice::from_raw_parts(self.panels.as_ptr() as *const f32, len) }
+    }
+
+    /// W (N, K) and the bias back, as `pack` took them, for the paths that take the plain form.
+    pub fn unpacked(&self) -> Result<(Tensor, Option<Tensor>)> {
+        let (n, k, nr) = (self.n, self.k, strip_width(self.isa));
+        let panels = self.panels();
+        let mut w = vec![0f32; n * k];
+        w.par_chunks_mut(k * nr).enumerate().for_each(|(s, rows)| {
+            for (j, row) in rows.chunks_mut(k).enumerate() {
+                row.iter_mut().zip(panels[s * k * nr + j..].iter().step_by(nr)).for_each(|(d, v)| *d = *v);
+            }
+        });
+        let dev = candle_core::Device::Cpu;
+        Ok((Tensor::from_vec(w, (n, k), &dev)?, self.bias.as_ref().map(|b| Tensor::from_vec(b.clone(), n, &dev)).transpose()?))
+    }
+
+    /// gelu?(x · Wᵀ + b) over f32 `x` (…, K) on the CPU, reshaped back to (…, N).
+    pub fn forward(&self, x: &Tensor, gelu: bool) -> Result<Tensor> {
+        let k = x.dim(candle_core::D::Minus1)?;
+        if k != self.k || x.dtype() != DType::F32 || !x.device().is_cpu() {
+            candle_core::bail!(
+                "large-m packed linear: f32 CPU x of {} columns expected, got {:?} {:?} {:?}",
+                self.k,
+                x.dtype(),
+                x.dims(),
+                x.device()
+            );
+        }
+        let mut out_dims = x.dims().to_vec();
+        *out_dims.last_mut().expect("rank >= 1") = self.n;
+        x.contiguous()?.reshape((x.elem_count() / k, k))?.apply_op1_no_bwd(&PackedOp { w: self, gelu })?.reshape(out_dims)
+    }
+}
+
+/// `PackedLinear::forward`'s custom op over x's rows.
+struct PackedOp<'a> {
+    w: &'a PackedLinear,
+    gelu: bool,
+}
+
+impl candle_core::CustomOp1 for PackedOp<'_> {
+    fn name(&self) -> &'static str {
+        "large-m-packed-linear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (m, k) = l.shape().dims2()?;
+        let x = super::contiguous_f32(s, l, "large-m packed linear", "x")?;
+        let w = self.w;
+        let y = tiles_on_panels(w.isa, x, w.panels(), w.bias.as_deref(), self.gelu, (m, k, w.n));
+        Ok((CpuStorage::F32(y), Shape::from((m, w.n))))
+    }
 }
 
 /// The f32 values of a contiguous f32 or bf16 operand (`what` names it in errors).
@@ -134,9 +263,8 @@ impl Widen for bf16 {
     }
 }
 
-/// y (m, n) = gelu?(x (m, k) · wᵀ + bias), `w` n rows of k. Tasks: chunks of up to
-/// STRIPS_PER_TASK strips of output features times groups of up to CHANNEL_BLOCKS tiles of x's
-/// rows (so a task's outputs and its block of packed x stay in L2), at least 4 per thread.
+/// y (m, n) = gelu?(x (m, k) · wᵀ + bias), `w` n rows of k, packed for this call into the
+/// kept buffer.
 fn tiles_linear<W: Widen>(
     isa: VectorIsa,
     x: &[f32],
@@ -149,16 +277,39 @@ fn tiles_linear<W: Widen>(
     if m == 0 || n == 0 {
         return Vec::new();
     }
-    let a = PackedWeights::new(isa, x, m, k);
-    let (nr, mc) = (strip_width(isa), CHANNEL_BLOCKS * tile_rows(isa));
-    let (strips, groups) = (n.div_ceil(nr), m.div_ceil(mc));
+    let nr = strip_width(isa);
     // Panels from a cache line on, so that no tile load splits a line (a strip's k block,
     // kc·nr floats, is a whole number of lines on every ISA).
-    let len = strips * k * nr;
+    let len = n.div_ceil(nr) * k * nr;
     let mut buffer = KeptBuffer::take(len + LINE);
     let skew = buffer.as_ptr().align_offset(LINE * 4).min(LINE);
     let panels = &mut buffer[skew..skew + len];
     pack_strips(w, n, k, nr, panels);
+    let y = tiles_on_panels(isa, x, panels, bias, gelu, (m, k, n));
+    buffer.give_back();
+    y
+}
+
+/// y (m, n) = gelu?(x (m, k) · wᵀ + bias) from W packed by `pack_strips` into `panels`. Tasks:
+/// chunks of up to STRIPS_PER_TASK strips of output features times groups of up to
+/// CHANNEL_BLOCKS tiles of x's rows (so a task's outputs and its block of packed x stay in
+/// L2), at least 4 per thread.
+fn tiles_on_panels(
+    isa: VectorIsa,
+    x: &[f32],
+    panels: &[f32],
+    bias: Option<&[f32]>,
+    gelu: bool,
+    (m, k, n): (usize, usize, usize),
+) -> Vec<f32> {
+    assert!(k > 0, "large-m tiles: K = 0");
+    let (nr, mc) = (strip_width(isa), CHANNEL_BLOCKS * tile_rows(isa));
+    let (strips, groups) = (n.div_ceil(nr), m.div_ceil(mc));
+    assert!(x.len() == m * k && panels.len() == strips * k * nr, "large-m tiles: operands of the wrong size");
+    if m == 0 || n == 0 {
+        return Vec::new();
+    }
+    let a = PackedWeights::new(isa, x, m, k);
     let want = (4 * rayon::current_num_threads()).div_ceil(groups);
     let per_task = STRIPS_PER_TASK.min(strips.div_ceil(want)).max(1);
     let chunks = strips.div_ceil(per_task);
@@ -190,6 +341,7 @@ fn tiles_linear<W: Widen>(
                     wp: n,
                     lanes: nr.min(last - q),
                     plane: n,
+                    stream: true,
                 };
                 multiply(isa, &strip);
             }
@@ -207,7 +359,6 @@ fn tiles_linear<W: Widen>(
     (0..chunks * groups).into_par_iter().for_each(task);
     // SAFETY: the tasks wrote all m·n values.
     unsafe { out.set_len(m * n) };
-    buffer.give_back();
     out
 }
 
@@ -269,6 +420,55 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn weights_packed_at_load_give_the_per_call_sums_at_every_row_count_and_unpack_exactly() {
+        // A step's 1, 3 and 30 rows, a tile row and one past it, a prefill-like 131; features
+        // short of a strip; k across a k block.
+        for (k, n) in [(37, 50), (600, 97)] {
+            let (w, b) = (values(n * k, 2), values(n, 3));
+            for &isa in crate::kernels::simd::vector_isas() {
+                let packed = PackedLinear::from_rows(isa, &w, Some(b.clone()), (n, k));
+                let (wt, bt) = packed.unpacked().unwrap();
+                assert_eq!(wt.flatten_all().unwrap().to_vec1::<f32>().unwrap(), w, "{isa:?} W unpacks to itself");
+                assert_eq!(bt.unwrap().to_vec1::<f32>().unwrap(), b);
+                for m in [1, 3, 7, 8, 9, 30, 131] {
+                    let x = values(m * k, 1);
+                    for gelu in [false, true] {
+                        let per_call = tiles_linear(isa, &x, &w, Some(&b), gelu, (m, k, n));
+                        let at_load = tiles_on_panels(isa, &x, packed.panels(), packed.bias.as_deref(), gelu, (m, k, n));
+                        assert_eq!(at_load, per_call, "{isa:?} {m}x{k}x{n} gelu {gelu}: the same sums in the same order");
+                        let want = reference(&x, &w, &b, gelu, (m, k, n));
+                        let worst = at_load.iter().zip(&want).map(|(g, w)| (*g as f64 - w).abs()).fold(0f64, f64::max);
+                        assert!(worst <= 1e-5 * (k as f64).sqrt(), "{isa:?} {m}x{k}x{n}: off by {worst}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn only_real_size_untrained_f32_weights_are_packed_and_the_packed_forward_checks_x() {
+        let dev = candle_core::Device::Cpu;
+        let (n, k) = (1024, 256); // n·k = MIN_WEIGHT_ELEMS
+        let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap();
+        assert_eq!(packs(&w), isa().is_some(), "a real-size f32 weight is packed where the tiles run");
+        assert!(!packs(&w.narrow(0, 0, n / 2).unwrap().contiguous().unwrap()), "a small preset's weight is not");
+        assert!(!packs(&w.to_dtype(DType::BF16).unwrap()), "bf16 weights keep their paths");
+        assert!(!packs(&candle_core::Var::from_tensor(&w).unwrap()), "a trained Var is not");
+        assert!(!packs(&w.t().unwrap()), "nor a non-contiguous one");
+        let Some(p) = PackedLinear::pack(&w, None).unwrap() else { return };
+        let x = Tensor::from_vec(values(2 * 30 * k, 9), (2, 30, k), &dev).unwrap();
+        let got = p.forward(&x, false).unwrap();
+        assert_eq!(got.dims(), &[2, 30, n]);
+        let want = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+        let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-3, "{diff}");
+        let err = p.forward(&x.narrow(2, 0, 100).unwrap(), false).unwrap_err().to_string();
+        assert!(err.contains("256 columns"), "{err}");
+        let err = p.forward(&x.to_dtype(DType::BF16).unwrap(), false).unwrap_err().to_string();
+        assert!(err.contains("f32"), "{err}");
     }
 
     #[test]

@@ -19,6 +19,10 @@ pub struct Kernels {
     pub widened_gemm: bool,
     /// The prefill's many-row products on the register tiles (`large_m`).
     pub large_m: bool,
+    /// The backbone's weights read as packed at load (`large_m::PackedLinear`), so every row
+    /// count takes the tiles (else the plain W: the small-M kernel for a step's rows, the tiles
+    /// packing W per call for the prefill's).
+    pub packed: bool,
     /// The AMX tile unit for bf16 products (where the CPU has it).
     pub amx: bool,
     /// The fused attention kernel.
@@ -37,6 +41,7 @@ impl Kernels {
         broadcast: true,
         widened_gemm: true,
         large_m: true,
+        packed: true,
         amx: true,
         attention: true,
         vector_gelu: true,
@@ -48,6 +53,7 @@ impl Kernels {
         broadcast: false,
         widened_gemm: false,
         large_m: false,
+        packed: false,
         amx: false,
         attention: false,
         vector_gelu: false,
@@ -66,6 +72,7 @@ impl Kernels {
             self.conv,
             self.conv_tiles,
             self.large_m,
+            self.packed,
         ]
         .iter()
         .enumerate()
@@ -85,6 +92,7 @@ impl Kernels {
             conv: on(6),
             conv_tiles: on(7),
             large_m: on(8),
+            packed: on(9),
         }
     }
 }
@@ -95,7 +103,7 @@ impl Default for Kernels {
     }
 }
 
-static CURRENT: AtomicU16 = AtomicU16::new(0b1_1111_1111);
+static CURRENT: AtomicU16 = AtomicU16::new(0b11_1111_1111);
 
 /// The kernels in use.
 pub fn current() -> Kernels {
@@ -113,10 +121,10 @@ mod tests {
 
     #[test]
     fn every_switch_round_trips_through_the_stored_value() {
-        for b in 0..=0b1_1111_1111u16 {
+        for b in 0..=0b11_1111_1111u16 {
             assert_eq!(Kernels::from_bits(b).bits(), b);
         }
-        assert_eq!(Kernels::ALL.bits(), 0b1_1111_1111);
+        assert_eq!(Kernels::ALL.bits(), 0b11_1111_1111);
         assert_eq!(current(), Kernels::ALL, "all kernels on by default");
     }
 }

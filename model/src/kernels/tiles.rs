@@ -111,7 +111,13 @@ pub(super) struct Strip {
     pub wp: usize,
     pub lanes: usize,
     pub plane: usize,
+    /// The panel streams from memory (a linear's W packed at load), so its rows are asked in
+    /// `STREAM_AHEAD` rows ahead of the FMAs; a conv's gathered panel sits in L1 already.
+    pub stream: bool,
 }
+
+/// Panel rows (k) ahead that a streaming strip asks for.
+const STREAM_AHEAD: usize = 16;
 
 /// A raw output pointer the tasks of one call share; each writes only its own part.
 #[derive(Clone, Copy)]
@@ -293,6 +299,11 @@ mod x86 {
             let mut acc = [[I::zero(); VECS]; MR];
             for k in 0..s.kc {
                 let b = s.b.add(k * s.row);
+                if s.stream {
+                    for v in 0..VECS {
+                        _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(super::STREAM_AHEAD * s.row + v * I::LANES) as *const i8);
+                    }
+                }
                 let mut bv = [I::zero(); VECS];
                 for v in 0..VECS {
                     bv[v] = I::load(b.add(v * I::LANES));

@@ -4,35 +4,103 @@
 //! products where the tiles are switched off, and candle's own gemm elsewhere.
 
 use crate::kernels::large_m;
+use crate::kernels::large_m::PackedLinear;
 use crate::kernels::ops::{convert, gelu};
 use crate::kernels::small_m::{apply, kernel_applies, widens_for_gemm, MIN_WEIGHT_ELEMS};
 use candle_core::{DType, Module, Result, Tensor};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
-/// `candle_nn::Linear` whose forward takes the small-M kernel when it applies.
+/// `candle_nn::Linear` whose forward takes the project's kernels where they apply; a layer
+/// built by `packed_linear` may hold its W packed for the register tiles instead (`packed`),
+/// with or without the plain form beside it (`plain`).
 #[derive(Debug, Clone)]
 pub struct Linear {
-    inner: candle_nn::Linear,
+    plain: Option<candle_nn::Linear>,
+    packed: Option<Arc<PackedLinear>>,
 }
 
 /// Like `candle_nn::linear`: weight `(out, in)` and bias `(out)` under `vb`.
 pub fn linear(in_dim: usize, out_dim: usize, vb: candle_nn::VarBuilder) -> Result<Linear> {
-    Ok(Linear { inner: candle_nn::linear(in_dim, out_dim, vb)? })
+    Ok(candle_nn::linear(in_dim, out_dim, vb)?.into())
+}
+
+/// `linear`, with W packed at load into the register tiles' strips where the tiles take its
+/// products here (`large_m::packs`: f32, AVX-512, a real-size weight, not trained): then every
+/// product of the layer, a step's few rows included, takes the tiles, and the plain W is
+/// dropped (so memory does not double) unless `keep_plain_weights` asked for it. The
+/// backbone's linears are built so; a layer read by column ranges (the lm_head) is not.
+pub fn packed_linear(in_dim: usize, out_dim: usize, vb: candle_nn::VarBuilder) -> Result<Linear> {
+    let plain = candle_nn::linear(in_dim, out_dim, vb)?;
+    Ok(match PackedLinear::pack(plain.weight(), plain.bias())? {
+        Some(p) => Linear { plain: KEEP_PLAIN.load(Ordering::Relaxed).then_some(plain), packed: Some(Arc::new(p)) },
+        None => plain.into(),
+    })
+}
+
+static KEEP_PLAIN: AtomicBool = AtomicBool::new(false);
+
+/// Whether layers built from here on by `packed_linear` keep their plain W beside the packed
+/// one (`uniworld bench --kernel-ab`, whose variants with the tiles off read the plain W; twice
+/// the weights' memory). Without it such a variant unpacks W at every call.
+pub fn keep_plain_weights(on: bool) {
+    KEEP_PLAIN.store(on, Ordering::Relaxed);
+}
+
+impl From<candle_nn::Linear> for Linear {
+    fn from(plain: candle_nn::Linear) -> Self {
+        Linear { plain: Some(plain), packed: None }
+    }
 }
 
 impl Linear {
-    pub fn weight(&self) -> &Tensor {
-        self.inner.weight()
+    /// Whether this layer holds its W packed for the tiles.
+    pub fn is_packed(&self) -> bool {
+        self.packed.is_some()
+    }
+
+    /// The packed W, where the product of `x` takes it: the tiles and packed weights switched
+    /// on, f32 `x` on the CPU with no gradient tracked.
+    fn tiles_for(&self, x: &Tensor) -> Option<&PackedLinear> {
+        let on = crate::kernels::switch::current();
+        self.packed.as_deref().filter(|_| on.large_m && on.packed && x.dtype() == DType::F32 && x.device().is_cpu() && !x.track_op())
+    }
+
+    /// The plain layer: the one held, else W unpacked for this call.
+    fn plain(&self) -> Result<std::borrow::Cow<'_, candle_nn::Linear>> {
+        match (&self.plain, &self.packed) {
+            (Some(l), _) => Ok(std::borrow::Cow::Borrowed(l)),
+            (None, Some(p)) => {
+                let (w, b) = p.unpacked()?;
+                Ok(std::borrow::Cow::Owned(candle_nn::Linear::new(w, b)))
+            }
+            (None, None) => candle_core::bail!("linear layer holds no weights"),
+        }
+    }
+
+    /// `(gelu)(x · Wᵀ + b)` on the path that applies (see `Route`).
+    fn product(&self, x: &Tensor, with_gelu: bool) -> Result<Tensor> {
+        if let Some(p) = self.tiles_for(x) {
+            return p.forward(x, with_gelu);
+        }
+        let plain = self.plain()?;
+        let (w, b) = (plain.weight(), plain.bias());
+        match (route(x, w)?, with_gelu) {
+            (Route::Kernel, _) => apply(x, w, b, with_gelu),
+            (Route::Tiles, _) => large_m::linear(x, w, b, with_gelu),
+            (Route::Widened, _) => widened_linear(x, w, b, with_gelu),
+            (Route::Candle, false) => plain.forward(x),
+            // The prefill's many rows: candle's gemm, then the threaded vector gelu (the small
+            // presets keep candle's scalar gelu, so their shipped results keep their bits).
+            (Route::Candle, true) if w.elem_count() >= MIN_WEIGHT_ELEMS => gelu(&plain.forward(x)?),
+            (Route::Candle, true) => plain.forward(x)?.gelu(),
+        }
     }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match route(x, self.inner.weight())? {
-            Route::Kernel => apply(x, self.inner.weight(), self.inner.bias(), false),
-            Route::Tiles => large_m::linear(x, self.inner.weight(), self.inner.bias(), false),
-            Route::Widened => widened_linear(x, self.inner.weight(), self.inner.bias(), false),
-            Route::Candle => self.inner.forward(x),
-        }
+        self.product(x, false)
     }
 }
 
@@ -83,9 +151,13 @@ impl Linear {
     /// lm_head's 66 690 rows); elsewhere the whole product is narrowed, so results computed on
     /// candle's gemm (the small presets') keep their bits.
     pub fn forward_columns(&self, x: &Tensor, cols: std::ops::Range<usize>) -> Result<Tensor> {
-        let w = self.inner.weight().narrow(0, cols.start, cols.len())?;
+        if self.tiles_for(x).is_some() {
+            return self.forward(x)?.narrow(candle_core::D::Minus1, cols.start, cols.len());
+        }
+        let plain = self.plain()?;
+        let w = plain.weight().narrow(0, cols.start, cols.len())?;
         match kernel_applies(x, &w)? {
-            true => apply(x, &w, self.inner.bias().map(|b| b.narrow(0, cols.start, cols.len())).transpose()?.as_ref(), false),
+            true => apply(x, &w, plain.bias().map(|b| b.narrow(0, cols.start, cols.len())).transpose()?.as_ref(), false),
             false => self.forward(x)?.narrow(candle_core::D::Minus1, cols.start, cols.len()),
         }
     }
@@ -93,15 +165,7 @@ impl Linear {
     /// `gelu(x · Wᵀ + b)` (tanh approximation, candle's formula): fused into the kernel's
     /// output where it applies, so a bf16 activation is rounded once rather than per op.
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
-        match route(x, self.inner.weight())? {
-            Route::Kernel => apply(x, self.inner.weight(), self.inner.bias(), true),
-            Route::Tiles => large_m::linear(x, self.inner.weight(), self.inner.bias(), true),
-            Route::Widened => widened_linear(x, self.inner.weight(), self.inner.bias(), true),
-            // The prefill's many rows: candle's gemm, then the threaded vector gelu (the small
-            // presets keep candle's scalar gelu, so their shipped results keep their bits).
-            Route::Candle if self.inner.weight().elem_count() >= MIN_WEIGHT_ELEMS => gelu(&self.inner.forward(x)?),
-            Route::Candle => self.inner.forward(x)?.gelu(),
-        }
+        self.product(x, true)
     }
 }
 
@@ -119,7 +183,7 @@ mod tests {
         let (n, k) = (2048, 256);
         let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap();
         let b = Tensor::from_vec(values(n, 5), n, &dev).unwrap();
-        let lin = Linear { inner: candle_nn::Linear::new(w, Some(b)) };
+        let lin = Linear::from(candle_nn::Linear::new(w, Some(b)));
         // 1024 columns: a weight the kernel takes (both forms by row count); 16: candle's gemm.
         for (cols, rows) in [(512..1536, 30), (512..1536, 3), (100..116, 30)] {
             let x = Tensor::from_vec(values(rows * k, 9), (1, rows, k), &dev).unwrap();
@@ -133,12 +197,37 @@ mod tests {
     }
 
     #[test]
+    fn a_packed_layer_gives_the_plain_layers_products_at_every_row_count() {
+        let dev = candle_core::Device::Cpu;
+        let (n, k) = (1100, 256);
+        let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap();
+        let b = Tensor::from_vec(values(n, 5), n, &dev).unwrap();
+        let tensors = std::collections::HashMap::from([("weight".to_string(), w.clone()), ("bias".to_string(), b.clone())]);
+        let vb = candle_nn::VarBuilder::from_tensors(tensors, DType::F32, &dev);
+        let packed = packed_linear(k, n, vb.clone()).unwrap();
+        assert_eq!(packed.is_packed(), large_m::packs(&w), "packed exactly where the tiles run here");
+        assert!(!linear(k, n, vb).unwrap().is_packed(), "`linear` never packs");
+        let plain = Linear::from(candle_nn::Linear::new(w.clone(), Some(b.clone())));
+        // Without kept plain weights the layer unpacks W for a path off the tiles.
+        assert_eq!(packed.plain().unwrap().weight().flatten_all().unwrap().to_vec1::<f32>().unwrap(), values(n * k, 3));
+        for rows in [1usize, 3, 30, 200] {
+            let x = Tensor::from_vec(values(rows * k, 9), (1, rows, k), &dev).unwrap();
+            let max_diff = |a: Tensor, b: Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(max_diff(packed.forward(&x).unwrap(), plain.forward(&x).unwrap()) < 1e-3, "rows {rows}");
+            assert!(max_diff(packed.forward_gelu(&x).unwrap(), plain.forward_gelu(&x).unwrap()) < 1e-3, "gelu rows {rows}");
+            let cols = 100..700;
+            let want = packed.forward(&x).unwrap().narrow(2, cols.start, cols.len()).unwrap();
+            assert_eq!(max_diff(packed.forward_columns(&x, cols).unwrap(), want), 0.0, "columns, rows {rows}");
+        }
+    }
+
+    #[test]
     fn the_linear_layer_agrees_with_candle_and_falls_back_beyond_small_m() {
         let dev = candle_core::Device::Cpu;
         let (n, k) = (1024, 256); // n·k = MIN_WEIGHT_ELEMS
         let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap();
         let b = Tensor::from_vec(values(n, 5), n, &dev).unwrap();
-        let lin = Linear { inner: candle_nn::Linear::new(w.clone(), Some(b.clone())) };
+        let lin = Linear::from(candle_nn::Linear::new(w.clone(), Some(b.clone())));
         for rows in [1usize, 3, crate::kernels::small_m::SMALL_M_MAX_F32 + 1] {
             let x = Tensor::from_vec(values(2 * rows * k, 9), (2, rows, k), &dev).unwrap();
             let want = candle_nn::Linear::new(w.clone(), Some(b.clone())).forward(&x).unwrap();
@@ -164,7 +253,7 @@ mod tests {
         // the vector kernel up to crate::kernels::small_m::SMALL_M_MAX_BF16 rows; either way candle's bf16 result within
         // bf16 rounding.
         let (wb, bb) = (w.to_dtype(DType::BF16).unwrap(), b.to_dtype(DType::BF16).unwrap());
-        let lin = Linear { inner: candle_nn::Linear::new(wb.clone(), Some(bb.clone())) };
+        let lin = Linear::from(candle_nn::Linear::new(wb.clone(), Some(bb.clone())));
         for rows in [1usize, 30, 100] {
             let x = Tensor::from_vec(values(rows * k, 11), (1, rows, k), &dev).unwrap().to_dtype(DType::BF16).unwrap();
             let want = candle_nn::Linear::new(wb.clone(), Some(bb.clone())).forward(&x).unwrap().to_dtype(DType::F32).unwrap();
@@ -191,7 +280,7 @@ mod tests {
         let w = Tensor::from_vec(values(n * k, 3), (n, k), &dev).unwrap().to_dtype(DType::BF16).unwrap();
         let b = Tensor::from_vec(values(n, 5), n, &dev).unwrap().to_dtype(DType::BF16).unwrap();
         let x = Tensor::from_vec(values(2 * rows * k, 9), (2, rows, k), &dev).unwrap().to_dtype(DType::BF16).unwrap();
-        let lin = Linear { inner: candle_nn::Linear::new(w.clone(), Some(b.clone())) };
+        let lin = Linear::from(candle_nn::Linear::new(w.clone(), Some(b.clone())));
         let widened = widens(&x, &w).unwrap();
         assert_eq!(widened, crate::kernels::switch::current().small_m && !crate::kernels::amx::available());
         assert!(

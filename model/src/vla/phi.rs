@@ -4,8 +4,9 @@
 //! Layer: `x + Attn(LN(x)) + MLP(LN(x))` — attention and MLP in parallel from one LayerNorm.
 
 use super::config::PhiConfig;
+use crate::nn::linear::packed_linear;
+use crate::nn::Linear;
 use crate::nn::{layer_norm, LayerNorm};
-use crate::nn::{linear, Linear};
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{kv_cache::KvCache, Embedding, VarBuilder};
 
@@ -88,10 +89,10 @@ impl Attention {
             (None, None)
         };
         Ok(Self {
-            q_proj: linear(h, h, vb.pp("q_proj"))?,
-            k_proj: linear(h, h, vb.pp("k_proj"))?,
-            v_proj: linear(h, h, vb.pp("v_proj"))?,
-            dense: linear(h, h, vb.pp("dense"))?,
+            q_proj: packed_linear(h, h, vb.pp("q_proj"))?,
+            k_proj: packed_linear(h, h, vb.pp("k_proj"))?,
+            v_proj: packed_linear(h, h, vb.pp("v_proj"))?,
+            dense: packed_linear(h, h, vb.pp("dense"))?,
             q_layernorm,
             k_layernorm,
             heads: cfg.num_attention_heads,
@@ -170,8 +171,8 @@ struct Mlp {
 impl Mlp {
     fn load(cfg: &PhiConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            fc1: linear(cfg.hidden_size, cfg.intermediate_size, vb.pp("fc1"))?,
-            fc2: linear(cfg.intermediate_size, cfg.hidden_size, vb.pp("fc2"))?,
+            fc1: packed_linear(cfg.hidden_size, cfg.intermediate_size, vb.pp("fc1"))?,
+            fc2: packed_linear(cfg.intermediate_size, cfg.hidden_size, vb.pp("fc2"))?,
         })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {

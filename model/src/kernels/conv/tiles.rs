@@ -120,6 +120,7 @@ pub(super) unsafe fn implicit(
                     wp,
                     lanes: nr.min(last - q),
                     plane: g.plane(),
+                    stream: false,
                 };
                 multiply(isa, &strip);
             }
