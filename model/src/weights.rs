@@ -288,6 +288,45 @@ impl candle_nn::var_builder::SimpleBackend for Probe {
     }
 }
 
+/// A `VarBuilder` over `tensors` that hands each one out once, removing it from the map, so
+/// that a layer which keeps a transformed copy (a backbone linear's W packed at load) frees
+/// the original as it goes instead of both living until the whole model is built (at real
+/// size, f32: 4.9 GB of backbone weights twice at the peak).
+pub fn handing_out(tensors: HashMap<String, Tensor>, dtype: DType, device: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(HandOut { left: Mutex::new(tensors), taken: Mutex::new(Default::default()) }), dtype, device.clone())
+}
+
+struct HandOut {
+    left: Mutex<HashMap<String, Tensor>>,
+    taken: Mutex<std::collections::HashSet<String>>,
+}
+
+impl candle_nn::var_builder::SimpleBackend for HandOut {
+    fn get(&self, s: Shape, name: &str, _: candle_nn::Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        let t = self.get_unchecked(name, dtype, dev)?;
+        if t.shape() != &s {
+            candle_core::bail!("tensor `{name}`: expected shape {:?}, found {:?}", s.dims(), t.dims());
+        }
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> Result<Tensor> {
+        let t = self.left.lock().unwrap_or_else(|e| e.into_inner()).remove(name);
+        let Some(t) = t else {
+            if self.taken.lock().unwrap_or_else(|e| e.into_inner()).contains(name) {
+                candle_core::bail!("tensor `{name}` read twice while building the model (each is handed out once)");
+            }
+            candle_core::bail!("cannot find tensor `{name}`");
+        };
+        self.taken.lock().unwrap_or_else(|e| e.into_inner()).insert(name.to_string());
+        t.to_dtype(dtype)?.to_device(dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.left.lock().unwrap_or_else(|e| e.into_inner()).contains_key(name)
+    }
+}
+
 /// Every tensor `build` reads, in the order it reads them.
 pub fn probe<T>(build: impl FnOnce(VarBuilder) -> Result<T>) -> Result<Vec<Expected>> {
     let probe = std::sync::Arc::new(Probe::default());
@@ -387,4 +426,25 @@ pub fn non_finite(tensors: &HashMap<String, Tensor>) -> Result<Vec<String>> {
     }
     bad.sort();
     Ok(bad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_handed_out_tensor_leaves_the_map_and_a_second_read_says_so() {
+        let dev = Device::Cpu;
+        let w = Tensor::arange(0f32, 6.0, &dev).unwrap().reshape((2, 3)).unwrap();
+        let b = Tensor::zeros(3, DType::F32, &dev).unwrap();
+        let vb = handing_out(HashMap::from([("a.w".to_string(), w), ("a.b".to_string(), b)]), DType::F32, &dev).pp("a");
+        assert_eq!(vb.get((2, 3), "w").unwrap().to_vec2::<f32>().unwrap(), vec![vec![0., 1., 2.], vec![3., 4., 5.]]);
+        assert!(!vb.contains_tensor("w") && vb.contains_tensor("b"));
+        let again = vb.get((2, 3), "w").unwrap_err().to_string();
+        assert!(again.contains("`a.w` read twice"), "{again}");
+        let shape = vb.get((4,), "b").unwrap_err().to_string();
+        assert!(shape.contains("`a.b`") && shape.contains("[4]") && shape.contains("[3]"), "{shape}");
+        let missing = vb.get((1,), "c").unwrap_err().to_string();
+        assert!(missing.contains("cannot find tensor `a.c`"), "{missing}");
+    }
 }

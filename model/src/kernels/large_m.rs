@@ -14,6 +14,12 @@
 //! (so those stay on candle's gemm: `MAX_K_F32`), and bf16 x1.05–1.41 faster than the widened
 //! f32 gemm (`cargo bench -p uniworld-model --bench linear`, the two alternated per repetition).
 //! Results are the same sums in the same order at any thread count.
+//!
+//! A layer may hold W packed once, at load (`PackedLinear`, what the backbone's layers do where
+//! `packs`): then every product of it takes the tiles, a step's few rows included (at 30 rows
+//! the per-call packing had cost twice the product; over packed W the tiles ran x1.6–1.9
+//! faster than the small-M kernel there, x1.2–1.3 at 3 rows, with the panel's rows asked in
+//! ahead as they stream from memory), and fc2's 8192 columns too (x0.98–1.10 of candle's gemm).
 
 use super::tiles::{
     multiply, strip_width, tile_rows, KeptBuffer, Line, PackedWeights, SharedOut, Strip, CHANNEL_BLOCKS, KC, LINE, STRIPS_PER_TASK,

@@ -1,5 +1,8 @@
 //! A CPU matmul for the step loop's few-row products, `y = x · Wᵀ (+ b)` with `x` (M, K) and
 //! `W` (N, K) as `nn.Linear` stores it, used when M is at most `SMALL_M_MAX_F32` / `SMALL_M_MAX_BF16`.
+//! Where the backbone's f32 layers hold W packed at load for the register tiles (AVX-512:
+//! `large_m::PackedLinear`), their step products take the tiles instead; this kernel keeps the
+//! lm_head's code rows, bf16 weights, the smaller heads and AVX2-only CPUs.
 //!
 //! Why: a frame pass multiplies 30 rows and an action pass 3 rows by every weight matrix.
 //! candle's gemm packs and blocks for large M; at M = 30 it reached ~42 GFLOP/s per core here and

@@ -1,7 +1,12 @@
 //! `Linear`: candle's linear layer whose forward takes the project's few-row kernel
 //! (`kernels::small_m`, or AMX) where it applies, the register tiles for many rows
 //! (`kernels::large_m`, the prefill's), candle's f32 gemm over widened copies for large bf16
-//! products where the tiles are switched off, and candle's own gemm elsewhere.
+//! products where the tiles are switched off, and candle's own gemm elsewhere. The backbone's
+//! layers (`packed_linear`) hold their W packed at load for the tiles where those run, and
+//! then take the tiles at every row count: at a frame pass's 30 rows that ran x1.6–1.9 faster
+//! than the small-M kernel, at an action pass's 3 x1.2–1.3, at the prefill's 1521 x1.1–1.4
+//! faster than packing W per call or candle's gemm (`cargo bench --bench linear`, AMD EPYC
+//! Zen 5, AVX-512, 2 threads).
 
 use crate::kernels::large_m;
 use crate::kernels::large_m::PackedLinear;

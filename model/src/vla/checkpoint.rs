@@ -5,7 +5,6 @@
 use super::config::Config;
 use super::model::UniWorldVla;
 use candle_core::{DType, Device, Tensor};
-use candle_nn::VarBuilder;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -132,7 +131,7 @@ pub fn load_model_from(
         let t = if t.dtype().is_float() && t.dtype() != dtype { t.to_dtype(dtype).map_err(build)? } else { t };
         cast.insert(key, t);
     }
-    let vb = VarBuilder::from_tensors(cast, dtype, device);
+    let vb = crate::weights::handing_out(cast, dtype, device);
     UniWorldVla::load(cfg, vb).map_err(build)
 }
 
