@@ -118,10 +118,8 @@ impl PackedLinear {
     /// W (N, K) and its bias (N) packed, where `packs(w)`; else `None`.
     pub fn pack(w: &Tensor, bias: Option<&Tensor>) -> Result<Option<Self>> {
         let Some(isa) = isa().filter(|_| packs(w)) else { return Ok(None) };
+        // `packs` asked for at least MIN_WEIGHT_ELEMS values, so K > 0.
         let (n, k) = w.dims2()?;
-        if k == 0 {
-            candle_core::bail!("large-m packing: W has no columns (K = 0)");
-        }
         let bias = match bias {
             Some(b) if b.dims1()? != n => candle_core::bail!("large-m packing: the bias must be {n} values, got {:?}", b.dims()),
             Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
