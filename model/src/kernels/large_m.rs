@@ -103,15 +103,7 @@ impl std::fmt::Debug for PackedLinear {
 /// at least `small_m::MIN_WEIGHT_ELEMS` values (the small presets keep candle's paths and bits).
 pub fn packs(w: &Tensor) -> bool {
     let on = crate::kernels::switch::current();
-    on.large_m
-        && on.packed
-        && isa().is_some()
-        && w.dtype() == DType::F32
-        && w.device().is_cpu()
-        && !w.track_op()
-        && w.is_contiguous()
-        && w.rank() == 2
-        && w.elem_count() >= crate::kernels::small_m::MIN_WEIGHT_ELEMS
+    on.large_m && on.packed && isa().is_some() && w.dtype() == DType::F32 && super::linear_weight_fits(w)
 }
 
 impl PackedLinear {

@@ -52,18 +52,18 @@ macro_rules! optional_third_operand {
     };
 }
 
-/// Whether `x` (…, K) and `w` (N, K) are operands a linear kernel here reads as they lie: on
-/// the CPU, no gradient tracked, both contiguous, `w` a matrix of K columns and of at least
-/// `small_m::MIN_WEIGHT_ELEMS` values (smaller ones stay on candle's gemm: see there).
+/// Whether `w` (N, K) is a weight a linear kernel here reads as it lies: a contiguous matrix on
+/// the CPU, no gradient tracked, of at least `small_m::MIN_WEIGHT_ELEMS` values (smaller ones
+/// stay on candle's gemm: see there).
+fn linear_weight_fits(w: &candle_core::Tensor) -> bool {
+    w.elem_count() >= small_m::MIN_WEIGHT_ELEMS && w.device().is_cpu() && !w.track_op() && w.is_contiguous() && w.rank() == 2
+}
+
+/// Whether `x` (…, K) and `w` (N, K) are operands a linear kernel here reads as they lie: `w`
+/// as `linear_weight_fits` says and of K columns, `x` contiguous on the CPU with no gradient
+/// tracked.
 fn linear_operands_fit(x: &candle_core::Tensor, w: &candle_core::Tensor, k: usize) -> candle_core::Result<bool> {
-    Ok(w.elem_count() >= small_m::MIN_WEIGHT_ELEMS
-        && x.device().is_cpu()
-        && !x.track_op()
-        && !w.track_op()
-        && x.is_contiguous()
-        && w.is_contiguous()
-        && w.rank() == 2
-        && w.dim(1)? == k)
+    Ok(linear_weight_fits(w) && x.device().is_cpu() && !x.track_op() && x.is_contiguous() && w.dim(1)? == k)
 }
 
 /// A linear custom op (`x` rows · Wᵀ, with or without a bias as its third operand) over `x`
